@@ -1,0 +1,147 @@
+//! Labelled walking data: a deterministic gait and IMU simulator, the project's Parquet
+//! dataset format, the importer of the `gt-hipexo` recordings, and the realism report that
+//! compares the two.
+//!
+//! * [`curves`]: normative thigh and pelvis curves per [`Terrain`](exo_schemas::Terrain)
+//!   as Fourier series.
+//! * [`subject`]: [`Subject`](subject::Subject)s with their own cadence, asymmetry, curve
+//!   shape and sensor mounting.
+//! * [`sim`]: sessions ([`Recording`](sim::Recording)) mixing standing, level walking, stairs
+//!   and ramps with transitions; IMU physics; labels; injected [`Faults`](sim::Faults).
+//! * [`dataset`]: hive-partitioned Parquet writer/reader and `dataset.json`.
+//! * [`import`]: `gt-hipexo` → dataset, with anti-aliased resampling.
+//! * [`realism`]: per-terrain gait statistics of a dataset, for the simulator-realism report.
+//!
+//! Everything is deterministic by seed: the same seed gives the same bytes.
+
+#![warn(missing_docs)]
+
+pub mod curves;
+pub mod dataset;
+pub mod import;
+pub mod realism;
+pub mod sim;
+pub mod subject;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::path::{Path, PathBuf};
+
+/// Errors of the simulator, the dataset reader/writer and the importers.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// A file or folder could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The path.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A file does not have the expected format or columns.
+    #[error("{path}: {reason}")]
+    Format {
+        /// The path.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A layout or label is unknown.
+    #[error(transparent)]
+    Schema(#[from] exo_schemas::SchemaError),
+    /// An argument is out of range.
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl SimError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> SimError {
+        SimError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+}
+
+/// Simulation request.
+#[derive(Debug, Clone)]
+pub struct SimConfig {
+    /// Layout id.
+    pub layout: String,
+    /// Number of subjects.
+    pub subjects: usize,
+    /// Minutes per subject.
+    pub minutes: f64,
+    /// Seed.
+    pub seed: u64,
+    /// Sample rate (defaults to the layout's).
+    pub rate_hz: Option<f64>,
+    /// Longest session, minutes (a subject's minutes are split into sessions).
+    pub session_minutes: f64,
+    /// Injected faults.
+    pub faults: sim::Faults,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            layout: "paper21".into(),
+            subjects: 1,
+            minutes: 1.0,
+            seed: 0,
+            rate_hz: None,
+            session_minutes: 5.0,
+            faults: sim::Faults::default(),
+        }
+    }
+}
+
+/// Id of simulated subject `k` (0-based).
+pub fn subject_id(k: usize) -> String {
+    format!("SIM{:03}", k + 1)
+}
+
+/// The subject `k` of a seed (independent of how many minutes are generated).
+pub fn subject_for(seed: u64, k: usize) -> subject::Subject {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (0x5eed_0000_0000 + k as u64));
+    subject::sample_subject(&mut rng, subject_id(k))
+}
+
+/// Generates every session of subject `k`, calling `each` with each recording.
+pub fn simulate_subject(
+    cfg: &SimConfig,
+    k: usize,
+    mut each: impl FnMut(sim::Recording) -> Result<(), SimError>,
+) -> Result<(), SimError> {
+    let layout = exo_schemas::layout(&cfg.layout)?;
+    let rate = cfg.rate_hz.unwrap_or(layout.sample_rate_hz as f64);
+    if !(10.0..=2000.0).contains(&rate) {
+        return Err(SimError::Invalid(format!("rate {rate} Hz outside 10..=2000")));
+    }
+    if !(cfg.minutes > 0.0 && cfg.minutes <= 24.0 * 60.0) {
+        return Err(SimError::Invalid(format!(
+            "minutes {} outside (0, 1440]",
+            cfg.minutes
+        )));
+    }
+    let subj = subject_for(cfg.seed, k);
+    let mut left = cfg.minutes * 60.0;
+    let mut s = 0;
+    while left > 1e-9 {
+        let dur = left.min(cfg.session_minutes * 60.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ ((k as u64) << 32) ^ (s as u64 + 1));
+        let rec = sim::generate(
+            &subj,
+            &format!("S{:02}", s + 1),
+            layout,
+            rate,
+            dur,
+            &cfg.faults,
+            &mut rng,
+        );
+        each(rec)?;
+        left -= dur;
+        s += 1;
+    }
+    Ok(())
+}

@@ -1,0 +1,1172 @@
+//! Wire messages. Each has a kind and an explicit schema version that the decoder checks.
+//!
+//! * [`ImuBatch`] is an Arrow IPC stream: one record batch with a `t_s` (f64) column and one
+//!   f32 column per layout channel, named as the layout names it; the header fields travel
+//!   in the schema metadata under `exo.*`. Any Arrow reader decodes it
+//!   (`pyarrow.ipc.open_stream(payload).read_all()`).
+//! * The control messages are JSON objects with `"kind"` and `"v"` fields (see [`JsonMessage`]).
+//! * [`ModelUpdate`] frames a [`ModelManifest`] with the ONNX bytes it describes.
+//!
+//! Decoders cap the payload size before parsing and validate every field after it.
+
+use crate::{keys, layout, SchemaError};
+use arrow_array::{Array, ArrayRef, Float32Array, Float64Array, RecordBatch};
+use arrow_buffer::Buffer;
+use arrow_ipc::reader::StreamDecoder;
+use arrow_ipc::writer::StreamWriter;
+use arrow_schema::{DataType, Field, Schema};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, HashMap};
+use std::sync::Arc;
+
+// ---------------------------------------------------------------------------------------------
+// Common vocabulary
+
+/// Terrain classes, in the order of a model's terrain head.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub enum Terrain {
+    /// Level walking.
+    LW,
+    /// Stair ascent.
+    SA,
+    /// Stair descent.
+    SD,
+    /// Slope (ramp) ascent.
+    SLA,
+    /// Slope (ramp) descent.
+    SLD,
+    /// Standing.
+    ST,
+}
+
+impl Terrain {
+    /// Every class in head order.
+    pub const ALL: [Terrain; 6] = [
+        Terrain::LW,
+        Terrain::SA,
+        Terrain::SD,
+        Terrain::SLA,
+        Terrain::SLD,
+        Terrain::ST,
+    ];
+
+    /// The dataset code (`LW`, `SA`, `SD`, `SLA`, `SLD`, `ST`).
+    pub fn code(self) -> &'static str {
+        match self {
+            Terrain::LW => "LW",
+            Terrain::SA => "SA",
+            Terrain::SD => "SD",
+            Terrain::SLA => "SLA",
+            Terrain::SLD => "SLD",
+            Terrain::ST => "ST",
+        }
+    }
+
+    /// Parses a dataset code.
+    pub fn from_code(code: &str) -> Result<Terrain, SchemaError> {
+        Terrain::ALL
+            .into_iter()
+            .find(|t| t.code() == code)
+            .ok_or_else(|| SchemaError::Invalid {
+                field: "terrain",
+                reason: format!("unknown terrain code `{}`", code.chars().take(16).collect::<String>()),
+            })
+    }
+
+    /// Position in the terrain head.
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
+
+/// Left or right leg.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Leg {
+    /// Left leg.
+    Left,
+    /// Right leg.
+    Right,
+}
+
+/// Bit flags of a [`PhaseEstimate`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct PhaseFlags(pub u32);
+
+impl PhaseFlags {
+    /// The estimate comes from the time-based fallback, not the model.
+    pub const FALLBACK: u32 = 1;
+    /// The input window held invalid samples (NaN, saturation, stuck channel, gap).
+    pub const INPUT_INVALID: u32 = 2;
+    /// The model output failed its checks (G norm, rate bounds).
+    pub const OUTPUT_INVALID: u32 = 4;
+    /// The window is not full yet.
+    pub const WARMUP: u32 = 8;
+    /// The tick that produced it missed its deadline.
+    pub const DEADLINE_MISS: u32 = 16;
+    /// All defined bits.
+    pub const ALL: u32 = 31;
+
+    /// Whether a flag is set.
+    pub fn has(self, bit: u32) -> bool {
+        self.0 & bit != 0
+    }
+}
+
+fn finite(field: &'static str, x: f64) -> Result<(), SchemaError> {
+    if x.is_finite() {
+        Ok(())
+    } else {
+        Err(SchemaError::NonFinite { field, index: 0 })
+    }
+}
+
+fn all_finite<'a>(
+    field: &'static str,
+    xs: impl IntoIterator<Item = &'a f64>,
+) -> Result<(), SchemaError> {
+    for (index, x) in xs.into_iter().enumerate() {
+        if !x.is_finite() {
+            return Err(SchemaError::NonFinite { field, index });
+        }
+    }
+    Ok(())
+}
+
+fn in_range(field: &'static str, x: f64, lo: f64, hi: f64) -> Result<(), SchemaError> {
+    finite(field, x)?;
+    if x < lo || x > hi {
+        return Err(SchemaError::Invalid {
+            field,
+            reason: format!("{x} outside [{lo}, {hi}]"),
+        });
+    }
+    Ok(())
+}
+
+fn short_text(field: &'static str, s: &str, max: usize) -> Result<(), SchemaError> {
+    if s.len() > max {
+        return Err(SchemaError::Oversized {
+            what: field,
+            len: s.len(),
+            max,
+        });
+    }
+    Ok(())
+}
+
+fn check_sha256_hex(field: &'static str, s: &str) -> Result<(), SchemaError> {
+    if s.len() != 64 || !s.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return Err(SchemaError::Invalid {
+            field,
+            reason: "not 64 hex digits".into(),
+        });
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// JSON messages
+
+/// A control message encoded as a JSON object with `kind` and `v`.
+pub trait JsonMessage: Serialize + DeserializeOwned {
+    /// The `kind` field.
+    const KIND: &'static str;
+    /// The schema version this build writes and reads.
+    const VERSION: u32;
+    /// Largest accepted payload in bytes.
+    const MAX_BYTES: usize;
+
+    /// Checks every field; called by [`encode`](Self::encode) and [`decode`](Self::decode).
+    fn validate(&self) -> Result<(), SchemaError>;
+
+    /// Validates and serialises.
+    fn encode(&self) -> Result<Vec<u8>, SchemaError> {
+        self.validate()?;
+        #[derive(Serialize)]
+        struct Out<'a, T> {
+            kind: &'static str,
+            v: u32,
+            #[serde(flatten)]
+            body: &'a T,
+        }
+        let bytes = serde_json::to_vec(&Out {
+            kind: Self::KIND,
+            v: Self::VERSION,
+            body: self,
+        })
+        .map_err(|e| SchemaError::Json(e.to_string()))?;
+        if bytes.len() > Self::MAX_BYTES {
+            return Err(SchemaError::Oversized {
+                what: Self::KIND,
+                len: bytes.len(),
+                max: Self::MAX_BYTES,
+            });
+        }
+        Ok(bytes)
+    }
+
+    /// Parses untrusted bytes: size cap, kind, version, fields, then [`validate`](Self::validate).
+    fn decode(bytes: &[u8]) -> Result<Self, SchemaError> {
+        if bytes.len() > Self::MAX_BYTES {
+            return Err(SchemaError::Oversized {
+                what: Self::KIND,
+                len: bytes.len(),
+                max: Self::MAX_BYTES,
+            });
+        }
+        #[derive(Deserialize)]
+        struct Header {
+            kind: Option<String>,
+            v: Option<u64>,
+        }
+        let h: Header =
+            serde_json::from_slice(bytes).map_err(|e| SchemaError::Json(e.to_string()))?;
+        match h.kind.as_deref() {
+            Some(k) if k == Self::KIND => {}
+            Some(k) => {
+                return Err(SchemaError::WrongKind {
+                    expected: Self::KIND,
+                    found: k.chars().take(40).collect(),
+                })
+            }
+            None => {
+                return Err(SchemaError::WrongKind {
+                    expected: Self::KIND,
+                    found: "<no kind field>".into(),
+                })
+            }
+        }
+        match h.v {
+            Some(v) if v == u64::from(Self::VERSION) => {}
+            found => {
+                return Err(SchemaError::UnknownVersion {
+                    kind: Self::KIND,
+                    found: found.unwrap_or(0),
+                    supported: Self::VERSION,
+                })
+            }
+        }
+        let msg: Self =
+            serde_json::from_slice(bytes).map_err(|e| SchemaError::Json(e.to_string()))?;
+        msg.validate()?;
+        Ok(msg)
+    }
+}
+
+/// One phase estimate of the reference (left) leg, produced every sample.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PhaseEstimate {
+    /// Fleet id.
+    pub fleet: String,
+    /// Device id.
+    pub device: String,
+    /// Session id.
+    pub session: String,
+    /// Sample time in seconds since the session start.
+    pub t_s: f64,
+    /// Gait phase φ in [0, 1): 0 at heel strike of the reference leg.
+    pub phase: f32,
+    /// Phase rate φ' in 1/s (strides per second).
+    pub phase_rate_hz: f32,
+    /// Phase rate in % of the gait cycle per sample (the paper's φ' = 100 %/L).
+    pub phase_rate_pct_per_sample: f32,
+    /// The raw model output G = (cos 2πφ, sin 2πφ, φ'), φ' as the model emits it.
+    pub g: [f32; 3],
+    /// Phase of the other leg in [0, 1).
+    pub phase_other: f32,
+    /// Terrain estimate, when the model has a terrain head.
+    pub terrain: Option<Terrain>,
+    /// Probability of that terrain.
+    pub terrain_confidence: f32,
+    /// Version of the model that produced it (0 for the time-based fallback before any model).
+    pub model_version: u64,
+    /// [`PhaseFlags`] bits.
+    pub flags: PhaseFlags,
+}
+
+impl JsonMessage for PhaseEstimate {
+    const KIND: &'static str = "PhaseEstimate";
+    const VERSION: u32 = 1;
+    const MAX_BYTES: usize = 4 * 1024;
+
+    fn validate(&self) -> Result<(), SchemaError> {
+        keys::validate_fleet(&self.fleet)?;
+        keys::validate_id("device", &self.device)?;
+        keys::validate_id("session", &self.session)?;
+        in_range("t_s", self.t_s, 0.0, 1e9)?;
+        let phase = |field, x: f32| {
+            finite(field, x as f64)?;
+            if !(0.0..1.0).contains(&x) {
+                return Err(SchemaError::Invalid {
+                    field,
+                    reason: format!("{x} outside [0, 1)"),
+                });
+            }
+            Ok(())
+        };
+        phase("phase", self.phase)?;
+        phase("phase_other", self.phase_other)?;
+        in_range("phase_rate_hz", self.phase_rate_hz as f64, 0.0, 10.0)?;
+        in_range(
+            "phase_rate_pct_per_sample",
+            self.phase_rate_pct_per_sample as f64,
+            0.0,
+            100.0,
+        )?;
+        for (index, g) in self.g.iter().enumerate() {
+            if !g.is_finite() {
+                return Err(SchemaError::NonFinite { field: "g", index });
+            }
+        }
+        in_range("terrain_confidence", self.terrain_confidence as f64, 0.0, 1.0)?;
+        if self.flags.0 & !PhaseFlags::ALL != 0 {
+            return Err(SchemaError::Invalid {
+                field: "flags",
+                reason: format!("undefined bits {:#x}", self.flags.0 & !PhaseFlags::ALL),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Kind of gait event.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GaitEventKind {
+    /// Initial contact: the phase wrapped from > 97 % to < 3 %.
+    HeelStrike,
+    /// End of stance.
+    ToeOff,
+}
+
+/// A detected gait event.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GaitEvent {
+    /// Fleet id.
+    pub fleet: String,
+    /// Device id.
+    pub device: String,
+    /// Session id.
+    pub session: String,
+    /// Time of the event in seconds since the session start.
+    pub t_s: f64,
+    /// Which leg.
+    pub leg: Leg,
+    /// Event kind.
+    pub kind: GaitEventKind,
+    /// Duration of the stride this event closes, in seconds (0 for the first).
+    pub stride_s: f32,
+    /// Terrain of the template activated at this event.
+    pub terrain: Option<Terrain>,
+    /// Version of the model whose estimate triggered it.
+    pub model_version: u64,
+}
+
+impl JsonMessage for GaitEvent {
+    const KIND: &'static str = "GaitEvent";
+    const VERSION: u32 = 1;
+    const MAX_BYTES: usize = 4 * 1024;
+
+    fn validate(&self) -> Result<(), SchemaError> {
+        keys::validate_fleet(&self.fleet)?;
+        keys::validate_id("device", &self.device)?;
+        keys::validate_id("session", &self.session)?;
+        in_range("t_s", self.t_s, 0.0, 1e9)?;
+        in_range("stride_s", self.stride_s as f64, 0.0, 60.0)
+    }
+}
+
+/// The cloud's acknowledgement: every batch of (device, session) up to `seq` is durable.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Ack {
+    /// Fleet id.
+    pub fleet: String,
+    /// Device id.
+    pub device: String,
+    /// Session id.
+    pub session: String,
+    /// Highest sequence number durably stored (all lower ones are stored too).
+    pub seq: u64,
+}
+
+impl JsonMessage for Ack {
+    const KIND: &'static str = "Ack";
+    const VERSION: u32 = 1;
+    const MAX_BYTES: usize = 1024;
+
+    fn validate(&self) -> Result<(), SchemaError> {
+        keys::validate_fleet(&self.fleet)?;
+        keys::validate_id("device", &self.device)?;
+        keys::validate_id("session", &self.session)
+    }
+}
+
+/// Outcome of the last model or template update a device processed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UpdateOutcome {
+    /// `model` or `template`.
+    pub what: String,
+    /// Version of the candidate.
+    pub version: u64,
+    /// Whether it is now active.
+    pub accepted: bool,
+    /// Why it was rejected or rolled back, or `ok`.
+    pub reason: String,
+}
+
+/// The device heartbeat.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DeviceStatus {
+    /// Fleet id.
+    pub fleet: String,
+    /// Device id.
+    pub device: String,
+    /// Session id.
+    pub session: String,
+    /// Time since the session start, seconds.
+    pub t_s: f64,
+    /// Version of the active model (0 when none).
+    pub model_version: u64,
+    /// Version of each active template by terrain code.
+    pub template_versions: BTreeMap<String, u64>,
+    /// Median tick duration, µs.
+    pub tick_p50_us: f32,
+    /// 99th percentile tick duration, µs.
+    pub tick_p99_us: f32,
+    /// Longest tick, µs.
+    pub tick_max_us: f32,
+    /// Ticks that overran the sample period.
+    pub deadline_misses: u64,
+    /// Ticks run.
+    pub ticks: u64,
+    /// Batches spooled and not yet acknowledged.
+    pub spool_depth: u64,
+    /// Bytes spooled and not yet acknowledged.
+    pub spool_bytes: u64,
+    /// Whether the fallback estimator is active.
+    pub fallback: bool,
+    /// Seconds spent in fallback this session.
+    pub fallback_s: f64,
+    /// Named counters (rejected updates, invalid samples, …).
+    pub counters: BTreeMap<String, u64>,
+    /// The last update processed.
+    pub last_update: Option<UpdateOutcome>,
+}
+
+impl JsonMessage for DeviceStatus {
+    const KIND: &'static str = "DeviceStatus";
+    const VERSION: u32 = 1;
+    const MAX_BYTES: usize = 64 * 1024;
+
+    fn validate(&self) -> Result<(), SchemaError> {
+        keys::validate_fleet(&self.fleet)?;
+        keys::validate_id("device", &self.device)?;
+        keys::validate_id("session", &self.session)?;
+        in_range("t_s", self.t_s, 0.0, 1e9)?;
+        for (f, x) in [
+            ("tick_p50_us", self.tick_p50_us),
+            ("tick_p99_us", self.tick_p99_us),
+            ("tick_max_us", self.tick_max_us),
+        ] {
+            in_range(f, x as f64, 0.0, 1e9)?;
+        }
+        in_range("fallback_s", self.fallback_s, 0.0, 1e9)?;
+        if self.counters.len() > 256 || self.template_versions.len() > 64 {
+            return Err(SchemaError::Oversized {
+                what: "DeviceStatus maps",
+                len: self.counters.len().max(self.template_versions.len()),
+                max: 256,
+            });
+        }
+        if let Some(u) = &self.last_update {
+            short_text("last_update.reason", &u.reason, 1024)?;
+        }
+        Ok(())
+    }
+}
+
+/// Name, shape and element type of one model input or output.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TensorSpec {
+    /// Tensor name in the ONNX graph.
+    pub name: String,
+    /// Fixed shape.
+    pub shape: Vec<usize>,
+    /// Element type (`float32`).
+    pub dtype: String,
+}
+
+/// Where the normalisation baked into the graph was fitted.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Normalisation {
+    /// `baked` when the graph normalises raw SI samples itself.
+    pub mode: String,
+    /// Subjects of the training split the statistics come from.
+    pub fitted_on: Vec<String>,
+    /// Per-channel mean (layout order).
+    pub mean: Vec<f64>,
+    /// Per-channel standard deviation (layout order).
+    pub std: Vec<f64>,
+}
+
+/// Describes a trained model; signed by the cloud, checked by the edge before loading.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelManifest {
+    /// Model id (e.g. `base-paper21` or `user-<device>`).
+    pub id: String,
+    /// Monotone version number.
+    pub version: u64,
+    /// Version this one was fine-tuned from (lineage), if any.
+    pub parent_version: Option<u64>,
+    /// Architecture (`tctst`, `bilstm`, …) and preset.
+    pub architecture: String,
+    /// Sensor layout id.
+    pub layout: String,
+    /// Sample rate the model expects, Hz.
+    pub sample_rate_hz: f32,
+    /// Look-back window L_B in samples.
+    pub window: usize,
+    /// Input tensors (`imu` [1, C, L_B]).
+    pub inputs: Vec<TensorSpec>,
+    /// Output tensors (`g` [1, 3], optionally `terrain` [1, 6]).
+    pub outputs: Vec<TensorSpec>,
+    /// Unit of the third output: `pct_per_sample` (the paper's 100 %/L) or `per_s`.
+    pub phase_rate_unit: String,
+    /// Class order of the terrain output, if present.
+    pub terrain_classes: Vec<Terrain>,
+    /// Normalisation provenance.
+    pub normalisation: Normalisation,
+    /// Lower-case hex sha256 of the ONNX bytes.
+    pub onnx_sha256: String,
+    /// Training data summary (datasets, subjects, windows, …).
+    pub training_data: BTreeMap<String, serde_json::Value>,
+    /// Evaluation metrics (e.g. `val_phase_rmse_pct`).
+    pub metrics: BTreeMap<String, f64>,
+    /// Creation time, RFC 3339.
+    pub created_at: String,
+    /// Id of the signing key (hex of its first 8 public-key bytes).
+    pub key_id: String,
+    /// Base64 ed25519 signature over [`crate::signing::manifest_signing_bytes`].
+    pub signature: Option<String>,
+}
+
+impl JsonMessage for ModelManifest {
+    const KIND: &'static str = "ModelManifest";
+    const VERSION: u32 = 1;
+    const MAX_BYTES: usize = 256 * 1024;
+
+    fn validate(&self) -> Result<(), SchemaError> {
+        keys::validate_id("model", &self.id)?;
+        let l = layout(&self.layout)?;
+        in_range("sample_rate_hz", self.sample_rate_hz as f64, 1.0, 10_000.0)?;
+        if self.window == 0 || self.window > 4096 {
+            return Err(SchemaError::Invalid {
+                field: "window",
+                reason: format!("{} outside 1..=4096", self.window),
+            });
+        }
+        let input = self.inputs.first().ok_or(SchemaError::Invalid {
+            field: "inputs",
+            reason: "no input".into(),
+        })?;
+        if input.shape != [1, l.n_channels(), self.window] || input.dtype != "float32" {
+            return Err(SchemaError::Invalid {
+                field: "inputs",
+                reason: format!(
+                    "first input must be float32 [1, {}, {}], found {} {:?}",
+                    l.n_channels(),
+                    self.window,
+                    input.dtype,
+                    input.shape
+                ),
+            });
+        }
+        let g = self.outputs.first().ok_or(SchemaError::Invalid {
+            field: "outputs",
+            reason: "no output".into(),
+        })?;
+        if g.shape != [1, 3] {
+            return Err(SchemaError::Invalid {
+                field: "outputs",
+                reason: format!("first output must be [1, 3], found {:?}", g.shape),
+            });
+        }
+        if let Some(t) = self.outputs.get(1) {
+            if t.shape != [1, self.terrain_classes.len()] || self.terrain_classes.is_empty() {
+                return Err(SchemaError::Invalid {
+                    field: "outputs",
+                    reason: "terrain output shape does not match terrain_classes".into(),
+                });
+            }
+        }
+        if !matches!(self.phase_rate_unit.as_str(), "pct_per_sample" | "per_s") {
+            return Err(SchemaError::Invalid {
+                field: "phase_rate_unit",
+                reason: format!("unknown unit `{}`", self.phase_rate_unit),
+            });
+        }
+        let c = l.n_channels();
+        if self.normalisation.mean.len() != c || self.normalisation.std.len() != c {
+            return Err(SchemaError::ChannelMismatch {
+                layout: l.id.into(),
+                expected: c,
+                found: self.normalisation.mean.len(),
+            });
+        }
+        all_finite("normalisation.mean", &self.normalisation.mean)?;
+        all_finite("normalisation.std", &self.normalisation.std)?;
+        all_finite("metrics", self.metrics.values())?;
+        check_sha256_hex("onnx_sha256", &self.onnx_sha256)?;
+        short_text("created_at", &self.created_at, 64)?;
+        short_text("key_id", &self.key_id, 64)?;
+        Ok(())
+    }
+}
+
+/// Bounds a template must respect on its whole phase grid.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TemplateBounds {
+    /// Lowest joint angle, degrees.
+    pub min_deg: f64,
+    /// Highest joint angle, degrees.
+    pub max_deg: f64,
+    /// Largest |dθ/dt| at the nominal stride duration, degrees per second.
+    pub max_vel_deg_s: f64,
+    /// Stride duration the velocity bound assumes, seconds.
+    pub nominal_stride_s: f64,
+}
+
+/// A periodic joint trajectory θ(φ) for one user, terrain and joint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrajectoryTemplate {
+    /// Template id.
+    pub id: String,
+    /// Monotone version number.
+    pub version: u64,
+    /// User (device) id, or `fleet` for the fleet-average template.
+    pub user: String,
+    /// Terrain it applies to.
+    pub terrain: Terrain,
+    /// Joint (`thigh_l`, `thigh_r`, `hip_l`, `hip_r`).
+    pub joint: String,
+    /// Angles in degrees on the uniform phase grid φ_k = k / n, k = 0..n.
+    pub angles_deg: Vec<f64>,
+    /// Basis of `coefficients` (`fourier`: a0, a1, b1, a2, b2, …).
+    pub basis: String,
+    /// Fitted basis coefficients.
+    pub coefficients: Vec<f64>,
+    /// Bounds the fit was constrained to.
+    pub bounds: TemplateBounds,
+    /// How it was made (strides used, solver, prior weight, …).
+    pub provenance: BTreeMap<String, serde_json::Value>,
+    /// Id of the signing key.
+    pub key_id: String,
+    /// Base64 ed25519 signature over [`crate::signing::template_signing_bytes`].
+    pub signature: Option<String>,
+}
+
+impl TrajectoryTemplate {
+    /// θ at phase `phase` (any real; wrapped into [0, 1)), linear between grid points.
+    pub fn angle_at(&self, phase: f64) -> f64 {
+        let n = self.angles_deg.len();
+        if n == 0 {
+            return 0.0;
+        }
+        let x = phase.rem_euclid(1.0) * n as f64;
+        let i = (x.floor() as usize).min(n - 1);
+        let f = x - i as f64;
+        let a = self.angles_deg[i];
+        let b = self.angles_deg[(i + 1) % n];
+        a + (b - a) * f
+    }
+}
+
+impl JsonMessage for TrajectoryTemplate {
+    const KIND: &'static str = "TrajectoryTemplate";
+    const VERSION: u32 = 1;
+    const MAX_BYTES: usize = 256 * 1024;
+
+    fn validate(&self) -> Result<(), SchemaError> {
+        keys::validate_id("template", &self.id)?;
+        keys::validate_id("user", &self.user)?;
+        keys::validate_id("joint", &self.joint)?;
+        if self.angles_deg.len() < 8 || self.angles_deg.len() > 4096 {
+            return Err(SchemaError::Invalid {
+                field: "angles_deg",
+                reason: format!("{} grid points, expected 8..=4096", self.angles_deg.len()),
+            });
+        }
+        if self.coefficients.len() > 1024 {
+            return Err(SchemaError::Oversized {
+                what: "coefficients",
+                len: self.coefficients.len(),
+                max: 1024,
+            });
+        }
+        all_finite("angles_deg", &self.angles_deg)?;
+        all_finite("coefficients", &self.coefficients)?;
+        let b = self.bounds;
+        in_range("bounds.min_deg", b.min_deg, -180.0, 180.0)?;
+        in_range("bounds.max_deg", b.max_deg, b.min_deg, 180.0)?;
+        in_range("bounds.max_vel_deg_s", b.max_vel_deg_s, 0.0, 5000.0)?;
+        in_range("bounds.nominal_stride_s", b.nominal_stride_s, 0.1, 10.0)?;
+        // Tolerance for the solver's feasibility accuracy.
+        let tol = 1e-3;
+        let n = self.angles_deg.len();
+        for (i, a) in self.angles_deg.iter().enumerate() {
+            if *a < b.min_deg - tol || *a > b.max_deg + tol {
+                return Err(SchemaError::Invalid {
+                    field: "angles_deg",
+                    reason: format!("grid point {i} = {a}° outside the angle bounds"),
+                });
+            }
+            let next = self.angles_deg[(i + 1) % n];
+            let vel = (next - a) * n as f64 / b.nominal_stride_s;
+            if vel.abs() > b.max_vel_deg_s * (1.0 + 1e-3) + tol {
+                return Err(SchemaError::Invalid {
+                    field: "angles_deg",
+                    reason: format!("velocity {vel:.1}°/s at grid point {i} exceeds the bound"),
+                });
+            }
+        }
+        if !matches!(self.basis.as_str(), "fourier" | "grid") {
+            return Err(SchemaError::Invalid {
+                field: "basis",
+                reason: format!("unknown basis `{}`", self.basis),
+            });
+        }
+        short_text("key_id", &self.key_id, 64)?;
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// ImuBatch (Arrow IPC)
+
+/// Largest accepted `ImuBatch` payload.
+pub const MAX_IMU_BATCH_BYTES: usize = 4 * 1024 * 1024;
+/// Most samples in one batch.
+pub const MAX_BATCH_SAMPLES: usize = 10_000;
+/// Largest magnitude a sample may have (beyond it a value is treated as corrupt).
+pub const MAX_SAMPLE_ABS: f32 = 1.0e4;
+
+/// A block of consecutive samples of one device session.
+///
+/// Samples may be NaN (a sensor reported no value; the cloud stores it as such), never
+/// infinite. Timestamps are strictly increasing within the batch.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImuBatch {
+    /// Fleet id.
+    pub fleet: String,
+    /// Device id.
+    pub device: String,
+    /// Session id.
+    pub session: String,
+    /// Sequence number, increasing by one per batch within a device session, from 0.
+    pub seq: u64,
+    /// Nominal sample rate, Hz.
+    pub sample_rate_hz: f32,
+    /// Sensor layout id.
+    pub layout: String,
+    /// Time of each sample, seconds since the session start.
+    pub t_s: Vec<f64>,
+    /// Samples, row-major `[N, C]` in layout channel order.
+    pub samples: Vec<f32>,
+}
+
+const IMU_KIND: &str = "ImuBatch";
+/// Schema version of [`ImuBatch`].
+pub const IMU_BATCH_VERSION: u32 = 1;
+
+impl ImuBatch {
+    /// Number of samples N.
+    pub fn n_samples(&self) -> usize {
+        self.t_s.len()
+    }
+
+    /// Time of the first sample.
+    pub fn t0_s(&self) -> f64 {
+        self.t_s.first().copied().unwrap_or(0.0)
+    }
+
+    /// Sample `i` as a channel slice (panics if out of range; callers iterate `0..n_samples`).
+    pub fn sample(&self, i: usize) -> &[f32] {
+        let c = self.samples.len() / self.t_s.len().max(1);
+        &self.samples[i * c..(i + 1) * c]
+    }
+
+    /// Checks ids, layout, shape, finiteness and timestamp order.
+    pub fn validate(&self) -> Result<(), SchemaError> {
+        keys::validate_fleet(&self.fleet)?;
+        keys::validate_id("device", &self.device)?;
+        keys::validate_id("session", &self.session)?;
+        let l = layout(&self.layout)?;
+        in_range("sample_rate_hz", self.sample_rate_hz as f64, 1.0, 10_000.0)?;
+        let n = self.t_s.len();
+        if n == 0 {
+            return Err(SchemaError::Invalid {
+                field: "t_s",
+                reason: "empty batch".into(),
+            });
+        }
+        if n > MAX_BATCH_SAMPLES {
+            return Err(SchemaError::Oversized {
+                what: "ImuBatch samples",
+                len: n,
+                max: MAX_BATCH_SAMPLES,
+            });
+        }
+        if self.samples.len() != n * l.n_channels() {
+            return Err(SchemaError::ChannelMismatch {
+                layout: l.id.into(),
+                expected: l.n_channels(),
+                found: self.samples.len() / n,
+            });
+        }
+        for (i, t) in self.t_s.iter().enumerate() {
+            if !t.is_finite() || *t < 0.0 {
+                return Err(SchemaError::NonFinite {
+                    field: "t_s",
+                    index: i,
+                });
+            }
+            if i > 0 && *t <= self.t_s[i - 1] {
+                return Err(SchemaError::NonMonotonic {
+                    field: "t_s",
+                    index: i,
+                });
+            }
+        }
+        for (i, x) in self.samples.iter().enumerate() {
+            if x.is_infinite() || x.abs() > MAX_SAMPLE_ABS {
+                return Err(SchemaError::NonFinite {
+                    field: "samples",
+                    index: i,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Validates and encodes as an Arrow IPC stream.
+    pub fn encode(&self) -> Result<Vec<u8>, SchemaError> {
+        self.validate()?;
+        let l = layout(&self.layout)?;
+        let c = l.n_channels();
+        let n = self.n_samples();
+        let mut fields = Vec::with_capacity(c + 1);
+        fields.push(Field::new("t_s", DataType::Float64, false));
+        for ch in &l.channels {
+            fields.push(Field::new(&ch.name, DataType::Float32, false));
+        }
+        let meta: HashMap<String, String> = [
+            ("exo.kind", IMU_KIND.to_string()),
+            ("exo.v", IMU_BATCH_VERSION.to_string()),
+            ("exo.fleet", self.fleet.clone()),
+            ("exo.device", self.device.clone()),
+            ("exo.session", self.session.clone()),
+            ("exo.seq", self.seq.to_string()),
+            ("exo.sample_rate_hz", self.sample_rate_hz.to_string()),
+            ("exo.layout", self.layout.clone()),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        let schema = Arc::new(Schema::new_with_metadata(fields, meta));
+        let mut cols: Vec<ArrayRef> = Vec::with_capacity(c + 1);
+        cols.push(Arc::new(Float64Array::from(self.t_s.clone())));
+        for j in 0..c {
+            let col: Vec<f32> = (0..n).map(|i| self.samples[i * c + j]).collect();
+            cols.push(Arc::new(Float32Array::from(col)));
+        }
+        let batch = RecordBatch::try_new(schema.clone(), cols)
+            .map_err(|e| SchemaError::Arrow(e.to_string()))?;
+        let mut out = Vec::with_capacity(1024 + n * (c * 4 + 8));
+        {
+            let mut w = StreamWriter::try_new(&mut out, &schema)
+                .map_err(|e| SchemaError::Arrow(e.to_string()))?;
+            w.write(&batch)
+                .map_err(|e| SchemaError::Arrow(e.to_string()))?;
+            w.finish().map_err(|e| SchemaError::Arrow(e.to_string()))?;
+        }
+        Ok(out)
+    }
+
+    /// Decodes untrusted bytes: size cap, one record batch, layout, then [`validate`](Self::validate).
+    pub fn decode(bytes: &[u8]) -> Result<ImuBatch, SchemaError> {
+        if bytes.len() > MAX_IMU_BATCH_BYTES {
+            return Err(SchemaError::Oversized {
+                what: IMU_KIND,
+                len: bytes.len(),
+                max: MAX_IMU_BATCH_BYTES,
+            });
+        }
+        if bytes.len() < 8 {
+            return Err(SchemaError::Truncated {
+                what: IMU_KIND,
+                len: bytes.len(),
+            });
+        }
+        // The IPC decoder validates buffers and bounds its allocations; catching a panic here
+        // is a second line of defence so that a decoder bug cannot take a service down.
+        match std::panic::catch_unwind(|| decode_imu(bytes)) {
+            Ok(r) => r,
+            Err(_) => Err(SchemaError::Arrow("IPC decoder rejected the payload".into())),
+        }
+    }
+}
+
+fn decode_imu(bytes: &[u8]) -> Result<ImuBatch, SchemaError> {
+    let arrow = |e: arrow_schema::ArrowError| SchemaError::Arrow(e.to_string());
+    let mut decoder = StreamDecoder::new();
+    let mut buf = Buffer::from(bytes.to_vec());
+    let mut batch: Option<RecordBatch> = None;
+    while !buf.is_empty() {
+        let before = buf.len();
+        match decoder.decode(&mut buf).map_err(arrow)? {
+            Some(b) => {
+                if batch.is_some() {
+                    return Err(SchemaError::Arrow("more than one record batch".into()));
+                }
+                batch = Some(b);
+            }
+            None if buf.len() == before => break,
+            None => {}
+        }
+    }
+    decoder.finish().map_err(|_| SchemaError::Truncated {
+        what: IMU_KIND,
+        len: bytes.len(),
+    })?;
+    let schema = decoder
+        .schema()
+        .ok_or(SchemaError::Truncated {
+            what: IMU_KIND,
+            len: bytes.len(),
+        })?;
+    let batch = batch.ok_or(SchemaError::Arrow("no record batch".into()))?;
+    let meta = schema.metadata();
+    let get = |k: &'static str| {
+        meta.get(k).map(String::as_str).ok_or(SchemaError::Invalid {
+            field: k,
+            reason: "missing from the schema metadata".into(),
+        })
+    };
+    let kind = get("exo.kind")?;
+    if kind != IMU_KIND {
+        return Err(SchemaError::WrongKind {
+            expected: IMU_KIND,
+            found: kind.chars().take(40).collect(),
+        });
+    }
+    let v: u64 = get("exo.v")?.parse().map_err(|_| SchemaError::Invalid {
+        field: "exo.v",
+        reason: "not an integer".into(),
+    })?;
+    if v != u64::from(IMU_BATCH_VERSION) {
+        return Err(SchemaError::UnknownVersion {
+            kind: IMU_KIND,
+            found: v,
+            supported: IMU_BATCH_VERSION,
+        });
+    }
+    let layout_id = get("exo.layout")?;
+    let l = layout(layout_id)?;
+    let c = l.n_channels();
+    if schema.fields().len() != c + 1 {
+        return Err(SchemaError::ChannelMismatch {
+            layout: l.id.into(),
+            expected: c,
+            found: schema.fields().len().saturating_sub(1),
+        });
+    }
+    for (i, f) in schema.fields().iter().enumerate() {
+        let (expected, ty) = if i == 0 {
+            ("t_s", DataType::Float64)
+        } else {
+            (l.channels[i - 1].name.as_str(), DataType::Float32)
+        };
+        if f.name() != expected {
+            return Err(SchemaError::ChannelName {
+                layout: l.id.into(),
+                index: i,
+                expected: expected.into(),
+                found: f.name().chars().take(64).collect(),
+            });
+        }
+        if *f.data_type() != ty {
+            return Err(SchemaError::Invalid {
+                field: "column type",
+                reason: format!("column `{expected}` is {}, expected {ty}", f.data_type()),
+            });
+        }
+    }
+    let n = batch.num_rows();
+    if n > MAX_BATCH_SAMPLES {
+        return Err(SchemaError::Oversized {
+            what: "ImuBatch samples",
+            len: n,
+            max: MAX_BATCH_SAMPLES,
+        });
+    }
+    let t_col = batch
+        .column(0)
+        .as_any()
+        .downcast_ref::<Float64Array>()
+        .ok_or(SchemaError::Arrow("t_s is not f64".into()))?;
+    if t_col.null_count() > 0 {
+        return Err(SchemaError::Invalid {
+            field: "t_s",
+            reason: "null timestamps".into(),
+        });
+    }
+    let t_s = t_col.values().to_vec();
+    let mut samples = vec![0f32; n * c];
+    for j in 0..c {
+        let col = batch
+            .column(j + 1)
+            .as_any()
+            .downcast_ref::<Float32Array>()
+            .ok_or(SchemaError::Arrow("channel is not f32".into()))?;
+        if col.null_count() > 0 {
+            return Err(SchemaError::Invalid {
+                field: "samples",
+                reason: format!("nulls in `{}` (use NaN for a missing value)", l.channels[j].name),
+            });
+        }
+        for (i, x) in col.values().iter().enumerate() {
+            samples[i * c + j] = *x;
+        }
+    }
+    let seq = get("exo.seq")?.parse().map_err(|_| SchemaError::Invalid {
+        field: "exo.seq",
+        reason: "not an integer".into(),
+    })?;
+    let sample_rate_hz = get("exo.sample_rate_hz")?
+        .parse()
+        .map_err(|_| SchemaError::Invalid {
+            field: "exo.sample_rate_hz",
+            reason: "not a number".into(),
+        })?;
+    let b = ImuBatch {
+        fleet: get("exo.fleet")?.into(),
+        device: get("exo.device")?.into(),
+        session: get("exo.session")?.into(),
+        seq,
+        sample_rate_hz,
+        layout: layout_id.into(),
+        t_s,
+        samples,
+    };
+    b.validate()?;
+    Ok(b)
+}
+
+// ---------------------------------------------------------------------------------------------
+// ModelUpdate (framed manifest + ONNX)
+
+/// Magic bytes opening a [`ModelUpdate`].
+pub const MODEL_UPDATE_MAGIC: &[u8; 8] = b"EXOMODEL";
+/// Frame version of [`ModelUpdate`].
+pub const MODEL_UPDATE_VERSION: u16 = 1;
+/// Largest accepted ONNX file.
+pub const MAX_ONNX_BYTES: usize = 128 * 1024 * 1024;
+
+/// A model push: the manifest and the ONNX bytes whose sha256 it records.
+///
+/// Frame: `EXOMODEL` | u16 LE version | u32 LE manifest length | manifest JSON | ONNX bytes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelUpdate {
+    /// The (signed) manifest.
+    pub manifest: ModelManifest,
+    /// The ONNX file.
+    pub onnx: Vec<u8>,
+}
+
+impl ModelUpdate {
+    /// Validates the manifest and frames it with the ONNX bytes.
+    pub fn encode(&self) -> Result<Vec<u8>, SchemaError> {
+        let m = self.manifest.encode()?;
+        if self.onnx.len() > MAX_ONNX_BYTES {
+            return Err(SchemaError::Oversized {
+                what: "onnx",
+                len: self.onnx.len(),
+                max: MAX_ONNX_BYTES,
+            });
+        }
+        let mut out = Vec::with_capacity(14 + m.len() + self.onnx.len());
+        out.extend_from_slice(MODEL_UPDATE_MAGIC);
+        out.extend_from_slice(&MODEL_UPDATE_VERSION.to_le_bytes());
+        out.extend_from_slice(&(m.len() as u32).to_le_bytes());
+        out.extend_from_slice(&m);
+        out.extend_from_slice(&self.onnx);
+        Ok(out)
+    }
+
+    /// Parses a frame and checks that the ONNX bytes hash to the manifest's sha256.
+    /// The signature is checked separately, against the pinned key
+    /// ([`crate::signing::verify_manifest`]).
+    pub fn decode(bytes: &[u8]) -> Result<ModelUpdate, SchemaError> {
+        if bytes.len() > MAX_ONNX_BYTES + ModelManifest::MAX_BYTES + 14 {
+            return Err(SchemaError::Oversized {
+                what: "ModelUpdate",
+                len: bytes.len(),
+                max: MAX_ONNX_BYTES + ModelManifest::MAX_BYTES + 14,
+            });
+        }
+        if bytes.len() < 14 {
+            return Err(SchemaError::Truncated {
+                what: "ModelUpdate",
+                len: bytes.len(),
+            });
+        }
+        if &bytes[..8] != MODEL_UPDATE_MAGIC {
+            return Err(SchemaError::WrongKind {
+                expected: "ModelUpdate",
+                found: "no EXOMODEL magic".into(),
+            });
+        }
+        let v = u16::from_le_bytes([bytes[8], bytes[9]]);
+        if v != MODEL_UPDATE_VERSION {
+            return Err(SchemaError::UnknownVersion {
+                kind: "ModelUpdate",
+                found: v.into(),
+                supported: MODEL_UPDATE_VERSION.into(),
+            });
+        }
+        let mlen = u32::from_le_bytes([bytes[10], bytes[11], bytes[12], bytes[13]]) as usize;
+        if mlen > ModelManifest::MAX_BYTES {
+            return Err(SchemaError::Oversized {
+                what: "ModelManifest",
+                len: mlen,
+                max: ModelManifest::MAX_BYTES,
+            });
+        }
+        let rest = &bytes[14..];
+        if rest.len() < mlen {
+            return Err(SchemaError::Truncated {
+                what: "ModelUpdate manifest",
+                len: rest.len(),
+            });
+        }
+        let manifest = ModelManifest::decode(&rest[..mlen])?;
+        let onnx = rest[mlen..].to_vec();
+        if onnx.is_empty() {
+            return Err(SchemaError::Truncated {
+                what: "ModelUpdate onnx",
+                len: 0,
+            });
+        }
+        let found = crate::signing::sha256_hex(&onnx);
+        if !found.eq_ignore_ascii_case(&manifest.onnx_sha256) {
+            return Err(SchemaError::DigestMismatch {
+                expected: manifest.onnx_sha256.clone(),
+                found,
+            });
+        }
+        Ok(ModelUpdate { manifest, onnx })
+    }
+}
