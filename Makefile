@@ -8,8 +8,14 @@ PIP := $(VENV)/bin/pip
 export CARGO_TARGET_DIR ?= $(CURDIR)/target
 # The training package the cloud embeds lives in this venv.
 export EXO_VENV := $(CURDIR)/$(VENV)
+# Clippy lints every workspace crate while it is compiled for the tests (clippy-driver as the
+# workspace wrapper, `-D warnings`), so the dependencies are compiled once, not a second time
+# in check mode as `cargo clippy` would. Every cargo call below shares these settings, so the
+# workspace crates are not rebuilt between targets.
+export RUSTC_WORKSPACE_WRAPPER := $(shell rustc --print sysroot)/bin/clippy-driver
+export CLIPPY_ARGS := -D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__
 
-.PHONY: venv test test-rust test-python lint demo clean
+.PHONY: venv edge-bin test test-rust test-python lint demo clean
 
 venv: $(VENV)/.installed
 
@@ -20,18 +26,19 @@ $(VENV)/.installed: training/pyproject.toml
 
 lint:
 	cargo fmt --all --check
-	cargo clippy --workspace --all-targets --locked -- -D warnings
 
 test-rust:
-	cargo test --workspace --locked
+	cargo test --workspace --all-targets --locked
 
-test-python: venv
-	$(VENV)/bin/python -m pytest -q training/tests
+edge-bin:
+	cargo build --locked -p exo-edge --bin exo-edge
+
+test-python: venv edge-bin
+	EXO_EDGE=$(CARGO_TARGET_DIR)/debug/exo-edge $(VENV)/bin/python -m pytest -q training/tests
 
 test: venv lint test-rust test-python
 
-demo: venv
-	cargo build --locked -p exo-edge --bin exo-edge
+demo: venv edge-bin
 	$(CARGO_TARGET_DIR)/debug/exo-edge demo --out out/demo
 
 clean:

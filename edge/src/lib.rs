@@ -1,1 +1,18 @@
-//! placeholder
+//! The agent on each exoskeleton.
+//!
+//! * [`checks`]: validation of every input sample and every model output.
+//! * [`window`]: the model's ring window of the last L samples (no allocation per push).
+//! * [`tbe`]: time-based phase estimation from a causal peak detector (the fallback) and the
+//!   paper's gait-event rule.
+//! * [`template`]: trajectory templates θ(φ) from labelled strides.
+//! * [`model`]: the ONNX phase model run by tract on one reusable state.
+//! * [`metrics`]: phase RMSE with circular error, event matching, percentiles.
+
+#![warn(missing_docs)]
+
+pub mod checks;
+pub mod metrics;
+pub mod model;
+pub mod tbe;
+pub mod template;
+pub mod window;

@@ -48,7 +48,11 @@ pub fn match_events(truth: &[f64], detected: &[f64], tol_s: f64) -> EventMatch {
             if *d > t + tol_s {
                 break;
             }
-            if !used[j] && best.map(|b| (d - t).abs() < (detected[b] - t).abs()).unwrap_or(true) {
+            if !used[j]
+                && best
+                    .map(|b| (d - t).abs() < (detected[b] - t).abs())
+                    .unwrap_or(true)
+            {
                 best = Some(j);
             }
         }

@@ -122,15 +122,35 @@ fn hipexo10() -> SensorLayout {
     SensorLayout {
         id: "hipexo10",
         channels: vec![
-            ch("hip_l_pos_rad", "rad", "left hip joint angle (encoder), flexion negative"),
-            ch("hip_r_pos_rad", "rad", "right hip joint angle (encoder), flexion negative"),
-            ch("hip_l_vel_rad_s", "rad/s", "left hip joint angular velocity (encoder)"),
-            ch("hip_r_vel_rad_s", "rad/s", "right hip joint angular velocity (encoder)"),
+            ch(
+                "hip_l_pos_rad",
+                "rad",
+                "left hip joint angle (encoder), flexion negative",
+            ),
+            ch(
+                "hip_r_pos_rad",
+                "rad",
+                "right hip joint angle (encoder), flexion negative",
+            ),
+            ch(
+                "hip_l_vel_rad_s",
+                "rad/s",
+                "left hip joint angular velocity (encoder)",
+            ),
+            ch(
+                "hip_r_vel_rad_s",
+                "rad/s",
+                "right hip joint angular velocity (encoder)",
+            ),
             ch("pelvis_gyro_x", "rad/s", "pelvis IMU angular velocity x"),
             ch("pelvis_gyro_y", "rad/s", "pelvis IMU angular velocity y"),
             ch("pelvis_gyro_z", "rad/s", "pelvis IMU angular velocity z"),
             ch("pelvis_acc_x", "m/s^2", "pelvis IMU specific force x"),
-            ch("pelvis_acc_y", "m/s^2", "pelvis IMU specific force y (gravity mostly on -y)"),
+            ch(
+                "pelvis_acc_y",
+                "m/s^2",
+                "pelvis IMU specific force y (gravity mostly on -y)",
+            ),
             ch("pelvis_acc_z", "m/s^2", "pelvis IMU specific force z"),
         ],
         sample_rate_hz: 200.0,
@@ -164,6 +184,9 @@ mod tests {
 
     #[test]
     fn unknown_layout_is_typed_error() {
-        assert!(matches!(layout("paper22"), Err(SchemaError::UnknownLayout(_))));
+        assert!(matches!(
+            layout("paper22"),
+            Err(SchemaError::UnknownLayout(_))
+        ));
     }
 }

@@ -70,7 +70,10 @@ impl Terrain {
             .find(|t| t.code() == code)
             .ok_or_else(|| SchemaError::Invalid {
                 field: "terrain",
-                reason: format!("unknown terrain code `{}`", code.chars().take(16).collect::<String>()),
+                reason: format!(
+                    "unknown terrain code `{}`",
+                    code.chars().take(16).collect::<String>()
+                ),
             })
     }
 
@@ -321,7 +324,12 @@ impl JsonMessage for PhaseEstimate {
                 return Err(SchemaError::NonFinite { field: "g", index });
             }
         }
-        in_range("terrain_confidence", self.terrain_confidence as f64, 0.0, 1.0)?;
+        in_range(
+            "terrain_confidence",
+            self.terrain_confidence as f64,
+            0.0,
+            1.0,
+        )?;
         if self.flags.0 & !PhaseFlags::ALL != 0 {
             return Err(SchemaError::Invalid {
                 field: "flags",
@@ -914,7 +922,9 @@ impl ImuBatch {
         // is a second line of defence so that a decoder bug cannot take a service down.
         match std::panic::catch_unwind(|| decode_imu(bytes)) {
             Ok(r) => r,
-            Err(_) => Err(SchemaError::Arrow("IPC decoder rejected the payload".into())),
+            Err(_) => Err(SchemaError::Arrow(
+                "IPC decoder rejected the payload".into(),
+            )),
         }
     }
 }
@@ -941,12 +951,10 @@ fn decode_imu(bytes: &[u8]) -> Result<ImuBatch, SchemaError> {
         what: IMU_KIND,
         len: bytes.len(),
     })?;
-    let schema = decoder
-        .schema()
-        .ok_or(SchemaError::Truncated {
-            what: IMU_KIND,
-            len: bytes.len(),
-        })?;
+    let schema = decoder.schema().ok_or(SchemaError::Truncated {
+        what: IMU_KIND,
+        len: bytes.len(),
+    })?;
     let batch = batch.ok_or(SchemaError::Arrow("no record batch".into()))?;
     let meta = schema.metadata();
     let get = |k: &'static str| {
@@ -1034,7 +1042,10 @@ fn decode_imu(bytes: &[u8]) -> Result<ImuBatch, SchemaError> {
         if col.null_count() > 0 {
             return Err(SchemaError::Invalid {
                 field: "samples",
-                reason: format!("nulls in `{}` (use NaN for a missing value)", l.channels[j].name),
+                reason: format!(
+                    "nulls in `{}` (use NaN for a missing value)",
+                    l.channels[j].name
+                ),
             });
         }
         for (i, x) in col.values().iter().enumerate() {

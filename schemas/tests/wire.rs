@@ -4,13 +4,14 @@
 //! `EXO_UPDATE_GOLDEN=1 cargo test -p exo-schemas --test wire` after a format change (and bump
 //! the message's schema version).
 
+use ed25519_dalek::SigningKey;
 use exo_schemas::messages::{
     JsonMessage, Normalisation, TemplateBounds, TensorSpec, UpdateOutcome,
 };
 use exo_schemas::signing::{self, sha256_hex};
 use exo_schemas::*;
-use ed25519_dalek::SigningKey;
 use proptest::prelude::*;
+use proptest::strategy::ValueTree;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
@@ -58,8 +59,7 @@ fn same_batch(a: &ImuBatch, b: &ImuBatch) -> bool {
         && a.layout == b.layout
         && a.t_s == b.t_s
         && a.samples.len() == b.samples.len()
-        && a
-            .samples
+        && a.samples
             .iter()
             .zip(&b.samples)
             .all(|(x, y)| x.to_bits() == y.to_bits())
@@ -76,26 +76,34 @@ fn phase_estimate() -> impl Strategy<Value = PhaseEstimate> {
         any::<u64>(),
         0u32..32,
     )
-        .prop_map(|(device, session, t_s, phase, rate, terrain, mv, flags)| PhaseEstimate {
-            fleet: "f1".into(),
-            device,
-            session,
-            t_s,
-            phase,
-            phase_rate_hz: rate,
-            phase_rate_pct_per_sample: rate,
-            g: [phase.cos(), phase.sin(), rate],
-            phase_other: (phase + 0.5) % 1.0,
-            terrain,
-            terrain_confidence: 0.5,
-            model_version: mv,
-            flags: PhaseFlags(flags),
-        })
+        .prop_map(
+            |(device, session, t_s, phase, rate, terrain, mv, flags)| PhaseEstimate {
+                fleet: "f1".into(),
+                device,
+                session,
+                t_s,
+                phase,
+                phase_rate_hz: rate,
+                phase_rate_pct_per_sample: rate,
+                g: [phase.cos(), phase.sin(), rate],
+                phase_other: (phase + 0.5) % 1.0,
+                terrain,
+                terrain_confidence: 0.5,
+                model_version: mv,
+                flags: PhaseFlags(flags),
+            },
+        )
 }
 
 fn gait_event() -> impl Strategy<Value = GaitEvent> {
-    (ids(), 0.0f64..1e6, any::<bool>(), any::<bool>(), 0.0f32..5.0).prop_map(
-        |(device, t_s, left, hs, stride_s)| GaitEvent {
+    (
+        ids(),
+        0.0f64..1e6,
+        any::<bool>(),
+        any::<bool>(),
+        0.0f32..5.0,
+    )
+        .prop_map(|(device, t_s, left, hs, stride_s)| GaitEvent {
             fleet: "f1".into(),
             device,
             session: "s1".into(),
@@ -109,8 +117,7 @@ fn gait_event() -> impl Strategy<Value = GaitEvent> {
             stride_s,
             terrain: Some(Terrain::SD),
             model_version: 3,
-        },
-    )
+        })
 }
 
 fn ack() -> impl Strategy<Value = Ack> {
@@ -306,12 +313,7 @@ fn golden_bytes() {
     check_golden("model_manifest.json", &m.encode().unwrap());
     check_golden(
         "model_update.bin",
-        &ModelUpdate {
-            manifest: m,
-            onnx,
-        }
-        .encode()
-        .unwrap(),
+        &ModelUpdate { manifest: m, onnx }.encode().unwrap(),
     );
     let mut t = template();
     signing::sign_template(&key(), &mut t).unwrap();
@@ -438,16 +440,31 @@ fn imu_batch_faults_are_typed() {
     let ok = golden_batch();
     let mut b = ok.clone();
     b.samples.pop();
-    assert!(matches!(b.encode(), Err(SchemaError::ChannelMismatch { .. })));
+    assert!(matches!(
+        b.encode(),
+        Err(SchemaError::ChannelMismatch { .. })
+    ));
     let mut b = ok.clone();
     b.t_s[3] = b.t_s[2];
-    assert!(matches!(b.encode(), Err(SchemaError::NonMonotonic { index: 3, .. })));
+    assert!(matches!(
+        b.encode(),
+        Err(SchemaError::NonMonotonic { index: 3, .. })
+    ));
     let mut b = ok.clone();
     b.t_s[1] = f64::NAN;
-    assert!(matches!(b.encode(), Err(SchemaError::NonFinite { field: "t_s", .. })));
+    assert!(matches!(
+        b.encode(),
+        Err(SchemaError::NonFinite { field: "t_s", .. })
+    ));
     let mut b = ok.clone();
     b.samples[5] = f32::INFINITY;
-    assert!(matches!(b.encode(), Err(SchemaError::NonFinite { field: "samples", index: 5 })));
+    assert!(matches!(
+        b.encode(),
+        Err(SchemaError::NonFinite {
+            field: "samples",
+            index: 5
+        })
+    ));
     let mut b = ok.clone();
     b.layout = "paper99".into();
     assert!(matches!(b.encode(), Err(SchemaError::UnknownLayout(_))));
@@ -455,7 +472,10 @@ fn imu_batch_faults_are_typed() {
     b.device = "exo/*".into();
     assert!(matches!(b.encode(), Err(SchemaError::BadId { .. })));
     let big = vec![0u8; messages::MAX_IMU_BATCH_BYTES + 1];
-    assert!(matches!(ImuBatch::decode(&big), Err(SchemaError::Oversized { .. })));
+    assert!(matches!(
+        ImuBatch::decode(&big),
+        Err(SchemaError::Oversized { .. })
+    ));
     let bytes = ok.encode().unwrap();
     assert!(ImuBatch::decode(&bytes[..bytes.len() / 2]).is_err());
 }
@@ -466,7 +486,7 @@ fn imu_batch_with_foreign_columns_is_refused() {
     use arrow_array::{ArrayRef, Float32Array, Float64Array, RecordBatch};
     use arrow_schema::{DataType, Field, Schema};
     use std::sync::Arc;
-    let meta = [
+    let meta: std::collections::HashMap<String, String> = [
         ("exo.kind", "ImuBatch"),
         ("exo.v", "1"),
         ("exo.fleet", "f"),
@@ -482,7 +502,11 @@ fn imu_batch_with_foreign_columns_is_refused() {
     let mut fields = vec![Field::new("t_s", DataType::Float64, false)];
     let mut cols: Vec<ArrayRef> = vec![Arc::new(Float64Array::from(vec![0.0]))];
     for name in layout("hipexo10").unwrap().names() {
-        let name = if name == "pelvis_acc_y" { "pelvis_acc_Y" } else { name };
+        let name = if name == "pelvis_acc_y" {
+            "pelvis_acc_Y"
+        } else {
+            name
+        };
         fields.push(Field::new(name, DataType::Float32, false));
         cols.push(Arc::new(Float32Array::from(vec![1.0])));
     }
@@ -494,7 +518,9 @@ fn imu_batch_with_foreign_columns_is_refused() {
     w.finish().unwrap();
     drop(w);
     match ImuBatch::decode(&out) {
-        Err(SchemaError::ChannelName { index: 9, found, .. }) => assert_eq!(found, "pelvis_acc_Y"),
+        Err(SchemaError::ChannelName {
+            index: 9, found, ..
+        }) => assert_eq!(found, "pelvis_acc_Y"),
         other => panic!("expected ChannelName, got {other:?}"),
     }
 }
@@ -521,7 +547,10 @@ fn json_faults_are_typed() {
         Ack::decode(&text.as_bytes()[..10]),
         Err(SchemaError::Json(_))
     ));
-    let huge = format!("{{\"kind\":\"Ack\",\"v\":1,\"pad\":\"{}\"}}", "x".repeat(2000));
+    let huge = format!(
+        "{{\"kind\":\"Ack\",\"v\":1,\"pad\":\"{}\"}}",
+        "x".repeat(2000)
+    );
     assert!(matches!(
         Ack::decode(huge.as_bytes()),
         Err(SchemaError::Oversized { .. })
@@ -556,12 +585,7 @@ fn forged_and_tampered_signatures_are_refused() {
     unsigned.signature = None;
     assert!(signing::verify_manifest(&pinned, &unsigned).is_err());
     // ONNX bytes swapped under a valid manifest.
-    let mut frame = ModelUpdate {
-        manifest: m,
-        onnx,
-    }
-    .encode()
-    .unwrap();
+    let mut frame = ModelUpdate { manifest: m, onnx }.encode().unwrap();
     *frame.last_mut().unwrap() ^= 1;
     assert!(matches!(
         ModelUpdate::decode(&frame),
@@ -581,7 +605,10 @@ fn template_bounds_are_enforced() {
     t.angles_deg[10] = 70.0;
     assert!(matches!(
         t.encode(),
-        Err(SchemaError::Invalid { field: "angles_deg", .. })
+        Err(SchemaError::Invalid {
+            field: "angles_deg",
+            ..
+        })
     ));
     let mut t = template();
     t.bounds.max_vel_deg_s = 10.0;
@@ -595,13 +622,22 @@ fn template_bounds_are_enforced() {
 fn manifest_contract_is_checked() {
     let mut m = manifest(b"x");
     m.inputs[0].shape = vec![1, 10, 200];
-    assert!(matches!(m.encode(), Err(SchemaError::Invalid { field: "inputs", .. })));
+    assert!(matches!(
+        m.encode(),
+        Err(SchemaError::Invalid {
+            field: "inputs",
+            ..
+        })
+    ));
     let mut m = manifest(b"x");
     m.layout = "weird".into();
     assert!(matches!(m.encode(), Err(SchemaError::UnknownLayout(_))));
     let mut m = manifest(b"x");
     m.normalisation.std.pop();
-    assert!(matches!(m.encode(), Err(SchemaError::ChannelMismatch { .. })));
+    assert!(matches!(
+        m.encode(),
+        Err(SchemaError::ChannelMismatch { .. })
+    ));
     let mut m = manifest(b"x");
     m.metrics.insert("x".into(), f64::NAN);
     assert!(m.encode().is_err());

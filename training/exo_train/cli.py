@@ -1,8 +1,138 @@
-"""The `exo-train` command line."""
+"""The `exo-train` command line: fit, pretrain, export, evaluate, finetune."""
+from __future__ import annotations
+
 import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import data as D
+from .models import ARCHS, EMBEDDINGS, PRESETS
+
+
+def _common(p: argparse.ArgumentParser, mode: str):
+    p.add_argument("--data", nargs="+", required=True, metavar="DIR",
+                   help="dataset folder(s) in the project's format (same layout and rate)")
+    p.add_argument("--out", required=True, metavar="RUN", help="run folder (resumed when it exists)")
+    p.add_argument("--budget", choices=["ci", "cpu", "paper"], default="ci",
+                   help="ci: minutes with the tiny model; cpu: edge preset, one fold well under an hour "
+                        "on 2 cores; paper: the paper's full schedule (GPU)")
+    p.add_argument("--preset", choices=sorted(PRESETS), help="model size (default: the budget's)")
+    p.add_argument("--window", type=int, default=100, help="look-back window L_B in samples (default 100)")
+    p.add_argument("--embedding", choices=sorted(EMBEDDINGS), default="tcn", help="TCTST channel embedding")
+    p.add_argument("--no-phase-channels", action="store_true", help="without the 3 phase-state channels")
+    p.add_argument("--train-subjects", nargs="+", metavar="ID")
+    p.add_argument("--val-subjects", nargs="+", metavar="ID")
+    p.add_argument("--test-subjects", nargs="+", metavar="ID")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=int, help="override the budget's epoch count")
+    p.add_argument("--max-seconds", type=float, help="wall-clock cap on training")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _run_config(a, mode: str):
+    from .train import RunConfig
+
+    return RunConfig(
+        data=a.data, out=a.out, mode=mode, budget=a.budget, preset=a.preset, window=a.window,
+        embedding=a.embedding, phase_channels=not a.no_phase_channels,
+        train_subjects=a.train_subjects, val_subjects=a.val_subjects, test_subjects=a.test_subjects,
+        seed=a.seed, epochs=a.epochs, max_seconds=a.max_seconds, threads=a.threads, progress=not a.quiet,
+        **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,
+            "pretrain": a.pretrain} if mode == "fit" else
+           {"mask_ratio": a.mask_ratio, "decoder": not a.no_decoder, "recon_target": a.target,
+            "masking": a.masking}),
+    )
+
+
+def _print_metrics(m: dict):
+    for split in ("val", "test"):
+        s = m.get(split)
+        if not s:
+            continue
+        line = f"{split}: phase RMSE {s.get('phase_rmse_pct', float('nan')):.2f} % " \
+               f"(stable {s.get('stable_phase_rmse_pct', float('nan')):.2f}, " \
+               f"transition {s.get('transition_phase_rmse_pct', float('nan')):.2f}), " \
+               f"rate MAE {s.get('rate_mae_pct', float('nan')):.4f} %/sample"
+        if "terrain_accuracy" in s:
+            line += f", terrain accuracy {100 * s['terrain_accuracy']:.1f} %"
+        print(line)
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="exo-train", description=__doc__)
-    p.parse_args(argv)
+    p = argparse.ArgumentParser(prog="exo-train", description="Gait-phase estimation: TCTST, channel-wise "
+                                "masked pre-training, baselines, evaluation and ONNX export.")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    f = sub.add_parser("fit", help="supervised training of G = [cos 2πφ, sin 2πφ, φ']")
+    _common(f, "fit")
+    f.add_argument("--arch", choices=sorted(ARCHS), default="tctst")
+    f.add_argument("--pretrain", metavar="RUN", help="initialise embedding and encoder from a pretrain run")
+    f.add_argument("--terrain-head", action="store_true", help="also classify terrain (LW SA SD SLA SLD ST)")
+    f.add_argument("--terrain-weight", type=float, default=0.2, help="weight of the terrain loss")
+
+    pr = sub.add_parser("pretrain", help="channel-wise masked reconstruction pre-training")
+    _common(pr, "pretrain")
+    pr.add_argument("--mask-ratio", type=float, default=0.3, help="M_R: fraction of channels masked")
+    pr.add_argument("--no-decoder", action="store_true", help="ablation: no decoder layers")
+    pr.add_argument("--target", choices=["series", "feature"], default="series",
+                    help="ablation: reconstruct the series (default) or the embedding features")
+    pr.add_argument("--masking", choices=["channel", "2d"], default="channel",
+                    help="ablation: whole channels (default) or random (channel, time) elements")
+
+    e = sub.add_parser("export", help="write model.onnx + manifest.json, verified with onnxruntime and tract")
+    e.add_argument("--run", required=True, help="a fit run folder")
+    e.add_argument("--out", required=True, help="output folder")
+    e.add_argument("--id", help="model id (default base-<layout>)")
+    e.add_argument("--version", type=int, default=1)
+
+    ev = sub.add_parser("evaluate", help="metrics of a fit run on dataset folder(s)")
+    ev.add_argument("--run", required=True)
+    ev.add_argument("--data", nargs="+", required=True)
+    ev.add_argument("--subjects", nargs="+", help="only these subjects")
+    ev.add_argument("--json", action="store_true", help="print JSON")
+
+    ft = sub.add_parser("finetune", help="per-user fine-tuning of a model on one user's labelled data")
+    ft.add_argument("--init", required=True, help="checkpoint (a run's ckpt/best.pt) to start from")
+    ft.add_argument("--data", nargs="+", required=True, help="the user's dataset folder(s)")
+    ft.add_argument("--out", required=True)
+    ft.add_argument("--seconds", type=float, default=60.0, help="training time budget")
+    ft.add_argument("--holdout", type=float, default=0.25, help="most recent fraction held out for metrics")
+
+    a = p.parse_args(argv)
+    try:
+        if a.cmd in ("fit", "pretrain"):
+            from .train import run
+
+            m = run(_run_config(a, a.cmd))
+            _print_metrics(m)
+            print(f"run folder: {a.out} (config.json, metrics.json, curves.png, ckpt/)")
+        elif a.cmd == "export":
+            from .export import export_run
+
+            man = export_run(Path(a.run), Path(a.out), a.id, a.version)
+            par = man["training_data"]["export_parity"]
+            print(f"wrote {a.out}/model.onnx (sha256 {man['onnx_sha256'][:16]}…) and manifest.json; "
+                  f"parity on {par['windows']} windows: onnxruntime {par['onnxruntime_max_abs_err']:.1e}, "
+                  f"tract {par['tract_max_abs_err']:.1e}")
+        elif a.cmd == "evaluate":
+            from .api import evaluate_run
+
+            m = evaluate_run(Path(a.run), a.data, a.subjects)
+            print(json.dumps(m, indent=2) if a.json else "\n".join(
+                f"{k}: {v:.4f}" for k, v in m.items() if isinstance(v, float)))
+        elif a.cmd == "finetune":
+            from .api import fine_tune_dirs
+
+            r = fine_tune_dirs(Path(a.init), a.data, Path(a.out), a.seconds, a.holdout)
+            print(f"held-out phase RMSE {r['before']['phase_rmse_pct']:.2f} % → {r['after']['phase_rmse_pct']:.2f} %"
+                  f" ({r['windows_train']} training windows, {r['seconds']:.0f} s); model in {a.out}")
+    except (D.DataError, ValueError, FileNotFoundError) as err:
+        print(f"exo-train {a.cmd}: error: {err}", file=sys.stderr)
+        return 2
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -12,10 +12,21 @@ fn main() {
         real.extend(import::read_gt_hipexo_subject(&f).unwrap());
     }
     let rs = realism::terrain_stats(&real);
-    let cfg = SimConfig { layout: "hipexo10".into(), subjects: 8, minutes, seed, session_minutes: 0.5, ..Default::default() };
+    let cfg = SimConfig {
+        layout: "hipexo10".into(),
+        subjects: 8,
+        minutes,
+        seed,
+        session_minutes: 0.5,
+        ..Default::default()
+    };
     let mut sim = Vec::new();
     for k in 0..8 {
-        simulate_subject(&cfg, k, |r| { sim.push(r); Ok(()) }).unwrap();
+        simulate_subject(&cfg, k, |r| {
+            sim.push(r);
+            Ok(())
+        })
+        .unwrap();
     }
     let ss = realism::terrain_stats(&sim);
     let (figs, pass) = realism::compare(&rs, &ss);

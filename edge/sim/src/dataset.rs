@@ -12,7 +12,9 @@
 
 use crate::sim::{Labels, Recording};
 use crate::SimError;
-use arrow_array::{Array, ArrayRef, BooleanArray, Float32Array, Float64Array, RecordBatch, StringArray};
+use arrow_array::{
+    Array, ArrayRef, BooleanArray, Float32Array, Float64Array, RecordBatch, StringArray,
+};
 use arrow_schema::{DataType, Field, Schema};
 use exo_schemas::{layout, Terrain};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -104,7 +106,11 @@ pub fn session_path(dir: &Path, subject: &str, session: &str) -> PathBuf {
 
 /// Writes one recording as `DIR/subject=…/session=…/part-0000.parquet`.
 /// `toe_off_known = false` writes the toe-off columns as nulls.
-pub fn write_recording(dir: &Path, rec: &Recording, toe_off_known: bool) -> Result<PathBuf, SimError> {
+pub fn write_recording(
+    dir: &Path,
+    rec: &Recording,
+    toe_off_known: bool,
+) -> Result<PathBuf, SimError> {
     let schema = session_schema(rec.layout)?;
     let path = session_path(dir, &rec.subject, &rec.session);
     let parent = path.parent().expect("has parent");
@@ -221,20 +227,24 @@ pub fn read_recording(
             let c = batch
                 .column_by_name(name)
                 .ok_or_else(|| fmt(format!("missing column `{name}`")))?;
-            let a = c
-                .as_any()
-                .downcast_ref::<Float64Array>()
-                .ok_or_else(|| fmt(format!("column `{name}` is {}, expected f64", c.data_type())))?;
+            let a = c.as_any().downcast_ref::<Float64Array>().ok_or_else(|| {
+                fmt(format!(
+                    "column `{name}` is {}, expected f64",
+                    c.data_type()
+                ))
+            })?;
             Ok(a.values().to_vec())
         };
         let f32col = |name: &str| -> Result<Vec<f32>, SimError> {
             let c = batch
                 .column_by_name(name)
                 .ok_or_else(|| fmt(format!("missing column `{name}`")))?;
-            let a = c
-                .as_any()
-                .downcast_ref::<Float32Array>()
-                .ok_or_else(|| fmt(format!("column `{name}` is {}, expected f32", c.data_type())))?;
+            let a = c.as_any().downcast_ref::<Float32Array>().ok_or_else(|| {
+                fmt(format!(
+                    "column `{name}` is {}, expected f32",
+                    c.data_type()
+                ))
+            })?;
             Ok(a.values().to_vec())
         };
         let boolcol = |name: &str| -> Result<Vec<bool>, SimError> {

@@ -133,9 +133,7 @@ pub fn read_gt_hipexo_subject(path: &Path) -> Result<Vec<Recording>, SimError> {
         let terrain: Vec<Terrain> = a
             .mode
             .iter()
-            .map(|m| {
-                walk_mode_terrain(*m).ok_or_else(|| fmt(format!("unknown walk_mode {m}")))
-            })
+            .map(|m| walk_mode_terrain(*m).ok_or_else(|| fmt(format!("unknown walk_mode {m}"))))
             .collect::<Result<_, _>>()?;
         recs.push(labelled(
             a.subject, a.trial, 200.0, a.t, a.ch, a.pl, a.pr, terrain,

@@ -10,6 +10,7 @@
 //!   and ramps with transitions; IMU physics; labels; injected [`Faults`](sim::Faults).
 //! * [`dataset`]: hive-partitioned Parquet writer/reader and `dataset.json`.
 //! * [`import`]: `gt-hipexo` → dataset, with anti-aliased resampling.
+//! * [`generic`]: a user's own CSV or Parquet recordings → dataset, through a channel-mapping file.
 //! * [`realism`]: per-terrain gait statistics of a dataset, for the simulator-realism report.
 //!
 //! Everything is deterministic by seed: the same seed gives the same bytes.
@@ -18,6 +19,7 @@
 
 pub mod curves;
 pub mod dataset;
+pub mod generic;
 pub mod import;
 pub mod realism;
 pub mod sim;
@@ -116,7 +118,9 @@ pub fn simulate_subject(
     let layout = exo_schemas::layout(&cfg.layout)?;
     let rate = cfg.rate_hz.unwrap_or(layout.sample_rate_hz as f64);
     if !(10.0..=2000.0).contains(&rate) {
-        return Err(SimError::Invalid(format!("rate {rate} Hz outside 10..=2000")));
+        return Err(SimError::Invalid(format!(
+            "rate {rate} Hz outside 10..=2000"
+        )));
     }
     if !(cfg.minutes > 0.0 && cfg.minutes <= 24.0 * 60.0) {
         return Err(SimError::Invalid(format!(

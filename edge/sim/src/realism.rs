@@ -128,9 +128,9 @@ pub fn terrain_stats(recs: &[Recording]) -> BTreeMap<Terrain, TerrainStats> {
             acc.durs.push(dur);
             per_rec.entry(t0).or_default().push(dur);
             let h = &rec.channels[hip][a..b];
-            let (mx, mn) = h.iter().fold((f32::MIN, f32::MAX), |(mx, mn), v| {
-                (mx.max(*v), mn.min(*v))
-            });
+            let (mx, mn) = h
+                .iter()
+                .fold((f32::MIN, f32::MAX), |(mx, mn), v| (mx.max(*v), mn.min(*v)));
             acc.ranges.push(((mx - mn) as f64).to_degrees());
             if k > 0 {
                 let prev = (hs[k] - hs[k - 1]) as f64;
@@ -241,15 +241,33 @@ pub fn compare(
     let mut out = Vec::new();
     let empty = TerrainStats::default();
     for t in REPORT_TERRAINS {
-        let (r, s) = (real.get(&t).unwrap_or(&empty), sim.get(&t).unwrap_or(&empty));
+        let (r, s) = (
+            real.get(&t).unwrap_or(&empty),
+            sim.get(&t).unwrap_or(&empty),
+        );
         let rows: [(&'static str, f64, f64, bool); 7] = [
             ("strides", r.strides as f64, s.strides as f64, true),
             ("stride_s", r.stride_s, s.stride_s, true),
             ("stride_cv", r.stride_cv, s.stride_cv, true),
             ("hip_range_deg", r.hip_range_deg, s.hip_range_deg, true),
-            ("oracle_tbe_rmse_pct", r.oracle_tbe_rmse_pct, s.oracle_tbe_rmse_pct, true),
-            ("pelvis_vacc_rms", r.pelvis_vacc_rms, s.pelvis_vacc_rms, false),
-            ("pelvis_vacc_peak_hz", r.pelvis_vacc_peak_hz, s.pelvis_vacc_peak_hz, false),
+            (
+                "oracle_tbe_rmse_pct",
+                r.oracle_tbe_rmse_pct,
+                s.oracle_tbe_rmse_pct,
+                true,
+            ),
+            (
+                "pelvis_vacc_rms",
+                r.pelvis_vacc_rms,
+                s.pelvis_vacc_rms,
+                false,
+            ),
+            (
+                "pelvis_vacc_peak_hz",
+                r.pelvis_vacc_peak_hz,
+                s.pelvis_vacc_peak_hz,
+                false,
+            ),
         ];
         for (name, rv, sv, gated) in rows {
             let ratio = sv / rv;

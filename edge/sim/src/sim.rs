@@ -193,7 +193,9 @@ pub fn plan_session(rng: &mut ChaCha8Rng, subj: &Subject, duration_s: f64) -> Ve
                 dur = (dur + jitter - jitter_prev).max(0.6 * dur);
                 jitter_prev = jitter;
                 let from = if first { Terrain::ST } else { prev };
-                let amp = (subj.stride_lw_s * g.stride_factor / dur).powf(0.5).clamp(0.8, 1.2)
+                let amp = (subj.stride_lw_s * g.stride_factor / dur)
+                    .powf(0.5)
+                    .clamp(0.8, 1.2)
                     * (1.0 + nrm(rng, 0.03));
                 out.push(Stride {
                     t0: t,
@@ -248,7 +250,11 @@ pub fn contralateral(strides: &[Stride], offset: f64) -> Vec<Stride> {
         for k in 0..hs.len() {
             let t1 = if k + 1 < hs.len() { hs[k + 1] } else { end };
             let from = bout[k].to;
-            let to = if k + 1 < bout.len() { bout[k + 1].to } else { bout[k].to };
+            let to = if k + 1 < bout.len() {
+                bout[k + 1].to
+            } else {
+                bout[k].to
+            };
             let last = k + 1 == hs.len();
             out.push(Stride {
                 t0: hs[k],
@@ -415,7 +421,10 @@ pub fn generate(
         }
         let to_l = !sl.standing && prev_phase[0] < l.toe_off_phase && l.phase >= l.toe_off_phase;
         let to_r = !sr.standing && prev_phase[1] < r.toe_off_phase && r.phase >= r.toe_off_phase;
-        prev_phase = [if new_l { 0.0 } else { l.phase }, if new_r { 0.0 } else { r.phase }];
+        prev_phase = [
+            if new_l { 0.0 } else { l.phase },
+            if new_r { 0.0 } else { r.phase },
+        ];
         prev_l = Some(sl);
         prev_r = Some(sr);
 
@@ -426,7 +435,12 @@ pub fn generate(
         let (tl, tl1, tl2) = if walking {
             let (ga, gb) = (subj.gait(sl.from), gl);
             if sl.from != sl.to {
-                blend(&ga.pelvis_tilt, &gb.pelvis_tilt, l.phase, smoothstep(l.phase))
+                blend(
+                    &ga.pelvis_tilt,
+                    &gb.pelvis_tilt,
+                    l.phase,
+                    smoothstep(l.phase),
+                )
             } else {
                 gb.pelvis_tilt.eval(l.phase)
             }
@@ -466,9 +480,11 @@ pub fn generate(
             // Thigh: down vector d = (sin θ, -cos θ), anterior normal n = (cos θ, sin θ).
             let (s, co) = th.sin_cos();
             let (d, nn) = ((s, -co), (co, s));
-            let ax = hip_acc.0 + along * (al * nn.0 - om * om * d.0)
+            let ax = hip_acc.0
+                + along * (al * nn.0 - om * om * d.0)
                 + normal * (-al * d.0 - om * om * nn.0);
-            let az = hip_acc.1 + along * (al * nn.1 - om * om * d.1)
+            let az = hip_acc.1
+                + along * (al * nn.1 - om * om * d.1)
                 + normal * (-al * d.1 - om * om * nn.1);
             (ax, az + G)
         };
@@ -587,13 +603,17 @@ pub fn generate(
         t_s.push(t);
         let lab_phase = if walking { l.phase } else { 0.0 };
         labels.phase.push(lab_phase as f32);
-        labels
-            .phase_rate
-            .push(if walking { (l.rate_hz / rate_hz) as f32 } else { 0.0 });
+        labels.phase_rate.push(if walking {
+            (l.rate_hz / rate_hz) as f32
+        } else {
+            0.0
+        });
         labels
             .phase_other
             .push(if sr.standing { 0.0 } else { r.phase as f32 });
-        labels.terrain.push(if walking { sl.to } else { Terrain::ST });
+        labels
+            .terrain
+            .push(if walking { sl.to } else { Terrain::ST });
         labels.heel_strike.push(hs_l || stop);
         labels.toe_off.push(to_l);
         labels.heel_strike_other.push(hs_r || stop);

@@ -33,7 +33,11 @@ fn tree_bytes(dir: &Path) -> Vec<(String, Vec<u8>)> {
 
 #[test]
 fn same_seed_gives_identical_bytes_and_other_seeds_differ() {
-    let (a, b, c) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let (a, b, c) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
     for r in sim("paper21", 1.0, 7) {
         write_recording(a.path(), &r, true).unwrap();
     }
@@ -43,7 +47,11 @@ fn same_seed_gives_identical_bytes_and_other_seeds_differ() {
     for r in sim("paper21", 1.0, 8) {
         write_recording(c.path(), &r, true).unwrap();
     }
-    let (ta, tb, tc) = (tree_bytes(a.path()), tree_bytes(b.path()), tree_bytes(c.path()));
+    let (ta, tb, tc) = (
+        tree_bytes(a.path()),
+        tree_bytes(b.path()),
+        tree_bytes(c.path()),
+    );
     assert!(!ta.is_empty());
     assert_eq!(ta, tb);
     assert_ne!(ta, tc);
@@ -84,7 +92,12 @@ fn labels_are_consistent() {
             }
             if l.heel_strike[i] && l.terrain[i] != Terrain::ST {
                 // Wraps exactly at the heel strike.
-                assert!(l.phase[i] < 0.03 && l.phase[i - 1] > 0.9, "at {i}: {} -> {}", l.phase[i - 1], l.phase[i]);
+                assert!(
+                    l.phase[i] < 0.03 && l.phase[i - 1] > 0.9,
+                    "at {i}: {} -> {}",
+                    l.phase[i - 1],
+                    l.phase[i]
+                );
             }
         }
         // rate × stride length = 1 for every complete stride.
@@ -92,7 +105,11 @@ fn labels_are_consistent() {
             let (a, b) = (w[0], w[1]);
             if l.terrain[a..b].iter().all(|t| *t != Terrain::ST) {
                 let len = (b - a) as f32;
-                assert!((l.phase_rate[a] * len - 1.0).abs() < 0.02, "stride {a}..{b}: rate {} len {len}", l.phase_rate[a]);
+                assert!(
+                    (l.phase_rate[a] * len - 1.0).abs() < 0.02,
+                    "stride {a}..{b}: rate {} len {len}",
+                    l.phase_rate[a]
+                );
             }
         }
         // Every terrain appears, with transitions around the changes.
@@ -135,7 +152,10 @@ fn standing_reads_gravity_and_no_rotation() {
 fn gyro_integrates_to_the_change_of_pitch() {
     let r = sim("paper21", 1.0, 9).remove(0);
     let lay = layout("paper21").unwrap();
-    let (g, p) = (lay.index_of("thigh_l_gyro_y").unwrap(), lay.index_of("thigh_l_pitch").unwrap());
+    let (g, p) = (
+        lay.index_of("thigh_l_gyro_y").unwrap(),
+        lay.index_of("thigh_l_pitch").unwrap(),
+    );
     let dt = 1.0 / r.rate_hz;
     // Over windows of 0.3 s of walking: ∫ gyro dt vs Δpitch (the onboard filter lags a few
     // tens of ms, so compare over the window with the lag shift allowed for).
@@ -144,7 +164,10 @@ fn gyro_integrates_to_the_change_of_pitch() {
     let w = 30;
     let mut i = 200;
     while i + w + 10 < r.len() {
-        if r.labels.terrain[i..i + w + 10].iter().all(|t| *t == Terrain::LW) {
+        if r.labels.terrain[i..i + w + 10]
+            .iter()
+            .all(|t| *t == Terrain::LW)
+        {
             let integral: f64 = (i..i + w).map(|k| r.channels[g][k] as f64 * dt).sum();
             let best = (0..6)
                 .map(|lag| {
@@ -160,7 +183,10 @@ fn gyro_integrates_to_the_change_of_pitch() {
     assert!(errs.len() > 20);
     let mean_err = errs.iter().sum::<f64>() / errs.len() as f64;
     let mean_swing = swings.iter().sum::<f64>() / swings.len() as f64;
-    assert!(mean_err < 0.15 * mean_swing, "error {mean_err} rad vs swing {mean_swing} rad");
+    assert!(
+        mean_err < 0.15 * mean_swing,
+        "error {mean_err} rad vs swing {mean_swing} rad"
+    );
 }
 
 #[test]
@@ -185,9 +211,16 @@ fn faults_are_injected() {
     })
     .unwrap();
     let r = &recs[0];
-    assert!(r.len() < 12_000 && r.len() > 11_500, "dropped rows: {}", r.len());
+    assert!(
+        r.len() < 12_000 && r.len() > 11_500,
+        "dropped rows: {}",
+        r.len()
+    );
     assert!(r.channels.iter().any(|c| c.iter().any(|v| v.is_nan())));
-    let max_acc = r.channels[0].iter().filter(|v| !v.is_nan()).fold(0f32, |m, v| m.max(v.abs()));
+    let max_acc = r.channels[0]
+        .iter()
+        .filter(|v| !v.is_nan())
+        .fold(0f32, |m, v| m.max(v.abs()));
     assert!(max_acc <= 15.0);
     assert!(r.t_s.windows(2).all(|w| w[1] > w[0]));
 }
@@ -225,4 +258,114 @@ fn importer_reads_and_resamples_real_data() {
     let sessions = list_sessions(dir.path()).unwrap();
     assert_eq!(sessions.len(), 1);
     assert!(import::decimate(r, 150.0).is_err());
+}
+
+/// Writes a CSV of a simulated hipexo10 session in a lab's units (degrees, deg/s, g, ms).
+fn lab_csv(dir: &Path, rec: &Recording, acc_scale: f64) -> std::path::PathBuf {
+    let p = dir.join("trial.csv");
+    let mut s = String::from("time_ms;hipL;hipR;hipLv;hipRv;gx;gy;gz;ax;ay;az;gait_phase_pct\n");
+    for i in 0..rec.len() {
+        let c = |j: usize| rec.channels[j][i] as f64;
+        s += &format!(
+            "{:.3};{:.5};{:.5};{:.5};{:.5};{:.6};{:.6};{:.6};{:.6};{:.6};{:.6};{:.4}\n",
+            rec.t_s[i] * 1000.0,
+            c(0).to_degrees(),
+            c(1).to_degrees(),
+            c(2).to_degrees(),
+            c(3).to_degrees(),
+            c(4),
+            c(5),
+            c(6),
+            c(7) / acc_scale,
+            c(8) / acc_scale,
+            c(9) / acc_scale,
+            100.0 * rec.labels.phase[i] as f64,
+        );
+    }
+    std::fs::write(&p, s).unwrap();
+    p
+}
+
+const MAPPING: &str = r#"{
+  layout: "hipexo10", rate_hz: 200,
+  time: { column: "time_ms", scale: 0.001 },
+  channels: {
+    hip_l_pos_rad: { column: "hipL", scale: 0.017453292519943295 },
+    hip_r_pos_rad: { column: "hipR", scale: 0.017453292519943295 },
+    hip_l_vel_rad_s: { column: "hipLv", scale: 0.017453292519943295 },
+    hip_r_vel_rad_s: { column: "hipRv", scale: 0.017453292519943295 },
+    pelvis_gyro_x: { column: "gx" }, pelvis_gyro_y: { column: "gy" }, pelvis_gyro_z: { column: "gz" },
+    pelvis_acc_x: { column: "ax", scale: 9.80665 },
+    pelvis_acc_y: { column: "ay", scale: 9.80665 },
+    pelvis_acc_z: { column: "az", scale: 9.80665 },
+  },
+  labels: { phase: { column: "gait_phase_pct", scale: 0.01 } },
+}"#;
+
+#[test]
+fn mapped_csv_import_converts_units_and_keeps_labels() {
+    let rec = sim("hipexo10", 0.5, 3).remove(0);
+    let tmp = tempfile::tempdir().unwrap();
+    let csv = lab_csv(tmp.path(), &rec, 9.80665);
+    let map = tmp.path().join("map.json5");
+    std::fs::write(&map, MAPPING).unwrap();
+    let out = tmp.path().join("ds");
+    let info = exo_sim::generic::import_mapped(&[csv], &map, "P01", &out, |_| {}).unwrap();
+    assert_eq!(info.layout, "hipexo10");
+    let back = exo_sim::dataset::read_recording(
+        &exo_sim::dataset::session_path(&out, "P01", "S01"),
+        "hipexo10",
+        200.0,
+        "P01",
+        "S01",
+    )
+    .unwrap();
+    assert_eq!(back.len(), rec.len());
+    for j in 0..10 {
+        for i in (0..rec.len()).step_by(97) {
+            let (a, b) = (back.channels[j][i], rec.channels[j][i]);
+            assert!(
+                (a - b).abs() < 1e-3 * (1.0 + b.abs()),
+                "channel {j} row {i}: {a} vs {b}"
+            );
+        }
+    }
+    // Heel strikes come from the phase wraps of the mapped phase column.
+    let hs = |r: &Recording| r.labels.heel_strike.iter().filter(|x| **x).count();
+    assert!(hs(&back) + 1 >= hs(&rec) && hs(&back) <= hs(&rec) + 1);
+}
+
+#[test]
+fn mapped_import_names_the_mis_scaled_channel() {
+    let rec = sim("hipexo10", 0.2, 3).remove(0);
+    let tmp = tempfile::tempdir().unwrap();
+    // Accelerations left in g although the mapping says scale 1.
+    let csv = lab_csv(tmp.path(), &rec, 9.80665);
+    let map = tmp.path().join("map.json5");
+    std::fs::write(&map, MAPPING.replace("scale: 9.80665", "scale: 1")).unwrap();
+    let err =
+        exo_sim::generic::import_mapped(&[csv.clone()], &map, "P01", &tmp.path().join("a"), |_| {})
+            .unwrap_err()
+            .to_string();
+    assert!(
+        err.contains("accelerometer `pelvis`") && err.contains("looks like g"),
+        "{err}"
+    );
+    // An unmapped channel is named.
+    std::fs::write(
+        &map,
+        MAPPING.replace("pelvis_gyro_z: { column: \"gz\" },", ""),
+    )
+    .unwrap();
+    let err =
+        exo_sim::generic::import_mapped(&[csv.clone()], &map, "P01", &tmp.path().join("b"), |_| {})
+            .unwrap_err()
+            .to_string();
+    assert!(err.contains("not mapped: pelvis_gyro_z"), "{err}");
+    // A missing column is named.
+    std::fs::write(&map, MAPPING.replace("\"gx\"", "\"gyro_x\"")).unwrap();
+    let err = exo_sim::generic::import_mapped(&[csv], &map, "P01", &tmp.path().join("c"), |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("column `gyro_x` not found"), "{err}");
 }

@@ -1,0 +1,219 @@
+//! The phase model: an ONNX graph of the training package's export contract, loaded and
+//! optimised by tract once, then run every tick on one reusable state.
+//!
+//! Contract (see `training/exo_train/export.py`): input `imu` float32 `[1, C, L]` of raw SI
+//! samples in layout order, oldest first; output `g` `[1, 3]` = (cos 2πφ, sin 2πφ, φ' in % of
+//! the cycle per sample); optional output `terrain` `[1, 6]` of probabilities in
+//! [`Terrain::ALL`] order.
+
+use crate::window::RingWindow;
+use exo_schemas::{ModelManifest, Terrain};
+use std::sync::Arc;
+use tract_onnx::prelude::*;
+
+/// Errors loading or running a model.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// The ONNX bytes do not match the manifest's sha256.
+    #[error("model bytes do not match the manifest's sha256 (expected {expected}, found {found})")]
+    Digest {
+        /// From the manifest.
+        expected: String,
+        /// Of the bytes.
+        found: String,
+    },
+    /// tract could not load, optimise or run the graph.
+    #[error("tract: {0}")]
+    Tract(String),
+    /// The graph's inputs or outputs do not match the manifest.
+    #[error("model contract: {0}")]
+    Contract(String),
+    /// The window has a different shape than the model's input.
+    #[error("window is [{channels}, {len}], model expects [{want_c}, {want_l}]")]
+    Shape {
+        /// Window channels.
+        channels: usize,
+        /// Window length.
+        len: usize,
+        /// Model channels.
+        want_c: usize,
+        /// Model window.
+        want_l: usize,
+    },
+}
+
+fn tract_err(e: impl std::fmt::Display) -> ModelError {
+    ModelError::Tract(format!("{e:#}"))
+}
+
+/// One model output.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelOutput {
+    /// Raw G vector.
+    pub g: [f32; 3],
+    /// Phase in [0, 1) from the normalised (cos, sin) pair.
+    pub phase: f64,
+    /// Norm of the (cos, sin) pair (≈ 1 for an in-distribution input).
+    pub pair_norm: f64,
+    /// φ' in % of the gait cycle per sample.
+    pub rate_pct_per_sample: f64,
+    /// Most probable terrain and its probability, when the model has the head.
+    pub terrain: Option<(Terrain, f32)>,
+}
+
+/// A loaded model with its reusable state and input buffer.
+pub struct PhaseModel {
+    state: TypedSimpleState,
+    input: Arc<Tensor>,
+    channels: usize,
+    window: usize,
+    has_terrain: bool,
+    manifest: ModelManifest,
+}
+
+impl std::fmt::Debug for PhaseModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PhaseModel")
+            .field("id", &self.manifest.id)
+            .field("version", &self.manifest.version)
+            .field("channels", &self.channels)
+            .field("window", &self.window)
+            .finish()
+    }
+}
+
+impl PhaseModel {
+    /// Loads `onnx` described by `manifest` (whose contract the caller has validated and whose
+    /// signature it has verified): checks the digest, fixes the input shape, optimises, and
+    /// runs it once on zeros to check the outputs.
+    pub fn load(manifest: &ModelManifest, onnx: &[u8]) -> Result<PhaseModel, ModelError> {
+        let _span =
+            tracing::info_span!("model_load", id = %manifest.id, version = manifest.version)
+                .entered();
+        let found = exo_schemas::signing::sha256_hex(onnx);
+        if found != manifest.onnx_sha256 {
+            return Err(ModelError::Digest {
+                expected: manifest.onnx_sha256.clone(),
+                found,
+            });
+        }
+        let spec = manifest
+            .inputs
+            .first()
+            .ok_or_else(|| ModelError::Contract("manifest has no input".into()))?;
+        let (c, l) = match spec.shape.as_slice() {
+            [1, c, l] => (*c, *l),
+            s => {
+                return Err(ModelError::Contract(format!(
+                    "input shape {s:?}, expected [1, C, L]"
+                )))
+            }
+        };
+        let mut reader = onnx;
+        let model = tract_onnx::onnx()
+            .model_for_read(&mut reader)
+            .map_err(tract_err)?
+            .with_input_fact(0, f32::fact([1, c, l]).into())
+            .map_err(tract_err)?
+            .into_optimized()
+            .map_err(tract_err)?;
+        let n_out = model.output_outlets().map_err(tract_err)?.len();
+        if n_out != manifest.outputs.len() {
+            return Err(ModelError::Contract(format!(
+                "graph has {n_out} outputs, manifest lists {}",
+                manifest.outputs.len()
+            )));
+        }
+        let plan = model.into_runnable().map_err(tract_err)?;
+        let state = plan.spawn().map_err(tract_err)?;
+        let input = Arc::new(Tensor::zero::<f32>(&[1, c, l]).map_err(tract_err)?);
+        let mut m = PhaseModel {
+            state,
+            input,
+            channels: c,
+            window: l,
+            has_terrain: n_out > 1,
+            manifest: manifest.clone(),
+        };
+        m.run_input()?;
+        Ok(m)
+    }
+
+    /// The manifest the model was loaded with.
+    pub fn manifest(&self) -> &ModelManifest {
+        &self.manifest
+    }
+
+    /// Input channels C.
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// Window length L.
+    pub fn window(&self) -> usize {
+        self.window
+    }
+
+    /// Runs the model on the window (which must be full and of the model's shape).
+    pub fn infer(&mut self, window: &RingWindow) -> Result<ModelOutput, ModelError> {
+        if window.channels() != self.channels || window.len() != self.window {
+            return Err(ModelError::Shape {
+                channels: window.channels(),
+                len: window.len(),
+                want_c: self.channels,
+                want_l: self.window,
+            });
+        }
+        {
+            let t = Arc::get_mut(&mut self.input)
+                .ok_or_else(|| ModelError::Tract("input tensor still shared".into()))?;
+            let mut view = t.try_as_plain_ram_mut().map_err(tract_err)?;
+            let buf = view.as_slice_mut::<f32>().map_err(tract_err)?;
+            window.copy_channel_major(buf);
+        }
+        self.run_input()
+    }
+
+    fn run_input(&mut self) -> Result<ModelOutput, ModelError> {
+        let outputs = self
+            .state
+            .run(tvec![TValue::from_const(self.input.clone())])
+            .map_err(tract_err)?;
+        let g0 = outputs[0].try_as_plain_ram().map_err(tract_err)?;
+        let g = g0.as_slice::<f32>().map_err(tract_err)?;
+        if g.len() != 3 {
+            return Err(ModelError::Contract(format!(
+                "output g has {} values, expected 3",
+                g.len()
+            )));
+        }
+        let g = [g[0], g[1], g[2]];
+        let terrain = if self.has_terrain {
+            let p1 = outputs[1].try_as_plain_ram().map_err(tract_err)?;
+            let p = p1.as_slice::<f32>().map_err(tract_err)?;
+            if p.len() != Terrain::ALL.len() {
+                return Err(ModelError::Contract(format!(
+                    "terrain output has {} values, expected {}",
+                    p.len(),
+                    Terrain::ALL.len()
+                )));
+            }
+            let (k, pk) =
+                p.iter().enumerate().fold(
+                    (0, f32::MIN),
+                    |b, (i, v)| if *v > b.1 { (i, *v) } else { b },
+                );
+            Some((Terrain::ALL[k], pk))
+        } else {
+            None
+        };
+        let (c, s) = (g[0] as f64, g[1] as f64);
+        Ok(ModelOutput {
+            g,
+            phase: (s.atan2(c) / std::f64::consts::TAU).rem_euclid(1.0),
+            pair_norm: (c * c + s * s).sqrt(),
+            rate_pct_per_sample: g[2] as f64,
+            terrain,
+        })
+    }
+}

@@ -1,0 +1,128 @@
+"""Plain functions for in-process callers (the cloud embeds CPython and calls these): Arrow
+tables in, bytes and metrics out. No global state; torch threads are capped by the caller's
+`threads` argument."""
+from __future__ import annotations
+
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import torch
+from torch import nn
+
+from . import data as D
+from .train import batches, evaluate_model, load_checkpoint, model_from_checkpoint
+
+
+def evaluate_run(run: Path, data_dirs, subjects=None) -> dict:
+    ck = load_checkpoint(Path(run) / "ckpt" / "best.pt")
+    ds = D.load(data_dirs, subjects)
+    if (ds.layout, ds.rate_hz) != (ck["layout"], float(ck["rate_hz"])):
+        raise D.DataError(f"model is {ck['layout']} at {ck['rate_hz']} Hz; data are {ds.layout} at {ds.rate_hz} Hz")
+    w = D.windows(ds, ck["window"], 1)
+    return evaluate_model(model_from_checkpoint(ck), w)[0]
+
+
+def sessions_from_table(table: pa.Table, layout: str) -> list[D.Session]:
+    """Splits a table of one user's samples (columns: optional `session`, `t_s`, the layout's
+    channels, labels) into sessions in time order."""
+    if "session" in table.column_names:
+        out = []
+        col = table.column("session").to_pylist()
+        for s in sorted(set(col)):
+            idx = np.flatnonzero(np.array(col) == s)
+            sub = table.take(pa.array(idx))
+            out.append(D.session_from_table(sub, layout, "user", str(s), f"session {s}"))
+        return out
+    return [D.session_from_table(table, layout, "user", "S01", "table")]
+
+
+def _split_recent(sessions: list[D.Session], holdout: float):
+    """The last `holdout` fraction of each session (the user's most recent walking) for
+    evaluation; the rest for training."""
+    train, test = [], []
+    for s in sessions:
+        n = len(s)
+        k = int(round(n * (1 - holdout)))
+        cut = lambda a, sl: a[..., sl]
+        for dst, sl in ((train, slice(0, k)), (test, slice(k, n))):
+            dst.append(D.Session(s.subject, s.session, cut(s.x, sl), s.phase[sl], s.rate[sl], s.terrain[sl],
+                                 s.transition[sl]))
+    return train, test
+
+
+def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: float, seconds: float = 60.0,
+              holdout: float = 0.25, threads: int = 1, lr: float = 2e-4, seed: int = 0,
+              progress=None) -> dict:
+    """Fine-tunes a base model on one user's labelled samples within `seconds`.
+
+    Returns `{"checkpoint": bytes, "before": metrics, "after": metrics, "windows_train": n,
+    "seconds": s}`; metrics are on the held-out most recent part of the user's data.
+    """
+    torch.set_num_threads(max(1, threads))
+    torch.manual_seed(seed)
+    ck = base_ckpt if isinstance(base_ckpt, dict) else torch.load(io.BytesIO(base_ckpt), map_location="cpu",
+                                                                   weights_only=False)
+    if (ck["layout"], float(ck["rate_hz"])) != (layout, float(rate_hz)):
+        raise D.DataError(f"base model is {ck['layout']} at {ck['rate_hz']} Hz; data are {layout} at {rate_hz} Hz")
+    sessions = sessions_from_table(table, layout)
+    tr, te = _split_recent(sessions, holdout)
+    L = ck["window"]
+    wt = D.windows(D.Dataset(layout, rate_hz, tr), L, stride=2)
+    we = D.windows(D.Dataset(layout, rate_hz, te), L, stride=1)
+    if len(wt.ends) < 64 or len(we.ends) == 0:
+        raise D.DataError(f"too little labelled data to fine-tune ({len(wt.ends)} training windows of {L})")
+    model = model_from_checkpoint(ck)
+    before = evaluate_model(model, we)[0]
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    mse, ce = nn.MSELoss(), nn.CrossEntropyLoss()
+    rng = np.random.default_rng(seed)
+    t0 = time.time()
+    steps = 0
+    while time.time() - t0 < seconds:
+        model.train()
+        for x, g, terr, _ in batches(wt, rng.permutation(wt.ends), 128):
+            out = model(x)
+            loss = mse(out[0], g) + 0.2 * ce(out[1], terr) if isinstance(out, tuple) else mse(out, g)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            steps += 1
+            if progress:
+                progress(min(1.0, (time.time() - t0) / seconds))
+            if time.time() - t0 >= seconds:
+                break
+    after = evaluate_model(model, we)[0]
+    state = {**{k: v for k, v in ck.items() if k not in ("optim", "sched", "history", "epoch")},
+             "model": model.state_dict(), "mode": "fit",
+             "finetune": {"steps": steps, "seconds": time.time() - t0, "holdout": holdout,
+                          "windows_train": int(len(wt.ends))}}
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    return {"checkpoint": buf.getvalue(), "before": before, "after": after, "windows_train": int(len(wt.ends)),
+            "steps": steps, "seconds": time.time() - t0}
+
+
+def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: float) -> dict:
+    """`exo-train finetune`: the user's dataset folder(s) → out/ckpt/best.pt, metrics.json."""
+    ck = load_checkpoint(init)
+    ds = D.load(data_dirs)
+    tables = []
+    for s in ds.sessions:
+        cols = {c: s.x[i] for i, c in enumerate(ds.channels)}
+        cols.update(session=np.full(len(s), s.subject + "/" + s.session), phase=s.phase, phase_rate=s.rate,
+                    terrain=np.array(D.TERRAINS)[s.terrain], transition=s.transition)
+        tables.append(pa.table(cols))
+    r = fine_tune(ck, pa.concat_tables(tables), ds.layout, ds.rate_hz, seconds, holdout)
+    out = Path(out)
+    (out / "ckpt").mkdir(parents=True, exist_ok=True)
+    (out / "ckpt" / "best.pt").write_bytes(r.pop("checkpoint"))
+    (out / "metrics.json").write_text(json.dumps(r, indent=2, default=float) + "\n")
+    (out / "config.json").write_text(json.dumps({"run": {"data": list(map(str, data_dirs)), "init": str(init),
+                                                         "budget": "finetune", "seed": 0},
+                                                 "splits": {"train": ds.subjects}}, indent=2) + "\n")
+    return r

@@ -1,0 +1,220 @@
+"""Datasets in the project's format (docs/datasets.md): hive-partitioned Parquet sessions plus
+`dataset.json`, read with pyarrow; windows of L_B samples ending at each sample; the phase-state
+targets G = [cos 2πφ, sin 2πφ, φ'] with φ' in the paper's unit, % of the gait cycle per sample
+(100 / L, L = samples of the stride).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .models import TERRAINS
+
+LAYOUTS = {
+    "paper21": [f"{seg}_{q}" for seg in ("thigh_l", "thigh_r", "pelvis")
+                for q in ("acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z", "pitch")],
+    "hipexo10": ["hip_l_pos_rad", "hip_r_pos_rad", "hip_l_vel_rad_s", "hip_r_vel_rad_s",
+                 "pelvis_gyro_x", "pelvis_gyro_y", "pelvis_gyro_z",
+                 "pelvis_acc_x", "pelvis_acc_y", "pelvis_acc_z"],
+}
+"""Channel order of each layout (the schemas crate's `layout()`; checked by a test)."""
+
+
+class DataError(ValueError):
+    """A dataset folder or table that does not have the expected format."""
+
+
+@dataclass
+class Session:
+    subject: str
+    session: str
+    x: np.ndarray  # [C, N] float32, raw SI samples in layout order
+    phase: np.ndarray  # [N] float32 in [0, 1), NaN when unlabelled
+    rate: np.ndarray  # [N] float32, 1/L per sample (0 while standing)
+    terrain: np.ndarray  # [N] int8, index into TERRAINS
+    transition: np.ndarray  # [N] bool
+
+    def __len__(self):
+        return self.x.shape[1]
+
+    @property
+    def labelled(self) -> np.ndarray:
+        return np.isfinite(self.phase) & np.isfinite(self.rate)
+
+    @property
+    def walking(self) -> np.ndarray:
+        return self.labelled & (self.rate > 0) & (self.terrain != TERRAINS.index("ST"))
+
+
+@dataclass
+class Dataset:
+    layout: str
+    rate_hz: float
+    sessions: list[Session]
+    sources: list[str] = field(default_factory=list)
+
+    @property
+    def channels(self) -> list[str]:
+        return LAYOUTS[self.layout]
+
+    @property
+    def subjects(self) -> list[str]:
+        return sorted({s.subject for s in self.sessions})
+
+    def select(self, subjects) -> "Dataset":
+        keep = set(subjects)
+        return Dataset(self.layout, self.rate_hz, [s for s in self.sessions if s.subject in keep], self.sources)
+
+
+def session_from_table(table: pa.Table, layout: str, subject: str, session: str, where: str = "") -> Session:
+    if layout not in LAYOUTS:
+        raise DataError(f"{where}: unknown layout {layout!r} (known: {sorted(LAYOUTS)})")
+    names = table.column_names
+    missing = [c for c in LAYOUTS[layout] if c not in names]
+    if missing:
+        raise DataError(f"{where}: missing channel columns {missing}")
+
+    def col(name, dtype, default):
+        if name not in names:
+            return np.full(table.num_rows, default, dtype=dtype)
+        return table.column(name).to_numpy(zero_copy_only=False).astype(dtype)
+
+    x = np.stack([col(c, np.float32, np.nan) for c in LAYOUTS[layout]])
+    terr = table.column("terrain").to_pylist() if "terrain" in names else ["LW"] * table.num_rows
+    lut = {t: i for i, t in enumerate(TERRAINS)}
+    try:
+        terrain = np.fromiter((lut[t] for t in terr), dtype=np.int8, count=len(terr))
+    except KeyError as e:
+        raise DataError(f"{where}: unknown terrain code {e.args[0]!r}") from None
+    trans = col("transition", np.float32, 0.0)
+    return Session(subject, session, x, col("phase", np.float32, np.nan), col("phase_rate", np.float32, np.nan),
+                   terrain, np.nan_to_num(trans) > 0.5)
+
+
+def load(dirs, subjects=None) -> Dataset:
+    """Reads one or more dataset folders (same layout and rate) into memory."""
+    if isinstance(dirs, (str, Path)):
+        dirs = [dirs]
+    layout = rate = None
+    sessions = []
+    for d in map(Path, dirs):
+        info_p = d / "dataset.json"
+        if not info_p.exists():
+            raise DataError(f"{d}: no dataset.json (is this a dataset folder? see docs/datasets.md)")
+        info = json.loads(info_p.read_text())
+        if info.get("format") != "exo-dataset":
+            raise DataError(f"{info_p}: format is {info.get('format')!r}, expected 'exo-dataset'")
+        if layout is None:
+            layout, rate = info["layout"], float(info["rate_hz"])
+        elif (info["layout"], float(info["rate_hz"])) != (layout, rate):
+            raise DataError(
+                f"{d}: layout {info['layout']} at {info['rate_hz']} Hz, but earlier folders are {layout} at "
+                f"{rate} Hz; import or simulate every folder at the same layout and rate")
+        for sub in sorted(d.glob("subject=*")):
+            subject = sub.name.split("=", 1)[1]
+            if subjects is not None and subject not in subjects:
+                continue
+            for ses in sorted(sub.glob("session=*")):
+                files = sorted(ses.glob("*.parquet"))
+                if not files:
+                    continue
+                table = pa.concat_tables([pq.read_table(f) for f in files])
+                sessions.append(session_from_table(table, layout, subject, ses.name.split("=", 1)[1], str(ses)))
+    if not sessions:
+        raise DataError(f"no sessions found in {', '.join(map(str, dirs))}")
+    return Dataset(layout, rate, sessions, [str(d) for d in dirs])
+
+
+def phase_state(phase: np.ndarray, rate: np.ndarray) -> np.ndarray:
+    """G = [cos 2πφ, sin 2πφ, φ'] with φ' = 100·(1/L) in % per sample; [3, N] float32."""
+    a = 2 * np.pi * phase.astype(np.float64)
+    return np.stack([np.cos(a), np.sin(a), 100.0 * rate]).astype(np.float32)
+
+
+@dataclass
+class Windows:
+    """All sessions concatenated, with the end index of every usable window.
+
+    `x` [C, N_total]; `g` [3, N_total]; `ends` global indices of window ends (the window is
+    x[:, e-L+1 : e+1]); per-sample terrain, transition, walking and subject index.
+    """
+
+    x: np.ndarray
+    g: np.ndarray
+    terrain: np.ndarray
+    transition: np.ndarray
+    walking: np.ndarray
+    subject_idx: np.ndarray
+    subjects: list[str]
+    ends: np.ndarray
+    window: int
+
+
+def windows(ds: Dataset, window: int, stride: int = 1, labelled_only: bool = True,
+            walking_only: bool = False) -> Windows:
+    """Windows of `window` samples ending at every `stride`-th sample of every session."""
+    xs, gs, ts, trs, ws, sis, ends = [], [], [], [], [], [], []
+    subjects = ds.subjects
+    off = 0
+    for s in ds.sessions:
+        n = len(s)
+        xs.append(s.x)
+        gs.append(phase_state(np.nan_to_num(s.phase), np.nan_to_num(s.rate)))
+        ts.append(s.terrain)
+        trs.append(s.transition)
+        ws.append(s.walking)
+        sis.append(np.full(n, subjects.index(s.subject), dtype=np.int16))
+        if n >= window:
+            e = np.arange(window - 1, n, stride)
+            ok = np.isfinite(s.x[:, e]).all(axis=0)
+            if labelled_only:
+                ok &= s.labelled[e]
+            if walking_only:
+                ok &= s.walking[e]
+            ends.append(e[ok] + off)
+        off += n
+    cat = np.concatenate
+    return Windows(cat(xs, axis=1), cat(gs, axis=1), cat(ts), cat(trs), cat(ws), cat(sis), subjects,
+                   cat(ends) if ends else np.zeros(0, dtype=np.int64), window)
+
+
+def norm_stats(ds: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel mean and std over every finite sample of the dataset (the training split)."""
+    x = np.concatenate([s.x for s in ds.sessions], axis=1).astype(np.float64)
+    mean = np.nanmean(x, axis=1)
+    std = np.nanstd(x, axis=1)
+    std[~(std > 1e-6)] = 1.0
+    return mean.astype(np.float32), std.astype(np.float32)
+
+
+def split_subjects(subjects: list[str], n_val: int = 1, n_test: int = 2, seed: int = 0):
+    """A subject-wise split (train, val, test); no subject in two splits."""
+    subjects = sorted(subjects)
+    if len(subjects) < n_val + n_test + 1:
+        raise DataError(f"{len(subjects)} subjects cannot make {n_val} validation + {n_test} test + ≥1 training")
+    rng = np.random.default_rng(seed)
+    order = [subjects[i] for i in rng.permutation(len(subjects))]
+    test, val, train = order[:n_test], order[n_test:n_test + n_val], order[n_test + n_val:]
+    return sorted(train), sorted(val), sorted(test)
+
+
+def cv_folds(subjects: list[str], n_folds: int, n_val: int = 1, seed: int = 0):
+    """The paper's subject-wise cross-validation: the subjects in `n_folds` test groups (each
+    subject tested exactly once), the next group's first subject(s) for validation, the rest
+    training. 10 subjects, 5 folds → 7/1/2; 8 subjects, 4 folds → 5/1/2."""
+    subjects = sorted(subjects)
+    rng = np.random.default_rng(seed)
+    order = [subjects[i] for i in rng.permutation(len(subjects))]
+    groups = [order[i::n_folds] for i in range(n_folds)]
+    folds = []
+    for k in range(n_folds):
+        test = groups[k]
+        val = groups[(k + 1) % n_folds][:n_val]
+        train = [s for s in order if s not in test and s not in val]
+        folds.append((sorted(train), sorted(val), sorted(test)))
+    return folds

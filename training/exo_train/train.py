@@ -1,0 +1,419 @@
+"""Training: supervised fitting of G (from scratch or from a pre-trained backbone), channel-wise
+masked pre-training, evaluation, and the paper's optimisation schedule.
+
+A run folder holds `config.json` (the resolved configuration), `ckpt/last.pt` (written every
+epoch; a run started again with the same folder resumes from it), `ckpt/best.pt`,
+`history.json`, `curves.png` and `metrics.json`.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from . import data as D
+from .metrics import summarise
+from .models import TERRAINS, ModelConfig, Pretrainer, build, n_params, preset
+
+
+@dataclass
+class Budget:
+    """How much compute a run may use."""
+    preset: str
+    epochs: int
+    batch: int
+    train_stride: int  # window stride of supervised training
+    pre_stride: int  # S_pre of pre-training
+    eval_stride: int
+    max_train_windows: int | None  # windows drawn per epoch (None: all)
+    max_eval_windows: int | None
+    warmup_epochs: int  # cosine warm-up of the lr scale 0.2 → 1
+    plateau: int  # epochs without improvement before the lr is halved
+    patience: int  # early stopping, supervised
+    pre_patience: int  # early stopping, pre-training
+
+
+BUDGETS = {
+    # A few minutes on 2 cores with the tiny model (tests, CI).
+    "ci": Budget("tiny", 4, 128, 5, 20, 5, 6_000, 3_000, 1, 2, 3, 2),
+    # The edge preset, subsampled windows and fewer epochs: one fold well under an hour on 2 cores.
+    "cpu": Budget("edge", 12, 256, 2, 10, 1, 40_000, 20_000, 2, 3, 5, 4),
+    # The paper's schedule (Section III-B): batch 1024, 100 epochs, warm-up 20, plateau 10,
+    # patience 20 (10 for pre-training).
+    "paper": Budget("paper", 100, 1024, 1, 10, 1, None, None, 20, 10, 20, 10),
+}
+
+LR = 6e-4  # the paper's initial learning rate
+
+
+@dataclass
+class RunConfig:
+    data: list[str]
+    out: str
+    mode: str = "fit"  # fit | pretrain
+    budget: str = "ci"
+    preset: str | None = None  # default: the budget's
+    arch: str = "tctst"
+    embedding: str = "tcn"
+    window: int = 100
+    phase_channels: bool = True
+    terrain_head: bool = False
+    terrain_weight: float = 0.2
+    train_subjects: list[str] | None = None
+    val_subjects: list[str] | None = None
+    test_subjects: list[str] | None = None
+    pretrain: str | None = None  # run folder of a pre-training run (fit only)
+    init: str | None = None  # checkpoint to start from (per-user fine-tuning)
+    mask_ratio: float = 0.3
+    decoder: bool = True
+    recon_target: str = "series"
+    masking: str = "channel"
+    seed: int = 0
+    epochs: int | None = None  # override the budget's
+    max_seconds: float | None = None  # wall-clock cap on training
+    threads: int = 2
+    lr: float = LR
+    progress: bool = True
+
+    def budget_(self) -> Budget:
+        if self.budget not in BUDGETS:
+            raise ValueError(f"unknown budget {self.budget!r}; choose one of {sorted(BUDGETS)}")
+        b = BUDGETS[self.budget]
+        return replace(b, epochs=self.epochs) if self.epochs else b
+
+
+def lr_scale_warmup(epoch: int, warmup: int) -> float:
+    """Cosine warm-up of the lr scale from 0.2 to 1.0 over the first `warmup` epochs."""
+    if epoch >= warmup:
+        return 1.0
+    return 0.2 + 0.8 * 0.5 * (1 - math.cos(math.pi * epoch / max(warmup, 1)))
+
+
+class Schedule:
+    """The paper's schedule: warm-up, then halve the scale after `plateau` epochs without
+    validation improvement (floor 0.1); early stopping after `patience` epochs."""
+
+    def __init__(self, warmup: int, plateau: int, patience: int):
+        self.warmup, self.plateau, self.patience = warmup, plateau, patience
+        self.best = float("inf")
+        self.best_epoch = -1
+        self.since_best = 0
+        self.since_cut = 0
+        self.decay = 1.0
+
+    def scale(self, epoch: int) -> float:
+        return lr_scale_warmup(epoch, self.warmup) * self.decay
+
+    def step(self, epoch: int, val: float) -> bool:
+        """Records the epoch's validation loss; returns True when training should stop."""
+        if val < self.best:
+            self.best, self.best_epoch, self.since_best, self.since_cut = val, epoch, 0, 0
+        else:
+            self.since_best += 1
+            self.since_cut += 1
+            if epoch >= self.warmup and self.since_cut >= self.plateau:
+                self.decay = max(self.decay * 0.5, 0.1)
+                self.since_cut = 0
+        return self.since_best >= self.patience
+
+    def state(self):
+        return dict(self.__dict__)
+
+    def load(self, s):
+        self.__dict__.update(s)
+
+
+def batches(w: D.Windows, ends: np.ndarray, batch: int, with_g_window: bool = False):
+    """Yields (x [B, C, L], g_end [B, 3], terrain [B], g_win [B, 3, L] or None)."""
+    L = w.window
+    off = np.arange(-L + 1, 1)
+    x_all = torch.from_numpy(w.x)
+    g_all = torch.from_numpy(w.g)
+    t_all = torch.from_numpy(w.terrain.astype(np.int64))
+    for i in range(0, len(ends), batch):
+        e = torch.from_numpy(ends[i:i + batch].astype(np.int64))
+        idx = e[:, None] + torch.from_numpy(off)[None, :]  # [B, L]
+        x = x_all[:, idx].permute(1, 0, 2).contiguous()  # [B, C, L]
+        gw = g_all[:, idx].permute(1, 0, 2).contiguous() if with_g_window else None
+        yield x, g_all[:, e].T.contiguous(), t_all[e], gw
+
+
+def draw(ends: np.ndarray, k: int | None, rng: np.random.Generator) -> np.ndarray:
+    if k is None or len(ends) <= k:
+        return rng.permutation(ends)
+    return rng.choice(ends, size=k, replace=False)
+
+
+def evaluate_model(model: nn.Module, w: D.Windows, stride_ends: np.ndarray | None = None,
+                   batch: int = 1024) -> tuple[dict, np.ndarray, np.ndarray | None]:
+    """Predicts G (and terrain) at the window ends; returns (metrics, G [N, 3], terrain [N])."""
+    ends = w.ends if stride_ends is None else stride_ends
+    model.eval()
+    gs, ts = [], []
+    with torch.no_grad():
+        for x, _, _, _ in batches(w, ends, batch):
+            out = model(x)
+            if isinstance(out, tuple):
+                gs.append(out[0].numpy())
+                ts.append(out[1].argmax(dim=1).numpy())
+            else:
+                gs.append(out.numpy())
+    g = np.concatenate(gs) if gs else np.zeros((0, 3), np.float32)
+    tp = np.concatenate(ts) if ts else None
+    m = summarise(g, w.g[:, ends].T, w.terrain[ends], w.transition[ends], w.walking[ends], tp)
+    return m, g, tp
+
+
+def subsample_eval(w: D.Windows, stride: int, cap: int | None, seed: int) -> np.ndarray:
+    ends = w.ends[::stride] if stride > 1 else w.ends
+    if cap is not None and len(ends) > cap:
+        ends = np.sort(np.random.default_rng(seed).choice(ends, cap, replace=False))
+    return ends
+
+
+def resolve_splits(cfg: RunConfig, ds: D.Dataset):
+    subs = ds.subjects
+    if cfg.train_subjects:
+        train = cfg.train_subjects
+        val = cfg.val_subjects or []
+        test = cfg.test_subjects or []
+    else:
+        n_test = 2 if len(subs) >= 5 else (1 if len(subs) >= 3 else 0)
+        n_val = 1 if len(subs) >= 2 else 0
+        if n_val == 0:
+            train, val, test = subs, [], []
+        else:
+            train, val, test = D.split_subjects(subs, n_val, n_test, cfg.seed)
+    for name, part in (("train", train), ("val", val), ("test", test)):
+        unknown = sorted(set(part) - set(subs))
+        if unknown:
+            raise D.DataError(f"{name} subjects {unknown} are not in the data (subjects: {subs})")
+    if set(train) & set(val) or set(train) & set(test) or set(val) & set(test):
+        raise D.DataError("a subject appears in two splits")
+    if not train:
+        raise D.DataError("no training subjects")
+    return sorted(train), sorted(val), sorted(test)
+
+
+def save_json(p: Path, obj):
+    p.write_text(json.dumps(obj, indent=2, default=float) + "\n")
+
+
+def plot_curves(history: list[dict], path: Path, title: str):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax[0].plot(ep, [h["train_loss"] for h in history], label="train")
+    ax[0].plot(ep, [h["val_loss"] for h in history], label="validation")
+    ax[0].set_xlabel("epoch"), ax[0].set_ylabel("loss (MSE)"), ax[0].set_yscale("log"), ax[0].legend()
+    if "val_phase_rmse_pct" in history[0]:
+        ax[1].plot(ep, [h["val_phase_rmse_pct"] for h in history], color="C2")
+        ax[1].set_ylabel("validation phase RMSE (%)")
+    else:
+        ax[1].plot(ep, [h["lr"] for h in history], color="C3")
+        ax[1].set_ylabel("learning rate")
+    ax[1].set_xlabel("epoch")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _model_config(cfg: RunConfig, ds: D.Dataset) -> ModelConfig:
+    b = cfg.budget_()
+    return preset(cfg.preset or b.preset, arch=cfg.arch, embedding=cfg.embedding,
+                  n_channels=len(ds.channels), window=cfg.window, phase_channels=cfg.phase_channels,
+                  terrain_head=cfg.terrain_head and cfg.arch == "tctst")
+
+
+def load_checkpoint(path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def model_from_checkpoint(ck: dict) -> nn.Module:
+    m = build(ModelConfig(**ck["model_config"]))
+    m.load_state_dict(ck["model"])
+    m.eval()
+    return m
+
+
+def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
+    """Trains (fit or pretrain) as configured; resumable; returns the final metrics."""
+    torch.set_num_threads(max(1, cfg.threads))
+    out = Path(cfg.out)
+    (out / "ckpt").mkdir(parents=True, exist_ok=True)
+    if ds is None:
+        ds = D.load(cfg.data)
+    b = cfg.budget_()
+    train_s, val_s, test_s = resolve_splits(cfg, ds)
+    mcfg = _model_config(cfg, ds)
+    init_ck = None
+    if cfg.init:
+        init_ck = load_checkpoint(cfg.init)
+        if (init_ck["layout"], float(init_ck["rate_hz"])) != (ds.layout, ds.rate_hz):
+            raise D.DataError(f"--init {cfg.init} is a {init_ck['layout']} model at {init_ck['rate_hz']} Hz; "
+                              f"the data are {ds.layout} at {ds.rate_hz} Hz")
+        mcfg = ModelConfig(**init_ck["model_config"])
+        cfg = replace(cfg, window=mcfg.window, arch=mcfg.arch, embedding=mcfg.embedding,
+                      terrain_head=mcfg.terrain_head)
+    resolved = {"run": asdict(cfg), "budget": asdict(b), "model": mcfg.to_dict(), "layout": ds.layout,
+                "rate_hz": ds.rate_hz, "splits": {"train": train_s, "val": val_s, "test": test_s}}
+    cfg_p = out / "config.json"
+    last_p = out / "ckpt" / "last.pt"
+    if cfg_p.exists() and last_p.exists():
+        old = json.loads(cfg_p.read_text())
+        keep = lambda r: {k: v for k, v in r.items() if k not in ("progress", "out", "threads", "max_seconds")}
+        if keep(old["run"]) != keep(resolved["run"]) or old["model"] != resolved["model"]:
+            raise ValueError(f"{out} holds a run with another configuration; use a new --out")
+    save_json(cfg_p, resolved)
+
+    torch.manual_seed(cfg.seed)
+    train_ds, val_ds = ds.select(train_s), ds.select(val_s or train_s)
+    mean, std = D.norm_stats(train_ds)  # training subjects only
+    pre = cfg.mode == "pretrain"
+    stride = b.pre_stride if pre else b.train_stride
+    wt = D.windows(train_ds, cfg.window, stride)
+    wv = D.windows(val_ds, cfg.window, 1)
+    val_ends = subsample_eval(wv, b.eval_stride, b.max_eval_windows, cfg.seed)
+    if len(wt.ends) == 0 or len(val_ends) == 0:
+        raise D.DataError(f"no windows of {cfg.window} samples (sessions too short or unlabelled)")
+
+    if pre:
+        model = Pretrainer(mcfg, decoder=cfg.decoder, target=cfg.recon_target, masking=cfg.masking,
+                           mask_ratio=cfg.mask_ratio)
+        model.backbone.norm.set(mean, std)
+    else:
+        model = build(mcfg)
+        model.norm.set(mean, std)
+        if cfg.init:
+            # Per-user fine-tuning keeps the base model's normalisation: its weights were
+            # learned on those statistics.
+            model.load_state_dict(init_ck["model"])
+            mean, std = model.norm.mean.numpy().copy(), model.norm.std.numpy().copy()
+            train_s_norm = init_ck["norm"]["fitted_on"]
+        elif cfg.pretrain:
+            if mcfg.arch != "tctst":
+                raise ValueError("--pretrain needs --arch tctst")
+            ck = load_checkpoint(Path(cfg.pretrain) / "ckpt" / "best.pt")
+            bb = {k[len("backbone."):]: v for k, v in ck["model"].items()
+                  if k.startswith("backbone.") and not k.startswith("backbone.norm.")}
+            missing, unexpected = model.backbone.load_state_dict(bb, strict=False)
+            if unexpected or [k for k in missing if not k.startswith("norm.")]:
+                raise ValueError(f"pre-trained backbone does not fit: missing {missing}, unexpected {unexpected}")
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    sched = Schedule(b.warmup_epochs, b.plateau, b.pre_patience if pre else b.patience)
+    history: list[dict] = []
+    start_epoch = 0
+    if last_p.exists():
+        ck = load_checkpoint(last_p)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optim"])
+        sched.load(ck["sched"])
+        history = ck["history"]
+        start_epoch = ck["epoch"] + 1
+    norm_fitted_on = train_s_norm if cfg.init else train_s
+    tw = cfg.terrain_weight if mcfg.terrain_head else 0.0
+    mse = nn.MSELoss()
+    ce = nn.CrossEntropyLoss()
+    t_start = time.time()
+    stopped = sched.since_best >= sched.patience
+    epoch = start_epoch - 1
+    for epoch in range(start_epoch, b.epochs):
+        if stopped:
+            break
+        if cfg.max_seconds is not None and time.time() - t_start > cfg.max_seconds:
+            break
+        lr = cfg.lr * sched.scale(epoch)
+        for gr in opt.param_groups:
+            gr["lr"] = lr
+        rng = np.random.default_rng(cfg.seed * 1000 + epoch)
+        ends = draw(wt.ends, b.max_train_windows, rng)
+        model.train()
+        tot, cnt = 0.0, 0
+        bar = tqdm(total=len(ends), desc=f"{cfg.mode} epoch {epoch + 1}/{b.epochs}", unit="win",
+                   disable=not cfg.progress, leave=False)
+        for x, g, terr, gw in batches(wt, ends, b.batch, with_g_window=pre):
+            if pre:
+                loss, _ = model(x, gw)
+            else:
+                outp = model(x)
+                if isinstance(outp, tuple):
+                    loss = mse(outp[0], g) + tw * ce(outp[1], terr)
+                else:
+                    loss = mse(outp, g)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            tot += loss.item() * len(x)
+            cnt += len(x)
+            bar.update(len(x))
+            bar.set_postfix(loss=f"{tot / cnt:.4f}")
+            if cfg.max_seconds is not None and time.time() - t_start > cfg.max_seconds:
+                break
+        bar.close()
+        # Validation.
+        model.eval()
+        h = {"epoch": epoch + 1, "lr": lr, "train_loss": tot / max(cnt, 1)}
+        if pre:
+            gen = torch.Generator().manual_seed(cfg.seed + 17)
+            vl, vn = 0.0, 0
+            with torch.no_grad():
+                for x, _, _, gw in batches(wv, val_ends, 1024, with_g_window=True):
+                    mask = model.make_mask(len(x), generator=gen)
+                    loss, _ = model(x, gw, mask)
+                    vl += float(loss) * len(x)
+                    vn += len(x)
+            h["val_loss"] = vl / max(vn, 1)
+        else:
+            m, gpred, _ = evaluate_model(model, wv, val_ends)
+            gtrue = torch.from_numpy(wv.g[:, val_ends].T.copy())
+            h["val_loss"] = float(mse(torch.from_numpy(gpred), gtrue))
+            h["val_phase_rmse_pct"] = m.get("phase_rmse_pct", float("nan"))
+            h["val_rate_mae_pct"] = m.get("rate_mae_pct", float("nan"))
+            if "terrain_accuracy" in m:
+                h["val_terrain_accuracy"] = m["terrain_accuracy"]
+        h["seconds"] = time.time() - t_start
+        history.append(h)
+        stopped = sched.step(epoch, h["val_loss"])
+        state = {"model": model.state_dict(), "model_config": mcfg.to_dict(), "mode": cfg.mode,
+                 "layout": ds.layout, "rate_hz": ds.rate_hz, "window": cfg.window,
+                 "norm": {"mean": mean.tolist(), "std": std.tolist(), "fitted_on": norm_fitted_on},
+                 "pretrain": {"decoder": cfg.decoder, "target": cfg.recon_target, "masking": cfg.masking,
+                              "mask_ratio": cfg.mask_ratio} if pre else None}
+        if sched.best_epoch == epoch:
+            torch.save(state, out / "ckpt" / "best.pt")
+        torch.save({**state, "optim": opt.state_dict(), "sched": sched.state(), "history": history,
+                    "epoch": epoch}, last_p)
+        save_json(out / "history.json", history)
+        if cfg.progress:
+            extra = f" val RMSE {h['val_phase_rmse_pct']:.2f} %" if "val_phase_rmse_pct" in h else ""
+            tqdm.write(f"{cfg.mode} epoch {epoch + 1}: train {h['train_loss']:.4f} val {h['val_loss']:.4f}{extra}")
+    if history:
+        plot_curves(history, out / "curves.png", f"{cfg.mode} {mcfg.arch}/{mcfg.embedding} {cfg.budget}")
+    metrics = {"mode": cfg.mode, "epochs": len(history), "best_epoch": sched.best_epoch + 1,
+               "best_val_loss": sched.best, "params": n_params(model), "train_windows": int(len(wt.ends)),
+               "train_seconds": history[-1]["seconds"] if history else 0.0}
+    if not pre:
+        best = model_from_checkpoint(load_checkpoint(out / "ckpt" / "best.pt"))
+        metrics["val"] = evaluate_model(best, wv, val_ends)[0]
+        if test_s:
+            wte = D.windows(ds.select(test_s), cfg.window, 1)
+            ends = subsample_eval(wte, b.eval_stride, None, cfg.seed)
+            metrics["test"] = evaluate_model(best, wte, ends)[0]
+            metrics["test_by_subject"] = {}
+            for s in test_s:
+                ws = D.windows(ds.select([s]), cfg.window, 1)
+                metrics["test_by_subject"][s] = evaluate_model(best, ws, subsample_eval(ws, b.eval_stride, None, 0))[0]
+    save_json(out / "metrics.json", metrics)
+    return metrics

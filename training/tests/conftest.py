@@ -1,0 +1,28 @@
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def exo_edge() -> Path:
+    p = Path(os.environ.get("EXO_EDGE", ROOT / "target" / "debug" / "exo-edge"))
+    if not p.exists():
+        pytest.skip(f"{p} not built (make test builds it; or set EXO_EDGE)")
+    return p
+
+
+def simulate(out: Path, layout: str, subjects: int, minutes: float, seed: int, rate: int = 100) -> Path:
+    subprocess.run([str(exo_edge()), "simulate", "--layout", layout, "--subjects", str(subjects),
+                    "--minutes", str(minutes), "--seed", str(seed), "--rate", str(rate),
+                    "--session-minutes", str(minutes), "--out", str(out)],
+                   check=True, capture_output=True)
+    return out
+
+
+@pytest.fixture(scope="session")
+def sim_hipexo(tmp_path_factory):
+    """6 simulated hipexo10 subjects × 1.5 min at 100 Hz."""
+    return simulate(tmp_path_factory.mktemp("sim_hipexo"), "hipexo10", 6, 1.5, 11)

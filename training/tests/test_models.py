@@ -1,0 +1,125 @@
+"""Model shapes, masking, the circular phase error, the schedule."""
+import numpy as np
+import pytest
+import torch
+
+from exo_train import data as D
+from exo_train.metrics import circ_err, g_to_phase, phase_rmse_pct
+from exo_train.models import ARCHS, EMBEDDINGS, PRESETS, Pretrainer, build, preset
+from exo_train.train import Schedule, lr_scale_warmup
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+@pytest.mark.parametrize("arch", sorted(ARCHS))
+def test_shapes_every_preset_and_arch(name, arch):
+    if name == "paper" and arch != "tctst":
+        pytest.skip("paper-size baselines are exercised by the benchmark")
+    cfg = preset(name, arch=arch, n_channels=21, window=100, terrain_head=arch == "tctst")
+    m = build(cfg).eval()
+    out = m(torch.randn(2, 21, 100))
+    g = out[0] if isinstance(out, tuple) else out
+    assert g.shape == (2, 3)
+    if arch == "tctst":
+        assert out[1].shape == (2, 6)
+
+
+@pytest.mark.parametrize("emb", sorted(EMBEDDINGS))
+def test_tctst_embeddings_map_each_channel_to_a_token(emb):
+    cfg = preset("tiny", embedding=emb, n_channels=10, window=50)
+    m = build(cfg).eval()
+    tokens = m.backbone(torch.randn(3, 10, 50))
+    assert tokens.shape == (3, 13, cfg.emb_dim)  # 10 sensors + 3 phase-state channels
+
+
+def test_paper_preset_is_the_papers_size():
+    c = preset("paper")
+    assert (c.emb_dim, c.n_heads, c.n_layers, c.latent_dim, c.mlp_ratio) == (384, 8, 8, 128, 4.0)
+    e = preset("edge")
+    assert (e.emb_dim, e.n_heads, e.n_layers) == (96, 4, 4)
+
+
+@pytest.mark.parametrize("ratio", [0.1, 0.3, 0.5])
+def test_channel_mask_masks_exactly_round_c_times_ratio_whole_channels(ratio):
+    p = Pretrainer(preset("tiny", n_channels=21, window=40), mask_ratio=ratio)
+    m = p.make_mask(64, generator=torch.Generator().manual_seed(0))
+    per_channel = m.any(dim=2)
+    assert (per_channel.sum(dim=1) == round(24 * ratio)).all()
+    assert (m.all(dim=2) == per_channel).all()  # whole channels
+    # The three G channels (indices 21..23) are maskable too.
+    assert per_channel[:, 21:].any()
+
+
+def test_reconstruction_loss_only_on_masked_channels():
+    torch.manual_seed(0)
+    p = Pretrainer(preset("tiny", n_channels=6, window=40), mask_ratio=0.34).eval()
+    x, g = torch.randn(4, 6, 40), torch.randn(4, 3, 40)
+    mask = p.make_mask(4, generator=torch.Generator().manual_seed(1))
+    loss, rec = p(x, g, mask)
+    z = p.backbone.tokens_input(x, g)
+    expected = (((rec - z) ** 2) * mask).sum() / mask.sum()
+    assert torch.allclose(loss, expected)
+    # The masked channels reach the network as zeros: their values do not change the output.
+    x2, g2 = x.clone(), g.clone()
+    m_sens, m_g = mask[:, :6, 0], mask[:, 6:, 0]
+    x2[m_sens] += 5.0
+    g2[m_g] += 5.0
+    with torch.no_grad():
+        _, rec2 = p(x2, g2, mask)
+    assert torch.allclose(rec, rec2, atol=1e-6)
+
+
+def test_2d_masking_and_feature_target_run():
+    p = Pretrainer(preset("tiny", n_channels=6, window=40), masking="2d", target="feature", decoder=False)
+    loss, _ = p(torch.randn(2, 6, 40), torch.randn(2, 3, 40))
+    assert torch.isfinite(loss)
+    m = p.make_mask(200, generator=torch.Generator().manual_seed(0))
+    assert abs(float(m.float().mean()) - 0.3) < 0.02
+
+
+def test_circular_error_hand_cases():
+    assert circ_err(0.99, 0.01) == pytest.approx(-0.02)
+    assert circ_err(0.01, 0.99) == pytest.approx(0.02)
+    assert phase_rmse_pct([0.99], [0.01]) == pytest.approx(2.0)
+    assert phase_rmse_pct([0.5], [0.0]) == pytest.approx(50.0)
+    assert phase_rmse_pct([0.25, 0.75], [0.25, 0.75]) == 0.0
+
+
+def test_g_to_phase_normalises_the_pair():
+    phi = np.array([0.0, 0.25, 0.6, 0.99])
+    g = np.stack([3 * np.cos(2 * np.pi * phi), 3 * np.sin(2 * np.pi * phi), np.ones(4)], axis=1)
+    est, rate = g_to_phase(g)
+    np.testing.assert_allclose(circ_err(est, phi), 0, atol=1e-12)
+    np.testing.assert_allclose(rate, 1)
+
+
+def test_phase_state_units():
+    g = D.phase_state(np.array([0.25], np.float32), np.array([1 / 115], np.float32))
+    np.testing.assert_allclose(g[:, 0], [0, 1, 100 / 115], atol=1e-6)
+
+
+def test_schedule_warmup_plateau_and_floor():
+    assert lr_scale_warmup(0, 20) == pytest.approx(0.2)
+    assert lr_scale_warmup(10, 20) == pytest.approx(0.6)
+    assert lr_scale_warmup(20, 20) == 1.0
+    s = Schedule(warmup=2, plateau=2, patience=100)
+    s.step(0, 1.0)
+    for e in range(1, 40):
+        s.step(e, 2.0)
+    assert s.decay == pytest.approx(0.1)  # halved repeatedly, floored at 0.1
+    s = Schedule(warmup=0, plateau=10, patience=3)
+    assert not s.step(0, 1.0)
+    assert not s.step(1, 1.5) and not s.step(2, 1.5)
+    assert s.step(3, 1.5)  # early stop after `patience` epochs without improvement
+
+
+def test_subject_splits_are_disjoint_and_cover():
+    subs = [f"S{i}" for i in range(10)]
+    folds = D.cv_folds(subs, 5)
+    tested = []
+    for tr, va, te in folds:
+        assert (len(tr), len(va), len(te)) == (7, 1, 2)
+        assert not (set(tr) & set(va) or set(tr) & set(te) or set(va) & set(te))
+        tested += te
+    assert sorted(tested) == subs
+    folds = D.cv_folds([f"AB{i}" for i in range(8)], 4)
+    assert all((len(tr), len(va), len(te)) == (5, 1, 2) for tr, va, te in folds)

@@ -1,0 +1,93 @@
+"""A `ci`-budget fit on simulated data learns; normalisation comes from the training subjects
+only; the export matches torch in onnxruntime and tract; pre-training feeds fine-tuning."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from exo_train import data as D
+from exo_train.export import export_run
+from exo_train.train import RunConfig, load_checkpoint, run
+
+
+@pytest.fixture(scope="module")
+def fitted(sim_hipexo, tmp_path_factory):
+    out = tmp_path_factory.mktemp("fit")
+    cfg = RunConfig(data=[str(sim_hipexo)], out=str(out), budget="ci", window=50, terrain_head=True,
+                    train_subjects=["SIM001", "SIM002", "SIM003", "SIM004"], val_subjects=["SIM005"],
+                    test_subjects=["SIM006"], progress=False)
+    return out, run(cfg)
+
+
+def test_ci_fit_validation_loss_falls(fitted):
+    out, metrics = fitted
+    hist = json.loads((out / "history.json").read_text())
+    assert len(hist) >= 2
+    assert min(h["val_loss"] for h in hist[1:]) < hist[0]["val_loss"]
+    assert metrics["val"]["phase_rmse_pct"] < 28.0  # uniform guessing gives 28.9 %
+    assert (out / "curves.png").stat().st_size > 1000
+    assert set(metrics["test_by_subject"]) == {"SIM006"}
+
+
+def test_normalisation_is_fitted_on_training_subjects_only(fitted, sim_hipexo):
+    out, _ = fitted
+    ck = load_checkpoint(out / "ckpt" / "best.pt")
+    assert ck["norm"]["fitted_on"] == ["SIM001", "SIM002", "SIM003", "SIM004"]
+    ds = D.load([sim_hipexo])
+    mean, std = D.norm_stats(ds.select(["SIM001", "SIM002", "SIM003", "SIM004"]))
+    np.testing.assert_allclose(ck["norm"]["mean"], mean, rtol=1e-6)
+    np.testing.assert_allclose(ck["model"]["backbone.norm.std"].numpy(), std, rtol=1e-6)
+    all_mean, _ = D.norm_stats(ds)
+    assert not np.allclose(all_mean, mean)
+
+
+def test_export_parity_and_manifest(fitted, tmp_path):
+    out, _ = fitted
+    man = export_run(out, tmp_path / "model")
+    par = man["training_data"]["export_parity"]
+    assert par["onnxruntime_max_abs_err"] <= 1e-4 and par["tract_max_abs_err"] <= 1e-4
+    onnx_bytes = (tmp_path / "model" / "model.onnx").read_bytes()
+    import hashlib
+
+    assert man["onnx_sha256"] == hashlib.sha256(onnx_bytes).hexdigest()
+    assert man["inputs"] == [{"name": "imu", "shape": [1, 10, 50], "dtype": "float32"}]
+    assert [o["name"] for o in man["outputs"]] == ["g", "terrain"]
+    assert man["terrain_classes"] == ["LW", "SA", "SD", "SLA", "SLD", "ST"]
+    assert man["phase_rate_unit"] == "pct_per_sample" and man["sample_rate_hz"] == 100.0
+    import onnx
+
+    m = onnx.load_from_string(onnx_bytes)
+    assert m.functions == [] or len(m.functions) == 0
+    assert max(o.version for o in m.opset_import if o.domain in ("", "ai.onnx")) == 18
+
+
+def test_pretrain_then_finetune_loads_the_backbone(sim_hipexo, tmp_path):
+    pre = tmp_path / "pre"
+    common = dict(data=[str(sim_hipexo)], budget="ci", window=50, epochs=2, progress=False,
+                  train_subjects=["SIM001", "SIM002", "SIM003", "SIM004"], val_subjects=["SIM005"])
+    m = run(RunConfig(out=str(pre), mode="pretrain", **common))
+    assert m["mode"] == "pretrain" and np.isfinite(m["best_val_loss"])
+    ft = tmp_path / "ft"
+    run(RunConfig(out=str(ft), pretrain=str(pre), epochs=1, **{k: v for k, v in common.items() if k != "epochs"}))
+    a = load_checkpoint(pre / "ckpt" / "best.pt")["model"]
+    # The fine-tuned model started from the pre-trained encoder (weights moved, but far less
+    # than the distance to a fresh initialisation).
+    b = load_checkpoint(ft / "ckpt" / "best.pt")["model"]
+    k = "backbone.encoder.layers.0.linear1.weight"
+    assert a[k].shape == b[k].shape
+    torch.manual_seed(123)
+    fresh = torch.nn.Linear(a[k].shape[1], a[k].shape[0]).weight.detach()
+    assert float((a[k] - b[k]).norm()) < float((fresh - b[k]).norm())
+
+
+def test_resuming_a_finished_run_does_not_retrain(fitted):
+    out, metrics = fitted
+    cfg = json.loads((out / "config.json").read_text())["run"]
+    again = run(RunConfig(**{**cfg, "progress": False}))
+    assert again["epochs"] == metrics["epochs"]
+
+
+def test_unknown_subject_is_a_clear_error(sim_hipexo, tmp_path):
+    with pytest.raises(D.DataError, match="not in the data"):
+        run(RunConfig(data=[str(sim_hipexo)], out=str(tmp_path / "x"), train_subjects=["NOPE"], progress=False))
