@@ -141,7 +141,8 @@ impl SampleChecker {
     pub fn check(&mut self, t: f64, x: &[f32]) -> Option<SampleFault> {
         let mut fault = None;
         if let Some(lt) = self.last_t {
-            if !(t > lt) || t - lt > self.cfg.gap_periods * self.period {
+            let forward = t > lt;
+            if !forward || t - lt > self.cfg.gap_periods * self.period {
                 fault = Some(SampleFault::Gap);
             }
         }

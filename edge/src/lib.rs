@@ -1,6 +1,7 @@
 //! The agent on each exoskeleton.
 //!
 //! * [`checks`]: validation of every input sample and every model output.
+//! * [`core`]: one tick of the real-time loop: checks, window, model, fallback, events, planner.
 //! * [`window`]: the model's ring window of the last L samples (no allocation per push).
 //! * [`tbe`]: time-based phase estimation from a causal peak detector (the fallback) and the
 //!   paper's gait-event rule.
@@ -11,6 +12,7 @@
 #![warn(missing_docs)]
 
 pub mod checks;
+pub mod core;
 pub mod metrics;
 pub mod model;
 pub mod tbe;

@@ -71,6 +71,22 @@ enum Cmd {
         #[arg(long)]
         check: bool,
     },
+    /// Time the full tick (window update + inference + post-processing) of a model on one core.
+    Bench {
+        /// An ONNX file with one float input [1, C, L] and a first output of 3 values, or a
+        /// folder with model.onnx + manifest.json.
+        #[arg(long)]
+        model: PathBuf,
+        /// Timed ticks.
+        #[arg(long, default_value_t = 2000)]
+        iters: usize,
+        /// Untimed ticks first.
+        #[arg(long, default_value_t = 200)]
+        warmup: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// The demo on the embedded default: simulated wearers through the real-time loop.
     Demo {
         /// Output folder (summary.json, report.md).
@@ -88,6 +104,13 @@ enum Cmd {
         /// Seed.
         #[arg(long, default_value_t = 42)]
         seed: u64,
+        /// Model folder (manifest.json + model.onnx); default: the committed base model
+        /// `edge/models/base-hipexo10` when present.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Time-based estimation only, no model.
+        #[arg(long, conflicts_with = "model")]
+        no_model: bool,
     },
 }
 
@@ -207,6 +230,37 @@ fn sim_report(real: PathBuf, out: PathBuf, minutes: f64, seed: u64, check: bool)
     pb.finish();
     let ss = realism::terrain_stats(&sim);
     let (figs, pass) = realism::compare(&rs, &ss);
+    // The figures the gt-hipexo README publishes (left leg, 8 subjects, strides wholly on one
+    // terrain): strides, stride s, stride CV within a trial, hip range °, oracle TBE RMSE %.
+    const README: [(&str, [f64; 5]); 5] = [
+        ("LW", [1993.0, 1.153, 0.046, 45.8, 5.13]),
+        ("SLA", [258.0, 1.200, 0.027, 64.4, 4.51]),
+        ("SLD", [269.0, 1.095, 0.040, 28.4, 7.39]),
+        ("SA", [128.0, 1.180, 0.059, 60.8, 5.56]),
+        ("SD", [122.0, 1.002, 0.209, 28.0, 15.60]),
+    ];
+    let mut readme_tbl = String::from(
+        "| terrain | strides | stride s | stride CV | hip range ° | oracle TBE RMSE % |\n|---|---|---|---|---|---|\n",
+    );
+    let mut readme_ok = true;
+    for (code, vals) in README {
+        let t = exo_schemas::Terrain::from_code(code)?;
+        let st = ss.get(&t).cloned().unwrap_or_default();
+        let sims = [
+            st.strides as f64,
+            st.stride_s,
+            st.stride_cv,
+            st.hip_range_deg,
+            st.oracle_tbe_rmse_pct,
+        ];
+        readme_tbl += &format!("| {code} |");
+        for (r, v) in vals.iter().zip(sims) {
+            let ratio = v / r;
+            readme_ok &= (ratio - 1.0).abs() <= realism::TOLERANCE + 1e-9;
+            readme_tbl += &format!(" {v:.3} / {r} ({ratio:.2}) |");
+        }
+        readme_tbl += "\n";
+    }
     let off: Vec<String> = figs
         .iter()
         .filter(|f| !f.ok)
@@ -227,11 +281,14 @@ pelvis vertical acceleration (`pelvis_acc_y`, per-stride mean removed) RMS and i
 frequency. The acceptance: the first five figures within ±35 % of the real ones and stair \
 descent the clearly worst oracle time-based error (> 1.5 × every other terrain).\n\n\
 {table}\n\
-**Acceptance: {verdict}.**{offs}\n",
+**Acceptance: {verdict}.**{offs}\n\n## Against the figures the dataset README publishes\n\nThe real-data column above is computed by this command's own stride segmentation; the \
+dataset's README publishes slightly different counts from its own. Simulated / published \
+(ratio):\n\n{readme_tbl}\nAll within ±35 % of the published figures: {readme_verdict}.\n",
         real = real.display(),
         out = out.display(),
         table = realism::markdown_table(&figs),
         verdict = if pass { "holds" } else { "does not hold" },
+        readme_verdict = if readme_ok { "yes" } else { "no" },
         offs = if off.is_empty() {
             String::from(" Every figure, gated or reported, is within ±35 %.")
         } else {
@@ -332,14 +389,33 @@ fn main() -> Result<()> {
             seed,
             check,
         } => sim_report(real, out, minutes, seed, check),
+        Cmd::Bench {
+            model,
+            iters,
+            warmup,
+            json,
+        } => cli::bench::run(&model, iters, warmup, json),
         Cmd::Demo {
             out,
             wearers,
             minutes,
             speed,
             seed,
+            model,
+            no_model,
         } => {
-            if wearers == 0 || !(minutes > 0.0) || !(speed > 0.0) {
+            let default_model =
+                PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/base-hipexo10");
+            let model = match (model, no_model) {
+                (_, true) => None,
+                (Some(m), _) => Some(m),
+                (None, false) => default_model
+                    .join("manifest.json")
+                    .exists()
+                    .then_some(default_model),
+            };
+            let positive = |x: f64| x.is_finite() && x > 0.0;
+            if wearers == 0 || !positive(minutes) || !positive(speed) {
                 bail!("--wearers, --minutes and --speed must be positive");
             }
             let cfg = cli::demo::DemoConfig {
@@ -348,6 +424,7 @@ fn main() -> Result<()> {
                 seed,
                 speed,
                 out: out.clone(),
+                model,
             };
             let s = cli::demo::run_demo(&cfg, |m| eprintln!("[demo] {m}"))?;
             println!("{}", cli::demo::report_markdown(&s));

@@ -139,6 +139,70 @@ impl PhaseModel {
         Ok(m)
     }
 
+    /// Loads a bare ONNX file without a manifest (benchmarks): the input shape must be fixed
+    /// `[1, C, L]` in the graph; the manifest is synthesised from the graph (layout
+    /// `unknown`, never signed, never deployable).
+    pub fn load_bare(onnx: &[u8]) -> Result<PhaseModel, ModelError> {
+        let mut reader = onnx;
+        let model = tract_onnx::onnx()
+            .model_for_read(&mut reader)
+            .map_err(tract_err)?;
+        let fact = model.input_fact(0).map_err(tract_err)?;
+        let shape = fact
+            .shape
+            .as_concrete_finite()
+            .map_err(tract_err)?
+            .ok_or_else(|| ModelError::Contract("input shape is not fixed".into()))?;
+        let (c, l) = match shape.as_slice() {
+            [1, c, l] => (*c, *l),
+            s => {
+                return Err(ModelError::Contract(format!(
+                    "input shape {s:?}, expected [1, C, L]"
+                )))
+            }
+        };
+        let n_out = model.output_outlets().map_err(tract_err)?.len();
+        let spec = |name: &str, shape: Vec<usize>| exo_schemas::messages::TensorSpec {
+            name: name.into(),
+            shape,
+            dtype: "float32".into(),
+        };
+        let mut outputs = vec![spec("g", vec![1, 3])];
+        if n_out > 1 {
+            outputs.push(spec("terrain", vec![1, Terrain::ALL.len()]));
+        }
+        let manifest = ModelManifest {
+            id: "bare".into(),
+            version: 0,
+            parent_version: None,
+            architecture: "unknown".into(),
+            layout: "unknown".into(),
+            sample_rate_hz: 100.0,
+            window: l,
+            inputs: vec![spec("imu", vec![1, c, l])],
+            outputs,
+            phase_rate_unit: "pct_per_sample".into(),
+            terrain_classes: if n_out > 1 {
+                Terrain::ALL.to_vec()
+            } else {
+                vec![]
+            },
+            normalisation: exo_schemas::messages::Normalisation {
+                mode: "unknown".into(),
+                fitted_on: vec![],
+                mean: vec![],
+                std: vec![],
+            },
+            onnx_sha256: exo_schemas::signing::sha256_hex(onnx),
+            training_data: Default::default(),
+            metrics: Default::default(),
+            created_at: String::new(),
+            key_id: String::new(),
+            signature: None,
+        };
+        PhaseModel::load(&manifest, onnx)
+    }
+
     /// The manifest the model was loaded with.
     pub fn manifest(&self) -> &ModelManifest {
         &self.manifest

@@ -82,10 +82,12 @@ impl PhaseBins {
 }
 
 /// Templates of `channel` (a joint angle in rad) per terrain from labelled recordings, over
-/// stable (non-transition) walking samples. Terrains with too few samples are left out.
+/// stable (non-transition) walking samples, against the reference leg's phase or, with
+/// `other_leg`, the other leg's. Terrains with too few samples are left out.
 pub fn templates_from_recordings(
     recs: &[Recording],
     channel: usize,
+    other_leg: bool,
     joint: &str,
     user: &str,
 ) -> BTreeMap<Terrain, TrajectoryTemplate> {
@@ -93,13 +95,18 @@ pub fn templates_from_recordings(
     for r in recs {
         let l = &r.labels;
         for i in 0..r.len() {
-            if l.terrain[i] == Terrain::ST || l.transition[i] || !(l.phase_rate[i] > 0.0) {
+            let walking = l.phase_rate[i] > 0.0;
+            if l.terrain[i] == Terrain::ST || l.transition[i] || !walking {
                 continue;
             }
-            bins.entry(l.terrain[i]).or_default().add(
-                l.phase[i] as f64,
-                (r.channels[channel][i] as f64).to_degrees(),
-            );
+            let phi = if other_leg {
+                l.phase_other[i]
+            } else {
+                l.phase[i]
+            };
+            bins.entry(l.terrain[i])
+                .or_default()
+                .add(phi as f64, (r.channels[channel][i] as f64).to_degrees());
         }
     }
     let mut out = BTreeMap::new();

@@ -55,14 +55,14 @@ fn tract_reproduces_torch_outputs() {
         let out = m.infer(&w).unwrap();
         let want = &parity["outputs"][k];
         for j in 0..3 {
-            let g = want[0][0][j].as_f64().unwrap();
+            let g = want[0][j].as_f64().unwrap();
             assert!(
                 (out.g[j] as f64 - g).abs() <= tol,
                 "window {k} g[{j}]: tract {} torch {g}",
                 out.g[j]
             );
         }
-        let probs = want[1][0].as_array().unwrap();
+        let probs = want[1].as_array().unwrap();
         let best = probs
             .iter()
             .enumerate()

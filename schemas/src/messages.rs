@@ -364,7 +364,7 @@ pub struct GaitEvent {
     /// Which leg.
     pub leg: Leg,
     /// Event kind.
-    pub kind: GaitEventKind,
+    pub event: GaitEventKind,
     /// Duration of the stride this event closes, in seconds (0 for the first).
     pub stride_s: f32,
     /// Terrain of the template activated at this event.

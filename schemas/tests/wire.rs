@@ -109,7 +109,7 @@ fn gait_event() -> impl Strategy<Value = GaitEvent> {
             session: "s1".into(),
             t_s,
             leg: if left { Leg::Left } else { Leg::Right },
-            kind: if hs {
+            event: if hs {
                 GaitEventKind::HeelStrike
             } else {
                 GaitEventKind::ToeOff
@@ -294,7 +294,7 @@ fn golden_bytes() {
         session: "s1".into(),
         t_s: 5.0,
         leg: Leg::Left,
-        kind: GaitEventKind::HeelStrike,
+        event: GaitEventKind::HeelStrike,
         stride_s: 1.125,
         terrain: Some(Terrain::LW),
         model_version: 3,

@@ -44,7 +44,7 @@ BUDGETS = {
     # A few minutes on 2 cores with the tiny model (tests, CI).
     "ci": Budget("tiny", 4, 128, 5, 20, 5, 6_000, 3_000, 1, 2, 3, 2),
     # The edge preset, subsampled windows and fewer epochs: one fold well under an hour on 2 cores.
-    "cpu": Budget("edge", 12, 256, 2, 10, 1, 40_000, 20_000, 2, 3, 5, 4),
+    "cpu": Budget("edge", 10, 256, 2, 10, 1, 20_000, 8_000, 2, 3, 4, 3),
     # The paper's schedule (Section III-B): batch 1024, 100 epochs, warm-up 20, plateau 10,
     # patience 20 (10 for pre-training).
     "paper": Budget("paper", 100, 1024, 1, 10, 1, None, None, 20, 10, 20, 10),

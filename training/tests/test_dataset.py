@@ -38,6 +38,9 @@ def test_pyarrow_reads_hive_partitions(simulated):
     names = table.column_names
     assert names[0] == "t_s"
     assert names[1:11] == HIPEXO10
+    from exo_train.data import LAYOUTS
+
+    assert LAYOUTS["hipexo10"] == HIPEXO10  # the training package's copy of the layout
     for c in LABELS + ["subject", "session"]:
         assert c in names
     assert set(table.column("subject").to_pylist()) == {"SIM001", "SIM002"}

@@ -27,6 +27,9 @@ def test_imu_batch_decodes_with_pyarrow():
     assert meta["exo.device"] == "exo-001"
     assert int(meta["exo.seq"]) == 42
     assert table.column_names == ["t_s"] + PAPER21
+    from exo_train.data import LAYOUTS
+
+    assert LAYOUTS["paper21"] == PAPER21
     assert table.schema.field("t_s").type == pa.float64()
     assert all(table.schema.field(c).type == pa.float32() for c in PAPER21)
     assert table.num_rows == 10

@@ -20,6 +20,7 @@
 //!   open-source dataset of lower limb biomechanics in multiple conditions of stairs, ramps,
 //!   and level-ground ambulation and transitions", *J. Biomech.* 119 (2021) 110320: more hip
 //!   flexion at contact and a larger excursion uphill, a smaller one downhill.
+//!
 //! Trunk/pelvis lean follows the same sources: forward lean uphill and on stairs up, near
 //! upright on the way down. The mean lean per terrain is the back-pack IMU's forward tilt in
 //! the `gt-hipexo` recordings (mean `pelvis_acc_x` / g: LW ≈ 6°, ramps up ≈ 9°, stairs up

@@ -393,7 +393,9 @@ pub fn read_mapped(
             let t = scaled(tc)?;
             let t0 = t[0];
             let t: Vec<f64> = t.iter().map(|x| x - t0).collect();
-            if let Some(i) = (1..n).find(|&i| !(t[i] > t[i - 1])) {
+            if let Some(i) =
+                (1..n).find(|&i| t[i].partial_cmp(&t[i - 1]) != Some(std::cmp::Ordering::Greater))
+            {
                 return Err(fmt(format!(
                     "time column `{}` not strictly increasing at row {}",
                     tc.column,

@@ -134,9 +134,9 @@ pub fn terrain_stats(recs: &[Recording]) -> BTreeMap<Terrain, TerrainStats> {
             acc.ranges.push(((mx - mn) as f64).to_degrees());
             if k > 0 {
                 let prev = (hs[k] - hs[k - 1]) as f64;
-                for i in a..b {
+                for (i, p) in ph.iter().enumerate().take(b).skip(a) {
                     let est = ((i - a) as f64 / prev).min(1.0);
-                    let e = circ_diff(est, ph[i] as f64);
+                    let e = circ_diff(est, *p as f64);
                     acc.se += e * e;
                     acc.se_n += 1;
                 }

@@ -343,10 +343,15 @@ fn mapped_import_names_the_mis_scaled_channel() {
     let csv = lab_csv(tmp.path(), &rec, 9.80665);
     let map = tmp.path().join("map.json5");
     std::fs::write(&map, MAPPING.replace("scale: 9.80665", "scale: 1")).unwrap();
-    let err =
-        exo_sim::generic::import_mapped(&[csv.clone()], &map, "P01", &tmp.path().join("a"), |_| {})
-            .unwrap_err()
-            .to_string();
+    let err = exo_sim::generic::import_mapped(
+        std::slice::from_ref(&csv),
+        &map,
+        "P01",
+        &tmp.path().join("a"),
+        |_| {},
+    )
+    .unwrap_err()
+    .to_string();
     assert!(
         err.contains("accelerometer `pelvis`") && err.contains("looks like g"),
         "{err}"
@@ -357,10 +362,15 @@ fn mapped_import_names_the_mis_scaled_channel() {
         MAPPING.replace("pelvis_gyro_z: { column: \"gz\" },", ""),
     )
     .unwrap();
-    let err =
-        exo_sim::generic::import_mapped(&[csv.clone()], &map, "P01", &tmp.path().join("b"), |_| {})
-            .unwrap_err()
-            .to_string();
+    let err = exo_sim::generic::import_mapped(
+        std::slice::from_ref(&csv),
+        &map,
+        "P01",
+        &tmp.path().join("b"),
+        |_| {},
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("not mapped: pelvis_gyro_z"), "{err}");
     // A missing column is named.
     std::fs::write(&map, MAPPING.replace("\"gx\"", "\"gyro_x\"")).unwrap();

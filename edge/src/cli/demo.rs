@@ -7,11 +7,13 @@
 //! hip angle θ(φ_{n+1}) from the fleet template. The fleet templates and the detector's event
 //! phase come from a separate simulated population, never from the wearer.
 
+use exo_edge::core::{CoreConfig, LoopCore, TemplateSet};
 use exo_edge::metrics::{match_events, percentile, phase_rmse_pct, EventMatch};
-use exo_edge::tbe::{calibrate_event_phase, GaitEventRule, TimeBased};
+use exo_edge::model::PhaseModel;
+use exo_edge::tbe::calibrate_event_phase;
 use exo_edge::template::templates_from_recordings;
-use exo_edge::window::RingWindow;
-use exo_schemas::{Terrain, TrajectoryTemplate};
+use exo_schemas::messages::JsonMessage;
+use exo_schemas::{ModelManifest, PhaseFlags, Terrain, TrajectoryTemplate};
 use exo_sim::sim::Recording;
 use exo_sim::{simulate_subject, SimConfig};
 use std::collections::BTreeMap;
@@ -31,6 +33,8 @@ pub struct DemoConfig {
     pub speed: f64,
     /// Output folder.
     pub out: PathBuf,
+    /// Model folder (`manifest.json` + `model.onnx`); none: time-based estimation only.
+    pub model: Option<PathBuf>,
 }
 
 /// Figures of one wearer.
@@ -46,8 +50,12 @@ pub struct WearerResult {
     pub phase_rmse_stable_pct: f64,
     /// The same on transition strides only.
     pub phase_rmse_transition_pct: f64,
-    /// Fraction of walking samples with a valid estimate.
+    /// Fraction of walking samples with an estimate.
     pub coverage: f64,
+    /// Fraction of ticks estimated by the model (the rest by the time-based fallback).
+    pub model_fraction: f64,
+    /// Phase RMSE of the time-based estimator alone on the same walk, %.
+    pub fallback_phase_rmse_pct: f64,
     /// Heel strikes from the gait-event rule against the true ones (±100 ms).
     pub events: EventMatch,
     /// Planned hip angle θ(φ̂_{n+1}) from the fleet template vs the measured angle, level
@@ -126,7 +134,7 @@ impl FleetPrior {
     /// Builds the prior from `subjects` simulated subjects of `minutes` each.
     pub fn simulate(seed: u64, subjects: usize, minutes: f64) -> anyhow::Result<FleetPrior> {
         let recs = simulate(seed ^ 0xF1EE7, 0..subjects, minutes)?;
-        let templates = templates_from_recordings(&recs, 0, "hip_l", "fleet");
+        let templates = templates_from_recordings(&recs, 0, false, "hip_l", "fleet");
         let (mut t, mut a, mut p, mut w) = (vec![], vec![], vec![], vec![]);
         for r in &recs {
             let off = t.last().copied().unwrap_or(0.0) + 10.0;
@@ -142,57 +150,76 @@ impl FleetPrior {
     }
 }
 
-/// Runs one wearer's recording through the loop on its own OS thread.
-pub fn run_wearer(rec: &Recording, prior: &FleetPrior, speed: f64) -> WearerResult {
+/// Loads a model folder (`manifest.json` + `model.onnx`).
+pub fn load_model_dir(dir: &std::path::Path) -> anyhow::Result<PhaseModel> {
+    use anyhow::Context;
+    let man = std::fs::read(dir.join("manifest.json"))
+        .with_context(|| format!("reading {}/manifest.json", dir.display()))?;
+    let man =
+        ModelManifest::decode(&man).with_context(|| format!("{}/manifest.json", dir.display()))?;
+    let onnx = std::fs::read(dir.join("model.onnx"))
+        .with_context(|| format!("reading {}/model.onnx", dir.display()))?;
+    PhaseModel::load(&man, &onnx).with_context(|| format!("loading {}", dir.display()))
+}
+
+/// Runs one wearer's recording through a [`LoopCore`] on the calling thread, paced at
+/// `speed` × real time (`None`: as fast as possible).
+pub fn run_wearer(
+    rec: &Recording,
+    prior: &FleetPrior,
+    model: Option<PhaseModel>,
+    speed: Option<f64>,
+) -> WearerResult {
     let n = rec.len();
-    let c = rec.channels.len();
     let dt = 1.0 / rec.rate_hz;
-    let lw = prior.templates.get(&Terrain::LW).cloned();
+    let layout = exo_schemas::layout(rec.layout).expect("simulated layout");
+    let mut templates = TemplateSet::default();
+    for t in prior.templates.values() {
+        templates.set(0, t.clone());
+    }
+    let cfg = CoreConfig {
+        fallback_event_phase: prior.event_phase,
+        ..Default::default()
+    };
     // Everything the loop writes is allocated here, before the first tick.
-    let mut window = RingWindow::new(c, WINDOW);
-    let mut sample = vec![0f32; c];
-    let mut tbe = TimeBased::new(prior.event_phase);
-    let mut rule = GaitEventRule::new(0.5);
+    let mut core = LoopCore::new(layout, rec.rate_hz, WINDOW, cfg, model, templates);
+    let mut sample = vec![0f32; rec.channels.len()];
     let mut est_phase = vec![f64::NAN; n];
     let mut planned = vec![f64::NAN; n];
     let mut events = Vec::with_capacity(n / 50 + 1);
     let mut ticks = Vec::with_capacity(n);
     let (mut misses, mut late) = (0usize, 0usize);
     let start = Instant::now();
-    let period = Duration::from_secs_f64(dt / speed.max(1e-3));
+    let period = speed.map(|s| Duration::from_secs_f64(dt / s.max(1e-3)));
     for i in 0..n {
-        let due = start + period * i as u32;
-        let now = Instant::now();
-        if due > now {
-            std::thread::sleep(due - now);
-        } else if now - due > period {
-            late += 1;
+        if let Some(period) = period {
+            let due = start + period * i as u32;
+            let now = Instant::now();
+            if due > now {
+                std::thread::sleep(due - now);
+            } else if now - due > period {
+                late += 1;
+            }
         }
         let t0 = Instant::now();
         for (j, ch) in rec.channels.iter().enumerate() {
             sample[j] = ch[i];
         }
-        window.push(&sample);
-        let t = rec.t_s[i];
-        tbe.push(t, sample[0] as f64);
-        let e = tbe.estimate(t);
-        if e.valid {
-            est_phase[i] = e.phase;
-            if rule.push(t, e.phase) {
-                events.push(t);
-            }
-            if let Some(tpl) = &lw {
-                planned[i] = tpl.angle_at(e.phase + e.rate_hz * dt);
-            }
-        } else {
-            rule.reset();
-        }
+        let tick = core.tick(rec.t_s[i], &sample);
         let took = t0.elapsed();
+        if !tick.flags.has(PhaseFlags::WARMUP) && !tick.standing {
+            est_phase[i] = tick.phase;
+        }
+        planned[i] = tick.target_deg[0];
+        if tick.heel_strike {
+            events.push(tick.t_s);
+        }
         if took > Duration::from_millis(10) {
             misses += 1;
         }
         ticks.push(took.as_secs_f64() * 1e6);
     }
+    let counters = core.counters();
     let l = &rec.labels;
     let walking = |i: usize| l.terrain[i] != Terrain::ST && l.phase_rate[i] > 0.0;
     let pairs = |f: &dyn Fn(usize) -> bool| {
@@ -222,7 +249,7 @@ pub fn run_wearer(rec: &Recording, prior: &FleetPrior, speed: f64) -> WearerResu
         .filter(|&i| lw_stable(i + 1) && planned[i].is_finite())
         .map(|i| planned[i] - (rec.channels[0][i + 1] as f64).to_degrees())
         .collect());
-    let traj_oracle = match &lw {
+    let traj_oracle = match prior.templates.get(&Terrain::LW) {
         Some(tpl) => rms((0..n)
             .filter(|&i| lw_stable(i))
             .map(|i| tpl.angle_at(l.phase[i] as f64) - (rec.channels[0][i] as f64).to_degrees())
@@ -236,6 +263,7 @@ pub fn run_wearer(rec: &Recording, prior: &FleetPrior, speed: f64) -> WearerResu
         phase_rmse_stable_pct: pairs(&|i| !l.transition[i]),
         phase_rmse_transition_pct: pairs(&|i| l.transition[i]),
         coverage: n_valid as f64 / n_walk as f64,
+        model_fraction: counters.model_ticks as f64 / counters.ticks.max(1) as f64,
         events: match_events(&truth, &events, 0.1),
         trajectory_rmse_fleet_deg: traj,
         trajectory_rmse_oracle_phase_deg: traj_oracle,
@@ -243,6 +271,7 @@ pub fn run_wearer(rec: &Recording, prior: &FleetPrior, speed: f64) -> WearerResu
         tick_p99_us: percentile(&mut ticks, 99.0),
         deadline_misses: misses,
         late_starts: late,
+        fallback_phase_rmse_pct: f64::NAN,
     }
 }
 
@@ -261,23 +290,41 @@ pub fn run_demo(cfg: &DemoConfig, mut progress: impl FnMut(&str)) -> anyhow::Res
         recs.len(),
         cfg.speed
     ));
-    let results: Vec<WearerResult> = std::thread::scope(|s| {
+    if let Some(m) = &cfg.model {
+        progress(&format!("model {}", m.display()));
+        load_model_dir(m)?; // fail early, before the threads start
+    }
+    let results: Vec<anyhow::Result<WearerResult>> = std::thread::scope(|s| {
         let hs: Vec<_> = recs
             .iter()
             .map(|r| {
                 let prior = &prior;
                 std::thread::Builder::new()
                     .name(format!("loop-{}", r.subject))
-                    .spawn_scoped(s, move || run_wearer(r, prior, cfg.speed))
+                    .spawn_scoped(s, move || -> anyhow::Result<WearerResult> {
+                        let model = cfg.model.as_deref().map(load_model_dir).transpose()?;
+                        let mut res = run_wearer(r, prior, model, Some(cfg.speed));
+                        // The same walk through the time-based fallback alone, unpaced.
+                        res.fallback_phase_rmse_pct =
+                            run_wearer(r, prior, None, None).phase_rmse_pct;
+                        Ok(res)
+                    })
                     .expect("spawn loop thread")
             })
             .collect();
         hs.into_iter()
-            .map(|h| h.join().expect("loop thread"))
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("loop thread panicked")))
+            })
             .collect()
     });
+    let results = results.into_iter().collect::<anyhow::Result<Vec<_>>>()?;
     let summary = DemoSummary {
-        estimator: "time-based (hip-angle peak detector, fleet-calibrated)".into(),
+        estimator: match &cfg.model {
+            Some(m) => format!("model {} (time-based fallback)", m.display()),
+            None => "time-based (hip-angle peak detector, fleet-calibrated)".into(),
+        },
         seed: cfg.seed,
         rate_hz: RATE_HZ,
         speed: cfg.speed,
@@ -306,15 +353,16 @@ pub fn report_markdown(s: &DemoSummary) -> String {
         s.seed,
         s.wall_s
     );
-    m += "| wearer | phase RMSE % (stable / transition) | coverage | heel strikes hit / true (extra) | event error median ms | trajectory RMSE fleet ° (oracle phase) | tick p50 / p99 µs | deadline misses |\n|---|---|---|---|---|---|---|---|\n";
+    m += "| wearer | phase RMSE % (stable / transition) | time-based alone % | model ticks | heel strikes hit / true (extra) | event error median ms | trajectory RMSE fleet ° (oracle phase) | tick p50 / p99 µs | deadline misses |\n|---|---|---|---|---|---|---|---|---|\n";
     for w in &s.wearers {
         m += &format!(
-            "| {} | {:.2} ({:.2} / {:.2}) | {:.1} % | {} / {} ({}) | {:.0} | {:.2} ({:.2}) | {:.1} / {:.1} | {} |\n",
+            "| {} | {:.2} ({:.2} / {:.2}) | {:.2} | {:.1} % | {} / {} ({}) | {:.0} | {:.2} ({:.2}) | {:.1} / {:.1} | {} |\n",
             w.wearer,
             w.phase_rmse_pct,
             w.phase_rmse_stable_pct,
             w.phase_rmse_transition_pct,
-            100.0 * w.coverage,
+            w.fallback_phase_rmse_pct,
+            100.0 * w.model_fraction,
             w.events.hits,
             w.events.truth,
             w.events.extra,

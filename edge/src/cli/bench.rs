@@ -1,0 +1,97 @@
+//! `exo-edge bench`: the full tick of [`LoopCore`] with a model, on the calling thread.
+
+use anyhow::{Context, Result};
+use exo_edge::core::{CoreConfig, LoopCore, TemplateSet};
+use exo_edge::metrics::percentile;
+use exo_edge::model::PhaseModel;
+use exo_schemas::{Channel, SensorLayout};
+use std::path::Path;
+use std::time::Instant;
+
+/// Runs the benchmark and prints the result.
+pub fn run(path: &Path, iters: usize, warmup: usize, json: bool) -> Result<()> {
+    let model = if path.is_dir() {
+        super::demo::load_model_dir(path)?
+    } else {
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        PhaseModel::load_bare(&bytes).with_context(|| format!("loading {}", path.display()))?
+    };
+    let (c, l) = (model.channels(), model.window());
+    let known = exo_schemas::layout(&model.manifest().layout).ok();
+    // Without a known layout, a synthetic one of C generic channels (no unit checks).
+    let generic;
+    let layout: &SensorLayout = match known {
+        Some(l) if l.n_channels() == c => l,
+        _ => {
+            generic = SensorLayout {
+                id: "bench",
+                channels: (0..c)
+                    .map(|i| Channel {
+                        name: format!("ch{i}"),
+                        unit: "1",
+                        description: String::new(),
+                    })
+                    .collect(),
+                sample_rate_hz: 100.0,
+                description: "benchmark",
+            };
+            &generic
+        }
+    };
+    let id = model.manifest().id.clone();
+    let mut core = LoopCore::new(
+        layout,
+        100.0,
+        l,
+        CoreConfig::default(),
+        Some(model),
+        TemplateSet::default(),
+    );
+    // Smooth synthetic signals (walking-like 1 Hz oscillations plus offsets) so the checks pass.
+    let mut x = vec![0f32; c];
+    let mut times = Vec::with_capacity(iters);
+    for i in 0..(l + warmup + iters) {
+        let t = i as f64 * 0.01;
+        for (j, v) in x.iter_mut().enumerate() {
+            *v = (0.3 * (std::f64::consts::TAU * (t + j as f64 * 0.07)).sin() + 0.01 * j as f64)
+                as f32;
+        }
+        let t0 = Instant::now();
+        let tick = core.tick(t, &x);
+        let dt = t0.elapsed();
+        std::hint::black_box(tick);
+        if i >= l + warmup {
+            times.push(dt.as_secs_f64() * 1e6);
+        }
+    }
+    let mut sorted = times.clone();
+    let p50 = percentile(&mut sorted, 50.0);
+    let p99 = percentile(&mut sorted, 99.0);
+    let max = times.iter().cloned().fold(0.0, f64::max);
+    let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
+    let out = serde_json::json!({
+        "model": path.display().to_string(),
+        "model_id": id,
+        "input": [1, c, l],
+        "iters": iters,
+        "p50_us": p50,
+        "p99_us": p99,
+        "max_us": max,
+        "mean_us": mean,
+        "engine": format!("tract-onnx {}", TRACT_VERSION),
+        "threads": 1,
+    });
+    if json {
+        println!("{out}");
+    } else {
+        println!(
+            "{}: input [1, {c}, {l}], {iters} ticks: p50 {p50:.1} µs, p99 {p99:.1} µs, max {max:.1} µs (tract {})",
+            path.display(),
+            TRACT_VERSION
+        );
+    }
+    Ok(())
+}
+
+/// The tract version this binary links (the workspace pins it).
+pub const TRACT_VERSION: &str = "0.23.10";

@@ -1,0 +1,389 @@
+//! The per-sample work of the real-time loop, without threads or I/O: checks, window, model,
+//! fallback, gait events and the trajectory planner. [`LoopCore::tick`] allocates nothing (the
+//! only allocations of a tick are tract's own intermediate tensors inside the model run).
+
+use crate::checks::{check_output, CheckConfig, SampleChecker, SampleFault};
+use crate::model::PhaseModel;
+use crate::tbe::{GaitEventRule, TimeBased};
+use crate::window::RingWindow;
+use exo_schemas::{PhaseFlags, SensorLayout, Terrain, TrajectoryTemplate};
+
+/// Settings of the loop core.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CoreConfig {
+    /// Input and output checks.
+    pub checks: CheckConfig,
+    /// Refractory period of the gait-event rule, s.
+    pub refractory_s: f64,
+    /// Phase of the time-based detector's event (the hip/thigh flexion peak) before the loop
+    /// has calibrated it against the model.
+    pub fallback_event_phase: f64,
+    /// Phase offset of the other leg, cycles.
+    pub other_leg_offset: f64,
+    /// Minimum terrain probability to switch templates.
+    pub terrain_min_p: f32,
+}
+
+impl Default for CoreConfig {
+    fn default() -> Self {
+        CoreConfig {
+            checks: CheckConfig::default(),
+            refractory_s: 0.5,
+            fallback_event_phase: 0.5,
+            other_leg_offset: 0.5,
+            terrain_min_p: 0.5,
+        }
+    }
+}
+
+/// The joints a layout drives and the channels that measure them.
+#[derive(Debug, Clone, Copy)]
+pub struct Joints {
+    /// Joint names (`hip_l`/`hip_r` or `thigh_l`/`thigh_r`), reference leg first.
+    pub names: [&'static str; 2],
+    /// Their angle channels in the layout.
+    pub channels: [usize; 2],
+}
+
+impl Joints {
+    /// The joints of a layout: hip encoders for `hipexo10`, thigh pitch for `paper21`.
+    pub fn of(layout: &SensorLayout) -> Joints {
+        let idx = |n: &str| layout.index_of(n).unwrap_or(0);
+        if layout.index_of("hip_l_pos_rad").is_some() {
+            Joints {
+                names: ["hip_l", "hip_r"],
+                channels: [idx("hip_l_pos_rad"), idx("hip_r_pos_rad")],
+            }
+        } else {
+            Joints {
+                names: ["thigh_l", "thigh_r"],
+                channels: [idx("thigh_l_pitch"), idx("thigh_r_pitch")],
+            }
+        }
+    }
+}
+
+/// What one tick produced (plain data, no heap).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tick {
+    /// Sample time, s.
+    pub t_s: f64,
+    /// Reference-leg phase in [0, 1).
+    pub phase: f64,
+    /// Phase rate, strides per second.
+    pub rate_hz: f64,
+    /// Phase rate, % of the cycle per sample.
+    pub rate_pct_per_sample: f64,
+    /// The model's raw G (zeros in fallback).
+    pub g: [f32; 3],
+    /// The other leg's phase.
+    pub phase_other: f64,
+    /// Current terrain (from the model's head, else the last known).
+    pub terrain: Option<Terrain>,
+    /// Its probability.
+    pub terrain_p: f32,
+    /// [`PhaseFlags`] bits.
+    pub flags: PhaseFlags,
+    /// Version of the model in use (0: none).
+    pub model_version: u64,
+    /// A reference-leg heel strike at this sample.
+    pub heel_strike: bool,
+    /// Duration of the stride the heel strike closes, s (0 if none).
+    pub stride_s: f64,
+    /// The wearer stands (the model's rate is below the walking range).
+    pub standing: bool,
+    /// Planned joint angles θ(φ_{n+1}) for the two joints, degrees (NaN without a template).
+    pub target_deg: [f64; 2],
+    /// The input fault of this sample, if any.
+    pub fault: Option<SampleFault>,
+}
+
+/// Counters of the loop.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct Counters {
+    /// Ticks.
+    pub ticks: u64,
+    /// Ticks estimated by the model.
+    pub model_ticks: u64,
+    /// Ticks in time-based fallback.
+    pub fallback_ticks: u64,
+    /// Samples rejected: NaN/Inf.
+    pub sample_non_finite: u64,
+    /// Samples rejected: saturation.
+    pub sample_saturated: u64,
+    /// Samples rejected: stuck channel.
+    pub sample_stuck: u64,
+    /// Time gaps.
+    pub sample_gap: u64,
+    /// Model outputs rejected.
+    pub output_invalid: u64,
+    /// Model run errors.
+    pub model_errors: u64,
+    /// Heel strikes.
+    pub heel_strikes: u64,
+}
+
+/// Templates per terrain for the two joints.
+#[derive(Debug, Clone, Default)]
+pub struct TemplateSet {
+    by_terrain: [[Option<TrajectoryTemplate>; 2]; 6],
+}
+
+impl TemplateSet {
+    /// Installs `t` for joint slot `joint` (0 reference, 1 other); returns the previous one.
+    pub fn set(&mut self, joint: usize, t: TrajectoryTemplate) -> Option<TrajectoryTemplate> {
+        let slot = &mut self.by_terrain[t.terrain.index()][joint.min(1)];
+        slot.replace(t)
+    }
+
+    /// The template of `terrain` for `joint`, falling back to level walking.
+    pub fn get(&self, terrain: Terrain, joint: usize) -> Option<&TrajectoryTemplate> {
+        self.by_terrain[terrain.index()][joint]
+            .as_ref()
+            .or(self.by_terrain[Terrain::LW.index()][joint].as_ref())
+    }
+
+    /// Versions of the installed templates, per terrain and joint.
+    pub fn versions(&self) -> impl Iterator<Item = (Terrain, usize, u64)> + '_ {
+        Terrain::ALL.iter().flat_map(move |t| {
+            (0..2).filter_map(move |j| {
+                self.by_terrain[t.index()][j]
+                    .as_ref()
+                    .map(|x| (*t, j, x.version))
+            })
+        })
+    }
+}
+
+/// The loop's state.
+pub struct LoopCore {
+    cfg: CoreConfig,
+    rate_hz: f64,
+    joints: Joints,
+    checker: SampleChecker,
+    window: RingWindow,
+    model: Option<PhaseModel>,
+    tbe: TimeBased,
+    rule: GaitEventRule,
+    templates: TemplateSet,
+    since_fault: usize,
+    terrain: Option<Terrain>,
+    terrain_p: f32,
+    last_hs: Option<f64>,
+    last: Option<(f64, f64, f64)>,
+    calib: (f64, f64),
+    counters: Counters,
+}
+
+impl LoopCore {
+    /// A core for `layout` at `rate_hz` with window length `window` (the model's L when a
+    /// model is given).
+    pub fn new(
+        layout: &SensorLayout,
+        rate_hz: f64,
+        window: usize,
+        cfg: CoreConfig,
+        model: Option<PhaseModel>,
+        templates: TemplateSet,
+    ) -> LoopCore {
+        let window = model.as_ref().map(|m| m.window()).unwrap_or(window);
+        LoopCore {
+            checker: SampleChecker::new(layout, rate_hz, cfg.checks),
+            window: RingWindow::new(layout.n_channels(), window),
+            tbe: TimeBased::new(cfg.fallback_event_phase),
+            rule: GaitEventRule::new(cfg.refractory_s),
+            joints: Joints::of(layout),
+            rate_hz,
+            model,
+            templates,
+            since_fault: usize::MAX,
+            terrain: None,
+            terrain_p: 0.0,
+            last_hs: None,
+            last: None,
+            calib: (0.0, 0.0),
+            counters: Counters::default(),
+            cfg,
+        }
+    }
+
+    /// The counters so far.
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    /// The model in use.
+    pub fn model(&self) -> Option<&PhaseModel> {
+        self.model.as_ref()
+    }
+
+    /// The installed templates.
+    pub fn templates(&self) -> &TemplateSet {
+        &self.templates
+    }
+
+    /// The window (for canary checks of a candidate model).
+    pub fn window(&self) -> &RingWindow {
+        &self.window
+    }
+
+    /// The event phase the fallback currently uses.
+    pub fn fallback_event_phase(&self) -> f64 {
+        self.tbe.event_phase
+    }
+
+    /// Replaces the model between two ticks; returns the previous one (for rollback).
+    pub fn swap_model(&mut self, m: PhaseModel) -> Option<PhaseModel> {
+        if m.window() != self.window.len() {
+            // A new window length: start filling again (the previous samples do not fit).
+            self.window = RingWindow::new(self.window.channels(), m.window());
+        }
+        self.model.replace(m)
+    }
+
+    /// Installs a template; returns the previous one of that terrain and joint.
+    pub fn set_template(
+        &mut self,
+        joint: usize,
+        t: TrajectoryTemplate,
+    ) -> Option<TrajectoryTemplate> {
+        self.templates.set(joint, t)
+    }
+
+    /// Processes one sample at time `t`.
+    pub fn tick(&mut self, t: f64, x: &[f32]) -> Tick {
+        self.counters.ticks += 1;
+        let dt = 1.0 / self.rate_hz;
+        let mut flags = 0u32;
+        let fault = self.checker.check(t, x);
+        if let Some(f) = fault {
+            match f {
+                SampleFault::NonFinite(_) => self.counters.sample_non_finite += 1,
+                SampleFault::Saturated(_) => self.counters.sample_saturated += 1,
+                SampleFault::Stuck(_) => self.counters.sample_stuck += 1,
+                SampleFault::Gap => {
+                    self.counters.sample_gap += 1;
+                    self.window.clear();
+                    self.rule.reset();
+                }
+            }
+            self.since_fault = 0;
+        } else {
+            self.since_fault = self.since_fault.saturating_add(1);
+        }
+        self.window.push(x);
+        // The fallback always runs, so that it is ready the moment the model is not.
+        let angle = x[self.joints.channels[0]] as f64;
+        let peak = self.tbe.push(t, angle);
+
+        let mut out: Option<(f64, f64, [f32; 3], bool)> = None;
+        let window_clean = self.since_fault >= self.window.len();
+        if !self.window.is_full() {
+            flags |= PhaseFlags::WARMUP;
+        } else if !window_clean {
+            flags |= PhaseFlags::INPUT_INVALID;
+        } else if let Some(m) = self.model.as_mut() {
+            match m.infer(&self.window) {
+                Ok(o) => {
+                    let rate_hz = o.rate_pct_per_sample / 100.0 * self.rate_hz;
+                    match check_output(&self.cfg.checks, o.g, o.pair_norm, rate_hz) {
+                        Ok(standing) => {
+                            if let Some((tr, p)) = o.terrain {
+                                if p >= self.cfg.terrain_min_p {
+                                    self.terrain = Some(tr);
+                                    self.terrain_p = p;
+                                }
+                            }
+                            out = Some((o.phase, rate_hz, o.g, standing));
+                        }
+                        Err(_) => {
+                            self.counters.output_invalid += 1;
+                            flags |= PhaseFlags::OUTPUT_INVALID;
+                        }
+                    }
+                }
+                Err(_) => {
+                    self.counters.model_errors += 1;
+                    flags |= PhaseFlags::OUTPUT_INVALID;
+                }
+            }
+        }
+        let model_version = self
+            .model
+            .as_ref()
+            .map(|m| m.manifest().version)
+            .unwrap_or(0);
+        let (phase, rate_hz, g, standing) = match out {
+            Some(v) => {
+                self.counters.model_ticks += 1;
+                // Calibrate the fallback's event phase against the model at each detected peak.
+                if let (Some(tp), false) = (peak, v.3) {
+                    let ph = (v.0 - (t - tp) * v.1).rem_euclid(1.0) * std::f64::consts::TAU;
+                    self.calib = (0.9 * self.calib.0 + ph.cos(), 0.9 * self.calib.1 + ph.sin());
+                    self.tbe.event_phase =
+                        (self.calib.1.atan2(self.calib.0) / std::f64::consts::TAU).rem_euclid(1.0);
+                }
+                v
+            }
+            None => {
+                self.counters.fallback_ticks += 1;
+                flags |= PhaseFlags::FALLBACK;
+                let e = self.tbe.estimate(t);
+                if e.valid {
+                    (e.phase, e.rate_hz, [0.0; 3], false)
+                } else {
+                    // No stride yet: hold the last estimate, advanced at its rate.
+                    match self.last {
+                        Some((lt, lp, lr)) if t - lt < 2.0 => {
+                            ((lp + (t - lt) * lr).rem_euclid(1.0), lr, [0.0; 3], false)
+                        }
+                        _ => (0.0, 0.0, [0.0; 3], true),
+                    }
+                }
+            }
+        };
+        self.last = Some((t, phase, rate_hz));
+        let heel_strike = !standing && self.rule.push(t, phase);
+        let mut stride_s = 0.0;
+        if heel_strike {
+            self.counters.heel_strikes += 1;
+            if let Some(prev) = self.last_hs {
+                stride_s = t - prev;
+            }
+            self.last_hs = Some(t);
+        }
+        let phase_other = (phase + self.cfg.other_leg_offset).rem_euclid(1.0);
+        let next = phase + rate_hz * dt;
+        let terrain = if standing {
+            Some(Terrain::ST)
+        } else {
+            self.terrain
+        };
+        let plan_t = terrain.unwrap_or(Terrain::LW);
+        let target = |j: usize, ph: f64| {
+            self.templates
+                .get(plan_t, j)
+                .map(|tpl| tpl.angle_at(ph))
+                .unwrap_or(f64::NAN)
+        };
+        let target_deg = [target(0, next), target(1, next + self.cfg.other_leg_offset)];
+        Tick {
+            t_s: t,
+            phase,
+            rate_hz,
+            rate_pct_per_sample: 100.0 * rate_hz / self.rate_hz,
+            g,
+            phase_other,
+            terrain,
+            terrain_p: if standing { 1.0 } else { self.terrain_p },
+            flags: PhaseFlags(flags),
+            model_version,
+            heel_strike,
+            stride_s,
+            standing,
+            target_deg,
+            fault,
+        }
+    }
+}
