@@ -30,8 +30,10 @@ lint:
 test-rust:
 	cargo test --workspace --all-targets --locked
 
+# The binaries come from the same build as the tests (same feature unification, so nothing
+# is compiled twice).
 edge-bin:
-	cargo build --locked -p exo-edge --bin exo-edge
+	cargo test --workspace --all-targets --locked --no-run
 
 test-python: venv edge-bin
 	EXO_EDGE=$(CARGO_TARGET_DIR)/debug/exo-edge $(VENV)/bin/python -m pytest -q training/tests

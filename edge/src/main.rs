@@ -96,10 +96,11 @@ enum Cmd {
         #[arg(long, default_value_t = 4)]
         wearers: usize,
         /// Minutes each wearer walks.
-        #[arg(long, default_value_t = 3.0)]
+        #[arg(long, default_value_t = 2.0)]
         minutes: f64,
-        /// Clock acceleration (1 = real time).
-        #[arg(long, default_value_t = 20.0)]
+        /// Clock acceleration (1 = real time). Each wearer's loop paces its ticks at 100 Hz ×
+        /// this factor; several wearers share this machine's cores.
+        #[arg(long, default_value_t = 2.0)]
         speed: f64,
         /// Seed.
         #[arg(long, default_value_t = 42)]

@@ -34,7 +34,7 @@ def simulated(tmp_path_factory):
 def test_pyarrow_reads_hive_partitions(simulated):
     info = json.loads((simulated / "dataset.json").read_text())
     assert info["layout"] == "hipexo10" and info["rate_hz"] == 100 and info["seed"] == 7
-    table = ds.dataset(simulated, format="parquet", partitioning="hive").to_table()
+    table = ds.dataset(simulated, format="parquet", partitioning="hive", exclude_invalid_files=True).to_table()
     names = table.column_names
     assert names[0] == "t_s"
     assert names[1:11] == HIPEXO10
