@@ -9,7 +9,7 @@ use crate::window::RingWindow;
 use exo_schemas::{PhaseFlags, SensorLayout, Terrain, TrajectoryTemplate};
 
 /// Settings of the loop core.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CoreConfig {
     /// Input and output checks.
@@ -95,6 +95,10 @@ pub struct Tick {
     pub standing: bool,
     /// Planned joint angles θ(φ_{n+1}) for the two joints, degrees (NaN without a template).
     pub target_deg: [f64; 2],
+    /// Predicted reference-leg phase φ_{n+1}.
+    pub phase_next: f64,
+    /// Versions of the templates planned from (0: none).
+    pub template_versions: [u64; 2],
     /// The input fault of this sample, if any.
     pub fault: Option<SampleFault>,
 }
@@ -127,21 +131,38 @@ pub struct Counters {
 /// Templates per terrain for the two joints.
 #[derive(Debug, Clone, Default)]
 pub struct TemplateSet {
-    by_terrain: [[Option<TrajectoryTemplate>; 2]; 6],
+    by_terrain: [[Option<Box<TrajectoryTemplate>>; 2]; 6],
 }
 
 impl TemplateSet {
     /// Installs `t` for joint slot `joint` (0 reference, 1 other); returns the previous one.
-    pub fn set(&mut self, joint: usize, t: TrajectoryTemplate) -> Option<TrajectoryTemplate> {
+    pub fn set(&mut self, joint: usize, t: TrajectoryTemplate) -> Option<Box<TrajectoryTemplate>> {
+        self.install(joint, Box::new(t))
+    }
+
+    /// Installs a boxed template without allocating (the real-time loop's path); returns the
+    /// previous one, to be dropped off the loop thread.
+    pub fn install(
+        &mut self,
+        joint: usize,
+        t: Box<TrajectoryTemplate>,
+    ) -> Option<Box<TrajectoryTemplate>> {
         let slot = &mut self.by_terrain[t.terrain.index()][joint.min(1)];
         slot.replace(t)
+    }
+
+    /// Version of the installed template of `terrain` (exactly, no fallback) for `joint`.
+    pub fn version_of(&self, terrain: Terrain, joint: usize) -> Option<u64> {
+        self.by_terrain[terrain.index()][joint.min(1)]
+            .as_ref()
+            .map(|t| t.version)
     }
 
     /// The template of `terrain` for `joint`, falling back to level walking.
     pub fn get(&self, terrain: Terrain, joint: usize) -> Option<&TrajectoryTemplate> {
         self.by_terrain[terrain.index()][joint]
-            .as_ref()
-            .or(self.by_terrain[Terrain::LW.index()][joint].as_ref())
+            .as_deref()
+            .or(self.by_terrain[Terrain::LW.index()][joint].as_deref())
     }
 
     /// Versions of the installed templates, per terrain and joint.
@@ -163,7 +184,7 @@ pub struct LoopCore {
     joints: Joints,
     checker: SampleChecker,
     window: RingWindow,
-    model: Option<PhaseModel>,
+    model: Option<Box<PhaseModel>>,
     tbe: TimeBased,
     rule: GaitEventRule,
     templates: TemplateSet,
@@ -195,7 +216,7 @@ impl LoopCore {
             rule: GaitEventRule::new(cfg.refractory_s),
             joints: Joints::of(layout),
             rate_hz,
-            model,
+            model: model.map(Box::new),
             templates,
             since_fault: usize::MAX,
             terrain: None,
@@ -215,7 +236,7 @@ impl LoopCore {
 
     /// The model in use.
     pub fn model(&self) -> Option<&PhaseModel> {
-        self.model.as_ref()
+        self.model.as_deref()
     }
 
     /// The installed templates.
@@ -233,22 +254,36 @@ impl LoopCore {
         self.tbe.event_phase
     }
 
-    /// Replaces the model between two ticks; returns the previous one (for rollback).
-    pub fn swap_model(&mut self, m: PhaseModel) -> Option<PhaseModel> {
-        if m.window() != self.window.len() {
-            // A new window length: start filling again (the previous samples do not fit).
-            self.window = RingWindow::new(self.window.channels(), m.window());
+    /// Replaces the model between two ticks without allocating; returns the previous one (for
+    /// rollback, and to be dropped off the loop thread). A model of another input shape is
+    /// handed back as `Err`.
+    pub fn swap_model(
+        &mut self,
+        m: Box<PhaseModel>,
+    ) -> Result<Option<Box<PhaseModel>>, Box<PhaseModel>> {
+        if m.window() != self.window.len() || m.channels() != self.window.channels() {
+            return Err(m);
         }
-        self.model.replace(m)
+        Ok(self.model.replace(m))
+    }
+
+    /// Removes the model (the loop continues on the time-based fallback).
+    pub fn take_model(&mut self) -> Option<Box<PhaseModel>> {
+        self.model.take()
     }
 
     /// Installs a template; returns the previous one of that terrain and joint.
     pub fn set_template(
         &mut self,
         joint: usize,
-        t: TrajectoryTemplate,
-    ) -> Option<TrajectoryTemplate> {
-        self.templates.set(joint, t)
+        t: Box<TrajectoryTemplate>,
+    ) -> Option<Box<TrajectoryTemplate>> {
+        self.templates.install(joint, t)
+    }
+
+    /// The joints the planner drives.
+    pub fn joints(&self) -> Joints {
+        self.joints
     }
 
     /// Processes one sample at time `t`.
@@ -364,10 +399,12 @@ impl LoopCore {
         let target = |j: usize, ph: f64| {
             self.templates
                 .get(plan_t, j)
-                .map(|tpl| tpl.angle_at(ph))
-                .unwrap_or(f64::NAN)
+                .map(|tpl| (tpl.angle_at(ph), tpl.version))
+                .unwrap_or((f64::NAN, 0))
         };
-        let target_deg = [target(0, next), target(1, next + self.cfg.other_leg_offset)];
+        let (a0, v0) = target(0, next);
+        let (a1, v1) = target(1, next + self.cfg.other_leg_offset);
+        let target_deg = [a0, a1];
         Tick {
             t_s: t,
             phase,
@@ -383,6 +420,8 @@ impl LoopCore {
             stride_s,
             standing,
             target_deg,
+            phase_next: next.rem_euclid(1.0),
+            template_versions: [v0, v1],
             fault,
         }
     }

@@ -1,5 +1,10 @@
 //! The agent on each exoskeleton.
 //!
+//! * [`agent`]: the agent: the real-time loop thread, the I/O thread (Zenoh, outbox, status)
+//!   and the updater thread (verified, canaried model and template updates).
+//! * [`source`]: sample sources (simulator, dataset or CSV replay) behind one trait.
+//! * [`spool`]: the outbox of `ImuBatch`es, deleted only once acknowledged.
+//! * [`update`]: verification, contract and canary of updates.
 //! * [`checks`]: validation of every input sample and every model output.
 //! * [`core`]: one tick of the real-time loop: checks, window, model, fallback, events, planner.
 //! * [`window`]: the model's ring window of the last L samples (no allocation per push).
@@ -11,10 +16,14 @@
 
 #![warn(missing_docs)]
 
+pub mod agent;
 pub mod checks;
 pub mod core;
 pub mod metrics;
 pub mod model;
+pub mod source;
+pub mod spool;
 pub mod tbe;
 pub mod template;
+pub mod update;
 pub mod window;

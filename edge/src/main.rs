@@ -87,6 +87,40 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Run the agent: the 100 Hz loop, Zenoh streaming, the outbox and updates.
+    Run {
+        /// Config file (JSON5; see edge/README.md). Without it, the defaults: a simulated
+        /// wearer in real time, Zenoh peer, spool in ./spool.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Device id (overrides the config).
+        #[arg(long)]
+        device: Option<String>,
+        /// Stop after this many seconds of samples.
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Clock acceleration (1 = real time, 0 = as fast as possible).
+        #[arg(long)]
+        speed: Option<f64>,
+        /// Startup model folder.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Spool folder.
+        #[arg(long)]
+        spool: Option<PathBuf>,
+        /// Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447.
+        #[arg(long)]
+        connect: Vec<String>,
+        /// Zenoh endpoint to listen on (repeatable).
+        #[arg(long)]
+        listen: Vec<String>,
+        /// Write the final report (JSON) here instead of stdout.
+        #[arg(long)]
+        report: Option<PathBuf>,
+    },
+    /// Fleet key tools: key pair, signing of models and templates.
+    #[command(subcommand)]
+    Keys(KeysCmd),
     /// The demo on the embedded default: simulated wearers through the real-time loop.
     Demo {
         /// Output folder (summary.json, report.md).
@@ -112,6 +146,44 @@ enum Cmd {
         /// Time-based estimation only, no model.
         #[arg(long, conflicts_with = "model")]
         no_model: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum KeysCmd {
+    /// Write a new fleet key pair (DIR/fleet.key, DIR/fleet.pub).
+    Gen {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Sign a model folder's manifest; writes manifest.json, model.onnx and the update frame
+    /// update.bin into --out.
+    SignModel {
+        /// The fleet's secret key file.
+        #[arg(long)]
+        key: PathBuf,
+        /// Model folder (manifest.json + model.onnx).
+        #[arg(long)]
+        model: PathBuf,
+        /// New version number.
+        #[arg(long)]
+        version: Option<u64>,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Sign a trajectory template (JSON).
+    SignTemplate {
+        /// The fleet's secret key file.
+        #[arg(long)]
+        key: PathBuf,
+        /// Template file.
+        #[arg(long)]
+        template: PathBuf,
+        /// Output file.
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -396,6 +468,39 @@ fn main() -> Result<()> {
             warmup,
             json,
         } => cli::bench::run(&model, iters, warmup, json),
+        Cmd::Run {
+            config,
+            device,
+            duration,
+            speed,
+            model,
+            spool,
+            connect,
+            listen,
+            report,
+        } => cli::run::run(
+            config.as_deref(),
+            cli::run::RunOverrides {
+                device,
+                duration_s: duration,
+                speed,
+                model,
+                spool,
+                connect,
+                listen,
+            },
+            report.as_deref(),
+        ),
+        Cmd::Keys(KeysCmd::Gen { out }) => cli::run::keygen(&out),
+        Cmd::Keys(KeysCmd::SignModel {
+            key,
+            model,
+            version,
+            out,
+        }) => cli::run::sign_model(&key, &model, version, &out),
+        Cmd::Keys(KeysCmd::SignTemplate { key, template, out }) => {
+            cli::run::sign_template(&key, &template, &out)
+        }
         Cmd::Demo {
             out,
             wearers,

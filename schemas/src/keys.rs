@@ -5,6 +5,7 @@
 //! | `exo/{fleet}/{device}/imu` | device | [`ImuBatch`](crate::ImuBatch) (Arrow IPC) |
 //! | `exo/{fleet}/{device}/phase` | device | [`PhaseEstimate`](crate::PhaseEstimate) (JSON) |
 //! | `exo/{fleet}/{device}/event` | device | [`GaitEvent`](crate::GaitEvent) (JSON) |
+//! | `exo/{fleet}/{device}/target` | device | [`JointTarget`](crate::JointTarget) (JSON) |
 //! | `exo/{fleet}/{device}/status` | device | [`DeviceStatus`](crate::DeviceStatus) (JSON) |
 //! | `exo/{fleet}/{device}/alive` | device | liveliness token |
 //! | `exo/{fleet}/{device}/ack` | cloud | [`Ack`](crate::Ack) (JSON) |
@@ -32,6 +33,8 @@ pub enum Stream {
     Phase,
     /// Gait events.
     Event,
+    /// Planned joint angles.
+    Target,
     /// Heartbeat.
     Status,
     /// Liveliness token.
@@ -46,10 +49,11 @@ pub enum Stream {
 
 impl Stream {
     /// All streams.
-    pub const ALL: [Stream; 8] = [
+    pub const ALL: [Stream; 9] = [
         Stream::Imu,
         Stream::Phase,
         Stream::Event,
+        Stream::Target,
         Stream::Status,
         Stream::Alive,
         Stream::Ack,
@@ -63,6 +67,7 @@ impl Stream {
             Stream::Imu => "imu",
             Stream::Phase => "phase",
             Stream::Event => "event",
+            Stream::Target => "target",
             Stream::Status => "status",
             Stream::Alive => "alive",
             Stream::Ack => "ack",
@@ -75,7 +80,12 @@ impl Stream {
     pub fn published_by_device(self) -> bool {
         matches!(
             self,
-            Stream::Imu | Stream::Phase | Stream::Event | Stream::Status | Stream::Alive
+            Stream::Imu
+                | Stream::Phase
+                | Stream::Event
+                | Stream::Target
+                | Stream::Status
+                | Stream::Alive
         )
     }
 }

@@ -25,6 +25,6 @@ pub mod signing;
 pub use error::SchemaError;
 pub use layout::{layout, Channel, SensorLayout};
 pub use messages::{
-    Ack, DeviceStatus, GaitEvent, GaitEventKind, ImuBatch, Leg, ModelManifest, ModelUpdate,
-    PhaseEstimate, PhaseFlags, Terrain, TrajectoryTemplate,
+    Ack, DeviceStatus, GaitEvent, GaitEventKind, ImuBatch, JointTarget, Leg, ModelManifest,
+    ModelUpdate, PhaseEstimate, PhaseFlags, Terrain, TrajectoryTemplate,
 };

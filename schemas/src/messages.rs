@@ -387,6 +387,66 @@ impl JsonMessage for GaitEvent {
     }
 }
 
+/// The planned joint angles for the next sample, θ(φ_{n+1}) of the active templates: what the
+/// edge hands to its actuator interface (the default interface publishes it).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JointTarget {
+    /// Fleet id.
+    pub fleet: String,
+    /// Device id.
+    pub device: String,
+    /// Session id.
+    pub session: String,
+    /// Time of the sample the plan is for (one period after the estimate), s since the session start.
+    pub t_s: f64,
+    /// Predicted reference-leg phase φ_{n+1} = φ_n + φ'_n, in [0, 1).
+    pub phase_next: f32,
+    /// Joint names, reference leg first (`hip_l`, `hip_r` or `thigh_l`, `thigh_r`).
+    pub joints: [String; 2],
+    /// Target angles, degrees; `None` where no template is installed or the estimate is not
+    /// usable (warm-up, standing).
+    pub target_deg: [Option<f32>; 2],
+    /// Terrain of the templates used.
+    pub terrain: Option<Terrain>,
+    /// Versions of the templates used (0: none).
+    pub template_versions: [u64; 2],
+    /// [`PhaseFlags`] bits of the estimate it was planned from.
+    pub flags: PhaseFlags,
+}
+
+impl JsonMessage for JointTarget {
+    const KIND: &'static str = "JointTarget";
+    const VERSION: u32 = 1;
+    const MAX_BYTES: usize = 4 * 1024;
+
+    fn validate(&self) -> Result<(), SchemaError> {
+        keys::validate_fleet(&self.fleet)?;
+        keys::validate_id("device", &self.device)?;
+        keys::validate_id("session", &self.session)?;
+        in_range("t_s", self.t_s, 0.0, 1e9)?;
+        finite("phase_next", self.phase_next as f64)?;
+        if !(0.0..1.0).contains(&self.phase_next) {
+            return Err(SchemaError::Invalid {
+                field: "phase_next",
+                reason: format!("{} outside [0, 1)", self.phase_next),
+            });
+        }
+        for j in &self.joints {
+            keys::validate_id("joint", j)?;
+        }
+        for a in self.target_deg.iter().flatten() {
+            in_range("target_deg", *a as f64, -180.0, 180.0)?;
+        }
+        if self.flags.0 & !PhaseFlags::ALL != 0 {
+            return Err(SchemaError::Invalid {
+                field: "flags",
+                reason: format!("undefined bits {:#x}", self.flags.0 & !PhaseFlags::ALL),
+            });
+        }
+        Ok(())
+    }
+}
+
 /// The cloud's acknowledgement: every batch of (device, session) up to `seq` is durable.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Ack {

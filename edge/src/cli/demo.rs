@@ -7,16 +7,14 @@
 //! hip angle θ(φ_{n+1}) from the fleet template. The fleet templates and the detector's event
 //! phase come from a separate simulated population, never from the wearer.
 
-use exo_edge::core::{CoreConfig, LoopCore, TemplateSet};
+use exo_edge::core::{CoreConfig, LoopCore};
 use exo_edge::metrics::{match_events, percentile, phase_rmse_pct, EventMatch};
 use exo_edge::model::PhaseModel;
-use exo_edge::tbe::calibrate_event_phase;
-use exo_edge::template::templates_from_recordings;
+use exo_edge::template::FleetPrior;
 use exo_schemas::messages::JsonMessage;
-use exo_schemas::{ModelManifest, PhaseFlags, Terrain, TrajectoryTemplate};
+use exo_schemas::{ModelManifest, PhaseFlags, Terrain};
 use exo_sim::sim::Recording;
 use exo_sim::{simulate_subject, SimConfig};
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -121,35 +119,6 @@ fn simulate(
     Ok(out)
 }
 
-/// The fleet's prior knowledge: templates and the detector's event phase, from a simulated
-/// population disjoint from the wearers.
-pub struct FleetPrior {
-    /// Hip-angle templates of the left joint per terrain.
-    pub templates: BTreeMap<Terrain, TrajectoryTemplate>,
-    /// Phase of the hip-angle peak the time-based detector finds.
-    pub event_phase: f64,
-}
-
-impl FleetPrior {
-    /// Builds the prior from `subjects` simulated subjects of `minutes` each.
-    pub fn simulate(seed: u64, subjects: usize, minutes: f64) -> anyhow::Result<FleetPrior> {
-        let recs = simulate(seed ^ 0xF1EE7, 0..subjects, minutes)?;
-        let templates = templates_from_recordings(&recs, 0, false, "hip_l", "fleet");
-        let (mut t, mut a, mut p, mut w) = (vec![], vec![], vec![], vec![]);
-        for r in &recs {
-            let off = t.last().copied().unwrap_or(0.0) + 10.0;
-            t.extend(r.t_s.iter().map(|x| x + off));
-            a.extend(r.channels[0].iter().copied());
-            p.extend(r.labels.phase.iter().copied());
-            w.extend(r.labels.phase_rate.iter().map(|x| *x > 0.0));
-        }
-        Ok(FleetPrior {
-            templates,
-            event_phase: calibrate_event_phase(&t, &a, &p, &w),
-        })
-    }
-}
-
 /// Loads a model folder (`manifest.json` + `model.onnx`).
 pub fn load_model_dir(dir: &std::path::Path) -> anyhow::Result<PhaseModel> {
     use anyhow::Context;
@@ -173,10 +142,7 @@ pub fn run_wearer(
     let n = rec.len();
     let dt = 1.0 / rec.rate_hz;
     let layout = exo_schemas::layout(rec.layout).expect("simulated layout");
-    let mut templates = TemplateSet::default();
-    for t in prior.templates.values() {
-        templates.set(0, t.clone());
-    }
+    let templates = prior.template_set();
     let cfg = CoreConfig {
         fallback_event_phase: prior.event_phase,
         ..Default::default()
@@ -249,7 +215,7 @@ pub fn run_wearer(
         .filter(|&i| lw_stable(i + 1) && planned[i].is_finite())
         .map(|i| planned[i] - (rec.channels[0][i + 1] as f64).to_degrees())
         .collect());
-    let traj_oracle = match prior.templates.get(&Terrain::LW) {
+    let traj_oracle = match prior.templates[0].get(&Terrain::LW) {
         Some(tpl) => rms((0..n)
             .filter(|&i| lw_stable(i))
             .map(|i| tpl.angle_at(l.phase[i] as f64) - (rec.channels[0][i] as f64).to_degrees())
@@ -279,7 +245,7 @@ pub fn run_wearer(
 pub fn run_demo(cfg: &DemoConfig, mut progress: impl FnMut(&str)) -> anyhow::Result<DemoSummary> {
     let wall = Instant::now();
     progress("simulating the fleet population (templates, detector calibration)");
-    let prior = FleetPrior::simulate(cfg.seed, 6, 3.0)?;
+    let prior = FleetPrior::simulate(LAYOUT, RATE_HZ, cfg.seed, 6, 3.0)?;
     progress(&format!(
         "simulating {} wearers × {} min",
         cfg.wearers, cfg.minutes

@@ -1,0 +1,102 @@
+"""Benchmark: the edge's full tick with tract (`exo-edge bench`) against onnxruntime's
+per-inference time on the same ONNX file, one core, several runs, medians.
+
+    .venv/bin/python edge/bench/tick_vs_onnxruntime.py MODEL [MODEL ...] [--runs 5] [--iters 2000]
+        [--exo-edge target/debug/exo-edge] [--out out/bench/edge.json]
+
+MODEL: an ONNX file or a folder with model.onnx (+ manifest.json). Both engines are pinned to
+one core (`taskset -c 0` when available; onnxruntime with one intra-op thread). Results per
+run are written to --out (resumable: finished runs are kept and skipped) and a Markdown table
+is printed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def onnx_path(m: Path) -> Path:
+    return m / "model.onnx" if m.is_dir() else m
+
+
+def ort_times(path: Path, iters: int, warmup: int) -> dict:
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    s = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    inp = s.get_inputs()[0]
+    shape = [d if isinstance(d, int) else 1 for d in inp.shape]
+    rng = np.random.default_rng(0)
+    x = (0.3 * rng.standard_normal(shape)).astype(np.float32)
+    for _ in range(warmup):
+        s.run(None, {inp.name: x})
+    ts = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        s.run(None, {inp.name: x})
+        ts.append((time.perf_counter() - t0) * 1e6)
+    ts.sort()
+    return {"p50_us": ts[len(ts) // 2], "p99_us": ts[int(0.99 * (len(ts) - 1))], "max_us": ts[-1],
+            "engine": f"onnxruntime {ort.__version__}", "input": shape}
+
+
+def tract_times(exe: str, model: Path, iters: int, warmup: int) -> dict:
+    cmd = [exe, "bench", "--model", str(model), "--iters", str(iters), "--warmup", str(warmup), "--json"]
+    if shutil.which("taskset"):
+        cmd = ["taskset", "-c", "0"] + cmd
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("models", nargs="+", type=Path)
+    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--iters", type=int, default=2000)
+    p.add_argument("--warmup", type=int, default=200)
+    p.add_argument("--exo-edge", default="target/debug/exo-edge")
+    p.add_argument("--out", type=Path, default=Path("out/bench/edge.json"))
+    a = p.parse_args(argv)
+    if shutil.which("taskset"):
+        os.sched_setaffinity(0, {0})
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    res = json.loads(a.out.read_text()) if a.out.exists() else {}
+    rows = []
+    for m in a.models:
+        key = str(m)
+        r = res.setdefault(key, {"tract": [], "onnxruntime": []})
+        while len(r["tract"]) < a.runs or len(r["onnxruntime"]) < a.runs:
+            # Interleave the engines so that machine noise hits both alike.
+            if len(r["tract"]) < a.runs:
+                r["tract"].append(tract_times(a.exo_edge, m, a.iters, a.warmup))
+            if len(r["onnxruntime"]) < a.runs:
+                r["onnxruntime"].append(ort_times(onnx_path(m), a.iters, a.warmup))
+            a.out.write_text(json.dumps(res, indent=2) + "\n")
+            print(f"{m}: run {len(r['tract'])}/{a.runs}", file=sys.stderr)
+        med = lambda eng, k: statistics.median(x[k] for x in r[eng][: a.runs])
+        ratios = [t["p50_us"] / o["p50_us"] for t, o in zip(r["tract"][: a.runs], r["onnxruntime"][: a.runs])]
+        rows.append((m, r["tract"][0].get("input"), med("tract", "p50_us"), med("tract", "p99_us"),
+                     med("tract", "max_us"), med("onnxruntime", "p50_us"), med("onnxruntime", "p99_us"),
+                     statistics.median(ratios), r["tract"][0].get("engine"), r["onnxruntime"][0]["engine"]))
+    print("| model | input | tract tick p50 / p99 / max µs | onnxruntime inference p50 / p99 µs | tract ÷ ort (median of per-run p50 ratios) |")
+    print("|---|---|---|---|---|")
+    for m, inp, tp50, tp99, tmax, op50, op99, ratio, te, oe in rows:
+        print(f"| {m} | {inp} | {tp50:.0f} / {tp99:.0f} / {tmax:.0f} | {op50:.0f} / {op99:.0f} | {ratio:.2f} |")
+    print(f"\n{rows[0][8]}, {rows[0][9]}; {a.runs} runs × {a.iters} iterations, one core.")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,460 @@
+//! The agent end to end on loopback Zenoh: the outbox across a restart, signed model and
+//! template updates (accepted, rejected, rolled back) while estimates keep flowing.
+//!
+//! The acknowledging peer here is a small test peer standing in for the cloud's ingest: it
+//! stores each batch once by (session, seq) and acknowledges the highest contiguous seq.
+
+use ed25519_dalek::SigningKey;
+use exo_edge::agent::{Agent, AgentConfig, AgentReport};
+use exo_edge::source::SourceConfig;
+use exo_schemas::keys::{device_key, Stream};
+use exo_schemas::messages::JsonMessage;
+use exo_schemas::{
+    signing, Ack, DeviceStatus, ImuBatch, ModelManifest, ModelUpdate, PhaseEstimate,
+};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+const FLEET: &str = "test";
+const DEVICE: &str = "exo-t1";
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn key() -> SigningKey {
+    SigningKey::from_bytes(&[7u8; 32])
+}
+
+fn base_config(spool: &Path, connect: Option<u16>) -> AgentConfig {
+    let mut cfg = AgentConfig {
+        fleet: FLEET.into(),
+        device: DEVICE.into(),
+        source: SourceConfig::Sim {
+            layout: "hipexo10".into(),
+            rate_hz: 100.0,
+            seed: 3,
+            subject: 0,
+            minutes: 2.0,
+            looping: true,
+        },
+        fleet_public_key: Some(hex::encode(key().verifying_key().as_bytes())),
+        speed: 4.0,
+        fleet_prior: false,
+        ..Default::default()
+    };
+    cfg.spool.dir = spool.to_path_buf();
+    cfg.spool.resend_after_s = 1.0;
+    // The fixture is a `ci`-budget model (seconds of training): its (cos, sin) pair is far from
+    // the unit circle. Loose output checks let it run, so that what these tests exercise is the
+    // update machinery; non-finite outputs are still refused.
+    cfg.core.checks.pair_norm = (0.05, 5.0);
+    cfg.core.checks.stride_s = (0.2, 50.0);
+    cfg.core.checks.standing_rate_hz = 0.0;
+    if let Some(p) = connect {
+        cfg.zenoh.connect = vec![format!("tcp/127.0.0.1:{p}")];
+    }
+    cfg
+}
+
+fn peer(port: u16) -> zenoh::Session {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", r#""peer""#).unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    c.insert_json5("listen/endpoints", &format!(r#"["tcp/127.0.0.1:{port}"]"#))
+        .unwrap();
+    zenoh::open(c).wait().unwrap()
+}
+
+/// Stored batches by session: seqs in arrival order, and how often each seq arrived.
+#[derive(Default)]
+struct Store {
+    arrivals: BTreeMap<String, Vec<u64>>,
+    stored: BTreeMap<String, BTreeMap<u64, usize>>,
+}
+
+/// The acknowledging test peer: subscribes to the device's batches, stores each once, acks
+/// the highest contiguous seq of the session.
+fn ack_peer(session: &zenoh::Session) -> (Arc<Mutex<Store>>, zenoh::pubsub::Subscriber<()>) {
+    let store = Arc::new(Mutex::new(Store::default()));
+    let s2 = store.clone();
+    let ack_pub = session
+        .declare_publisher(device_key(FLEET, DEVICE, Stream::Ack).unwrap())
+        .wait()
+        .unwrap();
+    let sub = session
+        .declare_subscriber(device_key(FLEET, DEVICE, Stream::Imu).unwrap())
+        .callback(move |s| {
+            let b = ImuBatch::decode(&s.payload().to_bytes()).expect("valid batch");
+            let mut st = s2.lock().unwrap();
+            st.arrivals
+                .entry(b.session.clone())
+                .or_default()
+                .push(b.seq);
+            let m = st.stored.entry(b.session.clone()).or_default();
+            *m.entry(b.seq).or_default() += 1;
+            let mut top = None;
+            for (i, k) in m.keys().enumerate() {
+                if *k != i as u64 {
+                    break;
+                }
+                top = Some(*k);
+            }
+            if let Some(seq) = top {
+                let ack = Ack {
+                    fleet: FLEET.into(),
+                    device: DEVICE.into(),
+                    session: b.session.clone(),
+                    seq,
+                };
+                ack_pub.put(ack.encode().unwrap()).wait().unwrap();
+            }
+        })
+        .wait()
+        .unwrap();
+    (store, sub)
+}
+
+fn run_for(cfg: AgentConfig) -> AgentReport {
+    Agent::start(cfg).unwrap().wait().unwrap()
+}
+
+#[test]
+fn outbox_survives_a_restart_and_resends_exactly_once_in_order() {
+    let spool = tempfile::tempdir().unwrap();
+    // Run 1: nobody acknowledges (the cloud is down); every batch stays spooled.
+    let mut c1 = base_config(spool.path(), None);
+    c1.session = Some("run1".into());
+    c1.duration_s = Some(3.0);
+    c1.speed = 20.0;
+    let r1 = run_for(c1);
+    let st1 = r1.status.expect("status");
+    let spooled = st1.spool_depth;
+    assert!(spooled >= 29, "spooled {spooled}");
+
+    // Run 2: the acknowledging peer is up; the agent restarts on the same spool.
+    let port = free_port();
+    let z = peer(port);
+    let (store, _sub) = ack_peer(&z);
+    let mut c2 = base_config(spool.path(), Some(port));
+    c2.session = Some("run2".into());
+    c2.duration_s = Some(12.0);
+    c2.speed = 2.0;
+    let r2 = run_for(c2);
+    let st = store.lock().unwrap();
+    let old = st.arrivals.get("run1").cloned().unwrap_or_default();
+    assert_eq!(
+        old,
+        (0..spooled).collect::<Vec<_>>(),
+        "run1 batches re-sent in order, each once"
+    );
+    assert!(st.stored["run1"].values().all(|n| *n == 1));
+    let live = &st.stored["run2"];
+    assert!(live.len() >= 100, "live batches {}", live.len());
+    let s2 = r2.status.expect("status");
+    assert_eq!(s2.counters["spool_recovered"], spooled);
+    // Everything but possibly the last few live batches (acks in flight at the stop) is gone.
+    assert!(s2.spool_depth <= 5, "spool depth {}", s2.spool_depth);
+    assert_eq!(s2.counters["spool_dropped_batches"], 0);
+}
+
+fn signed_model(
+    dir: &Path,
+    version: u64,
+    sk: &SigningKey,
+    edit: impl Fn(&mut ModelManifest),
+) -> Vec<u8> {
+    let mut man =
+        ModelManifest::decode(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+    man.version = version;
+    edit(&mut man);
+    signing::sign_manifest(sk, &mut man).unwrap();
+    ModelUpdate {
+        manifest: man,
+        onnx: std::fs::read(dir.join("model.onnx")).unwrap(),
+    }
+    .encode()
+    .unwrap()
+}
+
+/// Listens to the device: phase estimates per second of wall time and the latest status.
+struct Watch {
+    phase_times: Arc<Mutex<Vec<Instant>>>,
+    status: Arc<Mutex<Option<DeviceStatus>>>,
+    _subs: Vec<zenoh::pubsub::Subscriber<()>>,
+}
+
+fn watch(z: &zenoh::Session) -> Watch {
+    let phase_times = Arc::new(Mutex::new(Vec::new()));
+    let status = Arc::new(Mutex::new(None));
+    let (p2, s2) = (phase_times.clone(), status.clone());
+    let a = z
+        .declare_subscriber(device_key(FLEET, DEVICE, Stream::Phase).unwrap())
+        .callback(move |s| {
+            PhaseEstimate::decode(&s.payload().to_bytes()).expect("valid estimate");
+            p2.lock().unwrap().push(Instant::now());
+        })
+        .wait()
+        .unwrap();
+    let b = z
+        .declare_subscriber(device_key(FLEET, DEVICE, Stream::Status).unwrap())
+        .callback(move |s| {
+            *s2.lock().unwrap() = Some(DeviceStatus::decode(&s.payload().to_bytes()).unwrap());
+        })
+        .wait()
+        .unwrap();
+    Watch {
+        phase_times,
+        status,
+        _subs: vec![a, b],
+    }
+}
+
+fn wait_status(
+    w: &Watch,
+    what: &str,
+    timeout_s: f64,
+    f: impl Fn(&DeviceStatus) -> bool,
+) -> DeviceStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(s) = w.status.lock().unwrap().clone() {
+            if f(&s) {
+                return s;
+            }
+        }
+        assert!(
+            t0.elapsed().as_secs_f64() < timeout_s,
+            "timed out waiting for {what}: {:?}",
+            w.status.lock().unwrap()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn counter(s: &DeviceStatus, k: &str) -> u64 {
+    s.counters.get(k).copied().unwrap_or(0)
+}
+
+#[test]
+fn bad_model_updates_are_rejected_while_estimates_continue() {
+    let spool = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let z = peer(port);
+    let w = watch(&z);
+    let _acks = ack_peer(&z);
+    let sk = key();
+    let tiny = fixture("tiny-hipexo10");
+    // The startup model: the fixture signed as version 1.
+    let start_dir = tempfile::tempdir().unwrap();
+    let frame = ModelUpdate::decode(&signed_model(&tiny, 1, &sk, |_| {})).unwrap();
+    std::fs::write(
+        start_dir.path().join("manifest.json"),
+        frame.manifest.encode().unwrap(),
+    )
+    .unwrap();
+    std::fs::write(start_dir.path().join("model.onnx"), &frame.onnx).unwrap();
+
+    let mut cfg = base_config(spool.path(), Some(port));
+    cfg.model = Some(start_dir.path().to_path_buf());
+    cfg.duration_s = Some(600.0);
+    let agent = Agent::start(cfg).unwrap();
+    let model_pub = z
+        .declare_publisher(device_key(FLEET, DEVICE, Stream::Model).unwrap())
+        .wait()
+        .unwrap();
+    wait_status(&w, "first status", 30.0, |s| s.model_version == 1);
+
+    let forged = signed_model(&tiny, 2, &SigningKey::from_bytes(&[9u8; 32]), |_| {});
+    let good = signed_model(&tiny, 2, &sk, |_| {});
+    let truncated = good[..good.len() / 2].to_vec();
+    // A consistent manifest for the 21-channel layout around the same graph.
+    let wrong_layout = signed_model(&tiny, 3, &sk, |m| {
+        m.layout = "paper21".into();
+        m.inputs[0].shape = vec![1, 21, 50];
+        m.normalisation.mean = vec![0.0; 21];
+        m.normalisation.std = vec![1.0; 21];
+    });
+    let nan = signed_model(&fixture("tiny-hipexo10-nan"), 4, &sk, |_| {});
+    let cases: [(&str, Vec<u8>, &str); 4] = [
+        ("forged", forged, "update_rejected_signature"),
+        ("truncated", truncated, "update_rejected_malformed"),
+        ("wrong layout", wrong_layout, "update_rejected_contract"),
+        ("NaN-producing", nan, "update_rejected_canary"),
+    ];
+    for (what, bytes, ctr) in cases {
+        let before = w.phase_times.lock().unwrap().len();
+        model_pub.put(bytes).wait().unwrap();
+        let s = wait_status(&w, what, 60.0, |s| counter(s, ctr) >= 1);
+        assert_eq!(
+            s.model_version, 1,
+            "{what}: the running model keeps running"
+        );
+        let lu = s.last_update.clone().expect("outcome reported");
+        assert!(!lu.accepted, "{what}: {lu:?}");
+        let after = w.phase_times.lock().unwrap().len();
+        assert!(after > before, "{what}: estimates kept flowing");
+    }
+    // A good, signed, newer model is canaried and swapped in.
+    model_pub.put(good).wait().unwrap();
+    let s = wait_status(&w, "accepted update", 60.0, |s| s.model_version == 2);
+    assert!(s.last_update.as_ref().unwrap().accepted);
+    assert_eq!(counter(&s, "update_model_accepted"), 1);
+    let rep = agent.stop().unwrap();
+    assert!(rep.rt.counters.model_ticks > 0);
+}
+
+#[test]
+fn a_model_that_trips_the_output_checks_after_the_swap_is_rolled_back() {
+    let spool = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let z = peer(port);
+    let w = watch(&z);
+    let sk = key();
+    let tiny = fixture("tiny-hipexo10");
+    let start_dir = tempfile::tempdir().unwrap();
+    let frame = ModelUpdate::decode(&signed_model(&tiny, 1, &sk, |_| {})).unwrap();
+    std::fs::write(
+        start_dir.path().join("manifest.json"),
+        frame.manifest.encode().unwrap(),
+    )
+    .unwrap();
+    std::fs::write(start_dir.path().join("model.onnx"), &frame.onnx).unwrap();
+    let mut cfg = base_config(spool.path(), Some(port));
+    cfg.model = Some(start_dir.path().to_path_buf());
+    cfg.duration_s = Some(600.0);
+    // A canary that lets everything through, so that only the loop's own watch can catch it.
+    cfg.canary.min_windows = 0;
+    cfg.canary.max_invalid_fraction = 1.0;
+    cfg.canary.max_disagreement_pct = 100.0;
+    let agent = Agent::start(cfg).unwrap();
+    wait_status(&w, "first status", 30.0, |s| s.model_version == 1);
+    let model_pub = z
+        .declare_publisher(device_key(FLEET, DEVICE, Stream::Model).unwrap())
+        .wait()
+        .unwrap();
+    model_pub
+        .put(signed_model(&fixture("tiny-hipexo10-nan"), 5, &sk, |_| {}))
+        .wait()
+        .unwrap();
+    let s = wait_status(&w, "rollback", 60.0, |s| {
+        counter(s, "update_model_rolled_back") >= 1
+    });
+    assert_eq!(s.model_version, 1);
+    let lu = s.last_update.clone().unwrap();
+    assert_eq!(lu.version, 5);
+    assert!(!lu.accepted && lu.reason.contains("rolled back"), "{lu:?}");
+    // The restored model estimates again.
+    let before = agent.status().unwrap().counters["model_ticks"];
+    wait_status(&w, "model ticks after rollback", 30.0, |s| {
+        counter(s, "model_ticks") > before + 50
+    });
+    agent.stop().unwrap();
+}
+
+#[test]
+fn templates_are_verified_against_key_joint_and_limits() {
+    let spool = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let z = peer(port);
+    let w = watch(&z);
+    let sk = key();
+    let mut cfg = base_config(spool.path(), Some(port));
+    cfg.duration_s = Some(600.0);
+    let agent = Agent::start(cfg).unwrap();
+    wait_status(&w, "first status", 30.0, |_| true);
+    let tpl_pub = z
+        .declare_publisher(device_key(FLEET, DEVICE, Stream::Template).unwrap())
+        .wait()
+        .unwrap();
+    let prior = exo_edge::template::FleetPrior::simulate("hipexo10", 100.0, 1, 2, 1.0).unwrap();
+    let base = prior.templates[0][&exo_schemas::Terrain::LW].clone();
+    let mk =
+        |version: u64, key: &SigningKey, edit: &dyn Fn(&mut exo_schemas::TrajectoryTemplate)| {
+            let mut t = base.clone();
+            t.version = version;
+            t.user = DEVICE.into();
+            edit(&mut t);
+            signing::sign_template(key, &mut t).unwrap();
+            t.encode().unwrap()
+        };
+    let cases: Vec<(&str, Vec<u8>, &str)> = vec![
+        (
+            "forged",
+            mk(2, &SigningKey::from_bytes(&[9u8; 32]), &|_| {}),
+            "update_rejected_signature",
+        ),
+        (
+            "wrong joint",
+            mk(2, &sk, &|t| t.joint = "knee_l".into()),
+            "update_rejected_contract",
+        ),
+        (
+            "other user",
+            mk(2, &sk, &|t| t.user = "exo-999".into()),
+            "update_rejected_contract",
+        ),
+        (
+            "over the velocity limit",
+            mk(2, &sk, &|t| t.bounds.max_vel_deg_s = 2000.0),
+            "update_rejected_limits",
+        ),
+        (
+            "garbage",
+            b"{\"kind\":\"TrajectoryTemplate\"".to_vec(),
+            "update_rejected_malformed",
+        ),
+    ];
+    for (what, bytes, ctr) in cases {
+        tpl_pub.put(bytes).wait().unwrap();
+        let s = wait_status(&w, what, 30.0, |s| counter(s, ctr) >= 1);
+        assert!(!s.last_update.clone().unwrap().accepted, "{what}");
+        assert!(s.template_versions.is_empty(), "{what}: nothing installed");
+    }
+    tpl_pub.put(mk(2, &sk, &|_| {})).wait().unwrap();
+    let s = wait_status(&w, "installed template", 30.0, |s| {
+        !s.template_versions.is_empty()
+    });
+    assert_eq!(s.template_versions.get("LW/hip_l"), Some(&2));
+    // Not newer: rejected.
+    tpl_pub.put(mk(2, &sk, &|_| {})).wait().unwrap();
+    wait_status(&w, "stale template", 30.0, |s| {
+        counter(s, "update_rejected_stale") >= 1
+    });
+    agent.stop().unwrap();
+}
+
+#[test]
+fn the_example_config_parses_and_bad_configs_say_where() {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/example.json5");
+    let cfg = AgentConfig::read(&p).unwrap();
+    assert_eq!(
+        cfg.spool.full_policy,
+        exo_edge::spool::FullPolicy::DropOldest
+    );
+    assert_eq!(cfg.batch_samples, 10);
+    let d = tempfile::tempdir().unwrap();
+    let bad = d.path().join("bad.json5");
+    std::fs::write(&bad, "{ spool: { dir: 'x', fsync_evry: 3 } }").unwrap();
+    let e = AgentConfig::read(&bad).unwrap_err().to_string();
+    assert!(e.contains("fsync_evry") && e.contains("bad.json5"), "{e}");
+    let c = AgentConfig {
+        device: "bad/id".into(),
+        ..Default::default()
+    };
+    assert!(Agent::start(c).is_err());
+}
