@@ -118,6 +118,25 @@ enum Cmd {
         #[arg(long)]
         report: Option<PathBuf>,
     },
+    /// Subscribe to the devices' streams and print their rates; `--ack` acknowledges batches
+    /// (a bench stand-in for the cloud's ingest that stores nothing).
+    Listen {
+        /// Fleet.
+        #[arg(long, default_value = "lab")]
+        fleet: String,
+        /// Zenoh endpoint to connect to (repeatable).
+        #[arg(long)]
+        connect: Vec<String>,
+        /// Zenoh endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447.
+        #[arg(long)]
+        listen: Vec<String>,
+        /// Acknowledge every batch seen in sequence.
+        #[arg(long)]
+        ack: bool,
+        /// Stop after this many seconds and print a JSON summary.
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
     /// Fleet key tools: key pair, signing of models and templates.
     #[command(subcommand)]
     Keys(KeysCmd),
@@ -490,6 +509,22 @@ fn main() -> Result<()> {
                 listen,
             },
             report.as_deref(),
+        ),
+        Cmd::Listen {
+            fleet,
+            connect,
+            listen,
+            ack,
+            seconds,
+        } => cli::listen::run(
+            exo_edge::agent::ZenohConfig {
+                connect,
+                listen,
+                ..Default::default()
+            },
+            &fleet,
+            ack,
+            seconds,
         ),
         Cmd::Keys(KeysCmd::Gen { out }) => cli::run::keygen(&out),
         Cmd::Keys(KeysCmd::SignModel {

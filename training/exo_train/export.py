@@ -191,6 +191,11 @@ def export_checkpoint(ck: dict, out: Path, data_dirs=None, model_id: str = "base
     model = model_from_checkpoint(ck)
     mc = ck["model_config"]
     data = onnx_bytes(model, mc["n_channels"], mc["window"])
+    # Output-preserving rewrites for the edge's engine (see onnx_rewrite); the parity check
+    # below runs on the rewritten file.
+    from .onnx_rewrite import rewrite_for_edge
+
+    data, rewrites = rewrite_for_edge(data)
     ops = check_graph(data, mc["n_channels"], mc["window"], bool(mc.get("terrain_head")))
     p = out / "model.onnx"
     p.write_bytes(data)
@@ -202,6 +207,7 @@ def export_checkpoint(ck: dict, out: Path, data_dirs=None, model_id: str = "base
     td.setdefault("subjects", list(ck["norm"]["fitted_on"]))
     td["export_parity"] = parity
     td["onnx_ops"] = ops
+    td["edge_rewrites"] = rewrites
     man = manifest(ck, sha, metrics or {}, td, model_id, version, parent_version)
     (out / "manifest.json").write_text(json.dumps(man, indent=2) + "\n")
     # Two windows with torch's outputs, so that any runtime (the edge's tract) can check itself.

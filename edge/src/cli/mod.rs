@@ -1,3 +1,4 @@
 pub mod bench;
 pub mod demo;
+pub mod listen;
 pub mod run;
