@@ -18,6 +18,7 @@ cat > "$out/agent.json5" <<CFG
   model: "$out/model",
   fleet_public_key_file: "$out/keys/fleet.pub",
   speed: 1.0,
+  rt_priority: 80,
   zenoh: { connect: ["tcp/127.0.0.1:$port"] },
   spool: { dir: "$out/spool" },
 }

@@ -183,6 +183,10 @@ pub struct AgentConfig {
     pub deadline_ms: Option<f64>,
     /// Ticks the loop → I/O queue holds (a full queue is counted, never waited on).
     pub queue_ticks: usize,
+    /// Run the loop thread under SCHED_FIFO at this priority (1–99; Linux, needs
+    /// CAP_SYS_NICE). Without it the loop runs at normal priority. A failure is logged and the
+    /// loop runs at normal priority.
+    pub rt_priority: Option<i32>,
     /// Zenoh.
     pub zenoh: ZenohConfig,
     /// Outbox.
@@ -215,6 +219,7 @@ impl Default for AgentConfig {
             publish_phase: true,
             deadline_ms: None,
             queue_ticks: 4096,
+            rt_priority: None,
             zenoh: ZenohConfig::default(),
             spool: SpoolConfig::default(),
             core: CoreConfig::default(),
@@ -361,6 +366,30 @@ struct RtParts {
     duration_s: Option<f64>,
     deadline: Duration,
     canary: CanaryConfig,
+    rt_priority: Option<i32>,
+}
+
+/// Puts the calling thread under SCHED_FIFO at `prio`.
+fn set_realtime(prio: i32) -> Result<(), String> {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param {
+            sched_priority: prio.clamp(1, 99),
+        };
+        // SAFETY: pthread_self() is the calling thread; `param` outlives the call.
+        let rc =
+            unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+        if rc == 0 {
+            Ok(())
+        } else {
+            Err(std::io::Error::from_raw_os_error(rc).to_string())
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        let _ = prio;
+        Err("real-time scheduling is only implemented on Linux".into())
+    }
 }
 
 /// What the loop thread measured.
@@ -383,6 +412,12 @@ pub struct RtSummary {
 }
 
 fn rt_loop(mut p: RtParts) -> RtSummary {
+    if let Some(prio) = p.rt_priority {
+        match set_realtime(prio) {
+            Ok(()) => tracing::info!(prio, "loop thread under SCHED_FIFO"),
+            Err(e) => tracing::warn!(prio, error = %e, "SCHED_FIFO refused; normal priority"),
+        }
+    }
     let period_s = 1.0 / p.source.rate_hz();
     let n_ch = p.source.layout().n_channels().min(MAX_CHANNELS);
     let mut buf = [0f32; MAX_CHANNELS];
@@ -1333,6 +1368,7 @@ impl Agent {
             duration_s: cfg.duration_s,
             deadline,
             canary: cfg.canary,
+            rt_priority: cfg.rt_priority,
         };
         let rt = std::thread::Builder::new()
             .name("exo-rt".into())

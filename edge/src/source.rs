@@ -8,7 +8,7 @@
 
 use exo_schemas::SensorLayout;
 use exo_sim::sim::Recording;
-use exo_sim::{dataset, generic, simulate_subject, SimConfig};
+use exo_sim::{dataset, generic};
 use std::path::{Path, PathBuf};
 
 /// Errors of the sources.
@@ -111,20 +111,8 @@ impl RecordingSource {
         minutes: f64,
         looping: bool,
     ) -> Result<Self, SourceError> {
-        let cfg = SimConfig {
-            layout: layout.into(),
-            subjects: subject + 1,
-            minutes,
-            seed,
-            rate_hz: Some(rate_hz),
-            session_minutes: minutes,
-            ..Default::default()
-        };
-        let mut recs = Vec::new();
-        simulate_subject(&cfg, subject, |r| {
-            recs.push(r);
-            Ok(())
-        })?;
+        let recs =
+            exo_sim::simulate_sessions(layout, rate_hz, seed, subject..subject + 1, minutes)?;
         let what = format!(
             "simulator ({layout}, {rate_hz} Hz, seed {seed}, {}, {minutes} min)",
             exo_sim::subject_id(subject)

@@ -141,22 +141,8 @@ impl FleetPrior {
         subjects: usize,
         minutes: f64,
     ) -> Result<FleetPrior, exo_sim::SimError> {
-        let cfg = exo_sim::SimConfig {
-            layout: layout.into(),
-            subjects,
-            minutes,
-            seed: seed ^ 0xF1EE7,
-            rate_hz: Some(rate_hz),
-            session_minutes: minutes,
-            ..Default::default()
-        };
-        let mut recs = Vec::new();
-        for k in 0..subjects {
-            exo_sim::simulate_subject(&cfg, k, |r| {
-                recs.push(r);
-                Ok(())
-            })?;
-        }
+        let recs =
+            exo_sim::simulate_sessions(layout, rate_hz, seed ^ 0xF1EE7, 0..subjects, minutes)?;
         let joints = crate::core::Joints::of(exo_schemas::layout(layout)?);
         let templates = [0, 1].map(|j| {
             templates_from_recordings(&recs, joints.channels[j], j == 1, joints.names[j], "fleet")

@@ -191,6 +191,23 @@ fn signed_model(
     .unwrap()
 }
 
+/// The config with the fixture, signed as version 1, as the startup model (in a temporary
+/// folder the caller keeps), running for up to 10 minutes.
+fn with_startup_model(mut cfg: AgentConfig) -> (AgentConfig, tempfile::TempDir) {
+    let dir = tempfile::tempdir().unwrap();
+    let frame =
+        ModelUpdate::decode(&signed_model(&fixture("tiny-hipexo10"), 1, &key(), |_| {})).unwrap();
+    std::fs::write(
+        dir.path().join("manifest.json"),
+        frame.manifest.encode().unwrap(),
+    )
+    .unwrap();
+    std::fs::write(dir.path().join("model.onnx"), &frame.onnx).unwrap();
+    cfg.model = Some(dir.path().to_path_buf());
+    cfg.duration_s = Some(600.0);
+    (cfg, dir)
+}
+
 /// Listens to the device: phase estimates per second of wall time and the latest status.
 struct Watch {
     phase_times: Arc<Mutex<Vec<Instant>>>,
@@ -259,19 +276,7 @@ fn bad_model_updates_are_rejected_while_estimates_continue() {
     let _acks = ack_peer(&z);
     let sk = key();
     let tiny = fixture("tiny-hipexo10");
-    // The startup model: the fixture signed as version 1.
-    let start_dir = tempfile::tempdir().unwrap();
-    let frame = ModelUpdate::decode(&signed_model(&tiny, 1, &sk, |_| {})).unwrap();
-    std::fs::write(
-        start_dir.path().join("manifest.json"),
-        frame.manifest.encode().unwrap(),
-    )
-    .unwrap();
-    std::fs::write(start_dir.path().join("model.onnx"), &frame.onnx).unwrap();
-
-    let mut cfg = base_config(spool.path(), Some(port));
-    cfg.model = Some(start_dir.path().to_path_buf());
-    cfg.duration_s = Some(600.0);
+    let (cfg, _start_dir) = with_startup_model(base_config(spool.path(), Some(port)));
     let agent = Agent::start(cfg).unwrap();
     let model_pub = z
         .declare_publisher(device_key(FLEET, DEVICE, Stream::Model).unwrap())
@@ -325,18 +330,7 @@ fn a_model_that_trips_the_output_checks_after_the_swap_is_rolled_back() {
     let z = peer(port);
     let w = watch(&z);
     let sk = key();
-    let tiny = fixture("tiny-hipexo10");
-    let start_dir = tempfile::tempdir().unwrap();
-    let frame = ModelUpdate::decode(&signed_model(&tiny, 1, &sk, |_| {})).unwrap();
-    std::fs::write(
-        start_dir.path().join("manifest.json"),
-        frame.manifest.encode().unwrap(),
-    )
-    .unwrap();
-    std::fs::write(start_dir.path().join("model.onnx"), &frame.onnx).unwrap();
-    let mut cfg = base_config(spool.path(), Some(port));
-    cfg.model = Some(start_dir.path().to_path_buf());
-    cfg.duration_s = Some(600.0);
+    let (mut cfg, _start_dir) = with_startup_model(base_config(spool.path(), Some(port)));
     // A canary that lets everything through, so that only the loop's own watch can catch it.
     cfg.canary.min_windows = 0;
     cfg.canary.max_invalid_fraction = 1.0;

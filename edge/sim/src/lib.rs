@@ -149,3 +149,31 @@ pub fn simulate_subject(
     }
     Ok(())
 }
+
+/// Every session of subjects `subjects` (0-based) of one `minutes`-long session each, in
+/// memory: `layout` at `rate_hz`, seed `seed`, no faults.
+pub fn simulate_sessions(
+    layout: &str,
+    rate_hz: f64,
+    seed: u64,
+    subjects: std::ops::Range<usize>,
+    minutes: f64,
+) -> Result<Vec<sim::Recording>, SimError> {
+    let cfg = SimConfig {
+        layout: layout.into(),
+        subjects: subjects.end,
+        minutes,
+        seed,
+        rate_hz: Some(rate_hz),
+        session_minutes: minutes,
+        ..Default::default()
+    };
+    let mut out = Vec::new();
+    for k in subjects {
+        simulate_subject(&cfg, k, |r| {
+            out.push(r);
+            Ok(())
+        })?;
+    }
+    Ok(out)
+}

@@ -14,7 +14,6 @@ use exo_edge::template::FleetPrior;
 use exo_schemas::messages::JsonMessage;
 use exo_schemas::{ModelManifest, PhaseFlags, Terrain};
 use exo_sim::sim::Recording;
-use exo_sim::{simulate_subject, SimConfig};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -100,23 +99,9 @@ fn simulate(
     subjects: std::ops::Range<usize>,
     minutes: f64,
 ) -> anyhow::Result<Vec<Recording>> {
-    let cfg = SimConfig {
-        layout: LAYOUT.into(),
-        subjects: subjects.end,
-        minutes,
-        seed,
-        rate_hz: Some(RATE_HZ),
-        session_minutes: minutes,
-        ..Default::default()
-    };
-    let mut out = Vec::new();
-    for k in subjects {
-        simulate_subject(&cfg, k, |r| {
-            out.push(r);
-            Ok(())
-        })?;
-    }
-    Ok(out)
+    Ok(exo_sim::simulate_sessions(
+        LAYOUT, RATE_HZ, seed, subjects, minutes,
+    )?)
 }
 
 /// Loads a model folder (`manifest.json` + `model.onnx`).
