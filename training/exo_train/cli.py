@@ -40,6 +40,7 @@ def _run_config(a, mode: str):
         train_subjects=a.train_subjects, val_subjects=a.val_subjects, test_subjects=a.test_subjects,
         seed=a.seed, epochs=a.epochs, max_seconds=a.max_seconds, threads=a.threads, progress=not a.quiet,
         **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,
+            "terrain_detach": a.terrain_detach,
             "pretrain": a.pretrain} if mode == "fit" else
            {"mask_ratio": a.mask_ratio, "decoder": not a.no_decoder, "recon_target": a.target,
             "masking": a.masking}),
@@ -70,7 +71,10 @@ def main(argv=None) -> int:
     f.add_argument("--arch", choices=sorted(ARCHS), default="tctst")
     f.add_argument("--pretrain", metavar="RUN", help="initialise embedding and encoder from a pretrain run")
     f.add_argument("--terrain-head", action="store_true", help="also classify terrain (LW SA SD SLA SLD ST)")
-    f.add_argument("--terrain-weight", type=float, default=0.2, help="weight of the terrain loss")
+    f.add_argument("--terrain-weight", type=float, default=0.05, help="weight of the terrain loss (default 0.05)")
+    f.add_argument("--terrain-detach", action="store_true",
+                   help="the terrain head learns from the encoder's features without changing them: the "
+                        "phase output is exactly that of the model trained without the head")
 
     pr = sub.add_parser("pretrain", help="channel-wise masked reconstruction pre-training")
     _common(pr, "pretrain")

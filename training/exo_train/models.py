@@ -31,6 +31,10 @@ class ModelConfig:
     latent_dim: int = 128  # hidden width of the output FFN
     dropout: float = 0.1
     terrain_head: bool = False  # second output: terrain logits over TERRAINS
+    # The terrain head reads the pooled features without back-propagating into them (and
+    # without touching the global RNG): the phase output is exactly that of the model
+    # without the head trained with the same seed.
+    terrain_detach: bool = False
     # Baselines (the paper's Section III-E sizes).
     lstm_hidden: int = 192
     lstm_layers: int = 4
@@ -191,7 +195,14 @@ class TCTST(nn.Module):
         self.cfg = cfg
         self.backbone = TCTSTBackbone(cfg)
         self.head = head(cfg.emb_dim, cfg.latent_dim, cfg.dropout, 3)
-        self.terrain = head(cfg.emb_dim, cfg.latent_dim, cfg.dropout, len(TERRAINS)) if cfg.terrain_head else None
+        self.terrain = None
+        if cfg.terrain_head:
+            if cfg.terrain_detach:
+                with torch.random.fork_rng(devices=[]):
+                    torch.manual_seed(torch.initial_seed() + 7919)
+                    self.terrain = head(cfg.emb_dim, cfg.latent_dim, cfg.dropout, len(TERRAINS))
+            else:
+                self.terrain = head(cfg.emb_dim, cfg.latent_dim, cfg.dropout, len(TERRAINS))
 
     @property
     def norm(self) -> Normalise:
@@ -202,6 +213,11 @@ class TCTST(nn.Module):
         g = self.head(h)
         if self.terrain is None:
             return g
+        if self.cfg.terrain_detach:
+            if self.training:
+                with torch.random.fork_rng(devices=[]):
+                    return g, self.terrain(h.detach())
+            return g, self.terrain(h.detach())
         return g, self.terrain(h)
 
 

@@ -65,7 +65,8 @@ class RunConfig:
     window: int = 100
     phase_channels: bool = True
     terrain_head: bool = False
-    terrain_weight: float = 0.2
+    terrain_weight: float = 0.05
+    terrain_detach: bool = False
     train_subjects: list[str] | None = None
     val_subjects: list[str] | None = None
     test_subjects: list[str] | None = None
@@ -233,7 +234,8 @@ def _model_config(cfg: RunConfig, ds: D.Dataset) -> ModelConfig:
     b = cfg.budget_()
     return preset(cfg.preset or b.preset, arch=cfg.arch, embedding=cfg.embedding,
                   n_channels=len(ds.channels), window=cfg.window, phase_channels=cfg.phase_channels,
-                  terrain_head=cfg.terrain_head and cfg.arch == "tctst")
+                  terrain_head=cfg.terrain_head and cfg.arch == "tctst",
+                  terrain_detach=cfg.terrain_detach)
 
 
 def load_checkpoint(path) -> dict:
@@ -353,7 +355,12 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
                     loss = mse(outp, g)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            if mcfg.terrain_head and mcfg.terrain_detach:
+                # Clip the head apart, so that its gradients leave the phase path's untouched.
+                nn.utils.clip_grad_norm_([p for n, p in model.named_parameters() if not n.startswith("terrain.")], 1.0)
+                nn.utils.clip_grad_norm_(model.terrain.parameters(), 1.0)
+            else:
+                nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
             tot += loss.item() * len(x)
             cnt += len(x)

@@ -123,3 +123,39 @@ def test_subject_splits_are_disjoint_and_cover():
     assert sorted(tested) == subs
     folds = D.cv_folds([f"AB{i}" for i in range(8)], 4)
     assert all((len(tr), len(va), len(te)) == (5, 1, 2) for tr, va, te in folds)
+
+
+def test_detached_terrain_head_leaves_the_phase_path_unchanged():
+    import torch
+    from torch import nn
+
+    from exo_train.models import TCTST, preset
+
+    def train(head: bool):
+        torch.manual_seed(3)
+        m = TCTST(preset("tiny", n_channels=4, window=20, terrain_head=head, terrain_detach=True))
+        opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
+        gen = torch.Generator().manual_seed(1)
+        m.train()
+        for _ in range(3):
+            x = torch.randn(8, 4, 20, generator=gen)
+            g = torch.randn(8, 3, generator=gen)
+            t = torch.randint(0, 6, (8,), generator=gen)
+            out = m(x)
+            loss = nn.functional.mse_loss(out[0] if head else out, g)
+            if head:
+                loss = loss + 0.2 * nn.functional.cross_entropy(out[1], t)
+            opt.zero_grad()
+            loss.backward()
+            if head:
+                nn.utils.clip_grad_norm_([p for n, p in m.named_parameters() if not n.startswith("terrain.")], 1.0)
+                nn.utils.clip_grad_norm_(m.terrain.parameters(), 1.0)
+            else:
+                nn.utils.clip_grad_norm_(m.parameters(), 1.0)
+            opt.step()
+        m.eval()
+        with torch.no_grad():
+            out = m(torch.ones(2, 4, 20))
+        return out[0] if head else out
+
+    assert torch.equal(train(False), train(True))
