@@ -153,7 +153,7 @@ enum Cmd {
         minutes: f64,
         /// Clock acceleration (1 = real time). Each wearer's loop paces its ticks at 100 Hz ×
         /// this factor; several wearers share this machine's cores.
-        #[arg(long, default_value_t = 2.0)]
+        #[arg(long, default_value_t = 1.0)]
         speed: f64,
         /// Seed.
         #[arg(long, default_value_t = 42)]
