@@ -452,3 +452,43 @@ fn the_example_config_parses_and_bad_configs_say_where() {
     };
     assert!(Agent::start(c).is_err());
 }
+
+#[test]
+fn dataset_replay_yields_every_sample_in_order_then_ends() {
+    use exo_edge::source::{RecordingSource, SampleSource};
+    let d = tempfile::tempdir().unwrap();
+    let recs = exo_sim::simulate_sessions("hipexo10", 100.0, 5, 0..1, 0.5).unwrap();
+    for r in &recs {
+        exo_sim::dataset::write_recording(d.path(), r, true).unwrap();
+    }
+    exo_sim::dataset::DatasetInfo {
+        format: "exo-dataset".into(),
+        version: 1,
+        layout: "hipexo10".into(),
+        rate_hz: 100.0,
+        source: "simulator".into(),
+        seed: Some(5),
+        generator: "test".into(),
+        subjects: vec!["SIM001".into()],
+        notes: serde_json::json!({}),
+    }
+    .write(d.path())
+    .unwrap();
+    let mut src = RecordingSource::dataset(d.path(), None, false).unwrap();
+    assert_eq!(src.layout().id, "hipexo10");
+    let mut x = [0f32; 10];
+    let (mut n, mut last) = (0usize, -1.0f64);
+    while let Some(t) = src.next_sample(&mut x).unwrap() {
+        assert!(t > last, "time goes forward");
+        assert_eq!(x[0], recs[0].channels[0][n], "sample {n}");
+        last = t;
+        n += 1;
+    }
+    assert_eq!(n, recs[0].len());
+    // A missing folder is a typed error naming it.
+    let e = RecordingSource::dataset(&d.path().join("nope"), None, false)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("nope"), "{e}");
+}
