@@ -111,7 +111,9 @@ impl ZenohConfig {
             Some(p) => zenoh::Config::from_file(p).map_err(|e| format!("{}: {e}", p.display()))?,
             None => zenoh::Config::default(),
         };
-        let js = |v: &dyn erased::Ser| v.json();
+        fn js(v: &impl serde::Serialize) -> String {
+            serde_json::to_string(v).unwrap_or_default()
+        }
         let set = |c: &mut zenoh::Config, k: &str, v: String| {
             c.insert_json5(k, &v)
                 .map_err(|e| format!("zenoh {k} = {v}: {e}"))
@@ -129,17 +131,6 @@ impl ZenohConfig {
             set(&mut c, "listen/endpoints", js(&self.listen))?;
         }
         Ok(c)
-    }
-}
-
-mod erased {
-    pub trait Ser {
-        fn json(&self) -> String;
-    }
-    impl<T: serde::Serialize> Ser for T {
-        fn json(&self) -> String {
-            serde_json::to_string(self).unwrap_or_default()
-        }
     }
 }
 
@@ -653,12 +644,7 @@ impl Updater {
             .as_ref()
             .map(|m| m.manifest().version)
             .unwrap_or(0);
-        let key = self.key.ok_or((
-            0,
-            UpdateError::Signature(exo_schemas::SchemaError::BadSignature(
-                "no fleet public key is configured: updates cannot be verified".into(),
-            )),
-        ))?;
+        let key = self.key.ok_or((0, UpdateError::no_key()))?;
         let u = verify_model_update(bytes, &key, &self.contract, running).map_err(|e| (0, e))?;
         let version = u.manifest.version;
         let fail = |e| (version, e);
@@ -1019,11 +1005,7 @@ impl Io {
     fn on_template(&mut self, bytes: &[u8]) {
         let _span = tracing::info_span!("template_update", bytes = bytes.len()).entered();
         let res = match self.key {
-            None => Err(UpdateError::Signature(
-                exo_schemas::SchemaError::BadSignature(
-                    "no fleet public key is configured: updates cannot be verified".into(),
-                ),
-            )),
+            None => Err(UpdateError::no_key()),
             Some(key) => {
                 let tv = &self.template_versions;
                 verify_template_update(
@@ -1210,10 +1192,11 @@ pub struct Agent {
     session: String,
 }
 
-fn load_startup_model(
+/// Reads and verifies the startup model folder once: (manifest, ONNX bytes).
+fn read_startup_model(
     cfg: &AgentConfig,
     key: Option<&VerifyingKey>,
-) -> Result<Option<PhaseModel>, AgentError> {
+) -> Result<Option<(ModelManifest, Vec<u8>)>, AgentError> {
     let Some(dir) = &cfg.model else {
         return Ok(None);
     };
@@ -1232,9 +1215,7 @@ fn load_startup_model(
     }
     let onnx =
         std::fs::read(dir.join("model.onnx")).map_err(|e| err(format!("model.onnx: {e}")))?;
-    PhaseModel::load(&man, &onnx)
-        .map(Some)
-        .map_err(|e| err(e.to_string()))
+    Ok(Some((man, onnx)))
 }
 
 fn read_templates(
@@ -1300,7 +1281,16 @@ impl Agent {
         }
         let key = cfg.public_key()?;
         let joints = Joints::of(layout);
-        let model = load_startup_model(&cfg, key.as_ref())?;
+        let startup = read_startup_model(&cfg, key.as_ref())?;
+        // Two instances of the startup model: the loop's, and the updater's reference for
+        // canary comparisons.
+        let load = |(man, onnx): &(ModelManifest, Vec<u8>)| {
+            PhaseModel::load(man, onnx).map_err(|e| AgentError::Model {
+                path: cfg.model.clone().unwrap_or_default(),
+                reason: e.to_string(),
+            })
+        };
+        let model = startup.as_ref().map(load).transpose()?;
         let window = model.as_ref().map(|m| m.window()).unwrap_or(100);
         let contract = Contract {
             layout: layout.id.into(),
@@ -1314,10 +1304,7 @@ impl Agent {
                 reason: e.to_string(),
             })?;
         }
-        let reference = match &cfg.model {
-            Some(_) => load_startup_model(&cfg, key.as_ref())?,
-            None => None,
-        };
+        let reference = startup.as_ref().map(load).transpose()?;
         let mut core_cfg = cfg.core.clone();
         let mut templates = read_templates(&cfg, key.as_ref(), &joints)?;
         if cfg.templates.is_empty() && cfg.fleet_prior {

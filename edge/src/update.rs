@@ -45,6 +45,13 @@ pub enum UpdateError {
 }
 
 impl UpdateError {
+    /// The rejection of every update when no fleet public key is pinned.
+    pub fn no_key() -> UpdateError {
+        UpdateError::Signature(SchemaError::BadSignature(
+            "no fleet public key is configured: updates cannot be verified".into(),
+        ))
+    }
+
     /// Counter name of the rejection reason.
     pub fn counter(&self) -> &'static str {
         match self {

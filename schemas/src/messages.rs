@@ -149,6 +149,27 @@ fn in_range(field: &'static str, x: f64, lo: f64, hi: f64) -> Result<(), SchemaE
     Ok(())
 }
 
+fn unit_phase(field: &'static str, x: f32) -> Result<(), SchemaError> {
+    finite(field, x as f64)?;
+    if !(0.0..1.0).contains(&x) {
+        return Err(SchemaError::Invalid {
+            field,
+            reason: format!("{x} outside [0, 1)"),
+        });
+    }
+    Ok(())
+}
+
+fn known_flags(flags: PhaseFlags) -> Result<(), SchemaError> {
+    if flags.0 & !PhaseFlags::ALL != 0 {
+        return Err(SchemaError::Invalid {
+            field: "flags",
+            reason: format!("undefined bits {:#x}", flags.0 & !PhaseFlags::ALL),
+        });
+    }
+    Ok(())
+}
+
 fn short_text(field: &'static str, s: &str, max: usize) -> Result<(), SchemaError> {
     if s.len() > max {
         return Err(SchemaError::Oversized {
@@ -300,18 +321,8 @@ impl JsonMessage for PhaseEstimate {
         keys::validate_id("device", &self.device)?;
         keys::validate_id("session", &self.session)?;
         in_range("t_s", self.t_s, 0.0, 1e9)?;
-        let phase = |field, x: f32| {
-            finite(field, x as f64)?;
-            if !(0.0..1.0).contains(&x) {
-                return Err(SchemaError::Invalid {
-                    field,
-                    reason: format!("{x} outside [0, 1)"),
-                });
-            }
-            Ok(())
-        };
-        phase("phase", self.phase)?;
-        phase("phase_other", self.phase_other)?;
+        unit_phase("phase", self.phase)?;
+        unit_phase("phase_other", self.phase_other)?;
         in_range("phase_rate_hz", self.phase_rate_hz as f64, 0.0, 10.0)?;
         in_range(
             "phase_rate_pct_per_sample",
@@ -330,13 +341,7 @@ impl JsonMessage for PhaseEstimate {
             0.0,
             1.0,
         )?;
-        if self.flags.0 & !PhaseFlags::ALL != 0 {
-            return Err(SchemaError::Invalid {
-                field: "flags",
-                reason: format!("undefined bits {:#x}", self.flags.0 & !PhaseFlags::ALL),
-            });
-        }
-        Ok(())
+        known_flags(self.flags)
     }
 }
 
@@ -424,26 +429,14 @@ impl JsonMessage for JointTarget {
         keys::validate_id("device", &self.device)?;
         keys::validate_id("session", &self.session)?;
         in_range("t_s", self.t_s, 0.0, 1e9)?;
-        finite("phase_next", self.phase_next as f64)?;
-        if !(0.0..1.0).contains(&self.phase_next) {
-            return Err(SchemaError::Invalid {
-                field: "phase_next",
-                reason: format!("{} outside [0, 1)", self.phase_next),
-            });
-        }
+        unit_phase("phase_next", self.phase_next)?;
         for j in &self.joints {
             keys::validate_id("joint", j)?;
         }
         for a in self.target_deg.iter().flatten() {
             in_range("target_deg", *a as f64, -180.0, 180.0)?;
         }
-        if self.flags.0 & !PhaseFlags::ALL != 0 {
-            return Err(SchemaError::Invalid {
-                field: "flags",
-                reason: format!("undefined bits {:#x}", self.flags.0 & !PhaseFlags::ALL),
-            });
-        }
-        Ok(())
+        known_flags(self.flags)
     }
 }
 
