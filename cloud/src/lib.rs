@@ -1,10 +1,23 @@
 //! The fleet service: durable ingest of the devices' streams, the Parquet store, analytics,
 //! retrospective labels, per-wearer fine-tuning and template refits.
 //!
-//! This version carries the service's environment checks ([`doctor`]): each heavy part the
-//! service stands on (Zenoh, Polars, Clarabel, the embedded Python with the training package)
-//! is exercised for real, so that a deployment finds a broken installation before it serves.
+//! * [`wal`]: the write-ahead log (CRC-framed records, group `fdatasync`).
+//! * [`store`]: the Parquet tables, the session state that deduplicates batches, compaction.
+//! * [`ingest`]: the single writer: validate, deduplicate, append, sync, acknowledge.
+//! * [`service`]: Zenoh subscribers, `Ack` publisher and the query queryable around it.
+//! * [`import`]: recorded datasets into the store.
+//! * [`analytics`]: built-in Polars queries and SQL over the tables.
+//! * [`doctor`]: environment checks (Zenoh, Polars, Clarabel, embedded Python).
 
 #![warn(missing_docs)]
 
+pub mod analytics;
 pub mod doctor;
+mod error;
+pub mod import;
+pub mod ingest;
+pub mod service;
+pub mod store;
+pub mod wal;
+
+pub use error::CloudError;

@@ -1,8 +1,14 @@
 //! `exo-cloud`: the fleet service.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use exo_cloud::analytics::{self, Format, QueryParams, Tables};
+use exo_cloud::service::{CloudConfig, Service};
+use exo_cloud::store::Store;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
 
 #[derive(Parser)]
 #[command(name = "exo-cloud", version, about = "The fleet service of exo")]
@@ -13,6 +19,66 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// Ingest the devices' streams into the store (WAL, acks, Parquet) and answer queries
+    /// on exo/cloud/query/**, until Ctrl-C or SIGTERM.
+    Serve {
+        /// Config file (JSON5; see cloud/config/example.json5).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Store folder (overrides the config).
+        #[arg(long)]
+        store: Option<PathBuf>,
+        /// Zenoh endpoint to connect to (repeatable; overrides the config).
+        #[arg(long)]
+        connect: Vec<String>,
+        /// Zenoh endpoint to listen on (repeatable; overrides the config).
+        #[arg(long)]
+        listen: Vec<String>,
+        /// Device key prefix to ingest, exo/<fleet>/<device> (repeatable; overrides the config).
+        #[arg(long)]
+        subscribe: Vec<String>,
+        /// Stop after this many seconds.
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
+    /// Load a recorded dataset folder (docs/datasets.md) into the store as sessions.
+    Import {
+        /// The dataset folder.
+        #[arg(long)]
+        data: PathBuf,
+        /// The store folder.
+        #[arg(long)]
+        store: PathBuf,
+        /// Fleet the dataset's subjects (devices) belong to.
+        #[arg(long, default_value = "lab")]
+        fleet: String,
+        /// The `date` partition of the sessions (YYYY-MM-DD; default today, UTC).
+        #[arg(long)]
+        date: Option<String>,
+    },
+    /// Run a built-in query or SQL over the store.
+    Query {
+        /// Built-in query name (omit with --sql; `list` lists them).
+        name: Option<String>,
+        /// SQL over the tables (samples, estimates, events, status, sessions, …).
+        #[arg(long)]
+        sql: Option<String>,
+        /// The store folder.
+        #[arg(long = "data", alias = "store")]
+        data: PathBuf,
+        /// Output format.
+        #[arg(long, value_enum, default_value = "table")]
+        format: Format,
+        /// Only this fleet.
+        #[arg(long)]
+        fleet: Option<String>,
+        /// Only this device.
+        #[arg(long)]
+        device: Option<String>,
+        /// Only this session.
+        #[arg(long)]
+        session: Option<String>,
+    },
     /// Check the environment: Zenoh on loopback, Polars, Clarabel, embedded Python + torch.
     Doctor {
         /// The venv with the training package (default: $EXO_VENV, else ./.venv).
@@ -33,6 +99,101 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().cmd {
+        Cmd::Serve {
+            config,
+            store,
+            connect,
+            listen,
+            subscribe,
+            seconds,
+        } => {
+            let mut cfg = match &config {
+                Some(p) => CloudConfig::from_file(p)?,
+                None => CloudConfig::default(),
+            };
+            if let Some(s) = store {
+                cfg.store = s;
+            }
+            if !connect.is_empty() {
+                cfg.zenoh.connect = connect;
+            }
+            if !listen.is_empty() {
+                cfg.zenoh.listen = listen;
+            }
+            if !subscribe.is_empty() {
+                cfg.subscribe = subscribe;
+            }
+            serve(cfg, seconds)
+        }
+        Cmd::Import {
+            data,
+            store,
+            fleet,
+            date,
+        } => {
+            let st = Store::open(&store).with_context(|| format!("store {}", store.display()))?;
+            let bar = indicatif::ProgressBar::new(0);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{bar:30} {pos}/{len} sessions {msg} [{elapsed_precise}, ETA {eta}]",
+                )
+                .expect("template"),
+            );
+            let report = exo_cloud::import::import_dataset(
+                &st,
+                &data,
+                &fleet,
+                date.as_deref(),
+                |i, n, what| {
+                    bar.set_length(n as u64);
+                    bar.set_position(i as u64);
+                    bar.set_message(what.to_string());
+                },
+            )
+            .with_context(|| format!("import {} into {}", data.display(), store.display()))?;
+            bar.finish_and_clear();
+            println!("{}", serde_json::to_string_pretty(&report)?);
+            Ok(())
+        }
+        Cmd::Query {
+            name,
+            sql,
+            data,
+            format,
+            fleet,
+            device,
+            session,
+        } => {
+            std::env::set_var("POLARS_FMT_MAX_ROWS", "200");
+            std::env::set_var("POLARS_FMT_MAX_COLS", "40");
+            if std::env::var_os("POLARS_TABLE_WIDTH").is_none() {
+                std::env::set_var("POLARS_TABLE_WIDTH", "400");
+            }
+            if name.as_deref() == Some("list") {
+                for (n, what) in analytics::BUILTIN {
+                    println!("{n:18} {what}");
+                }
+                return Ok(());
+            }
+            let tables = Tables::open(&data)?;
+            let df = match (&name, &sql) {
+                (_, Some(q)) => tables.sql(q)?,
+                (Some(n), None) => tables.builtin(
+                    n,
+                    &QueryParams {
+                        fleet,
+                        device,
+                        session,
+                    },
+                )?,
+                (None, None) => anyhow::bail!(
+                    "give a query name ({}) or --sql",
+                    analytics::BUILTIN.map(|b| b.0).join(", ")
+                ),
+            };
+            println!("{}", analytics::render(&df, format));
+            Ok(())
+        }
         Cmd::Doctor { venv, json } => {
             let venv = venv
                 .or_else(|| std::env::var_os("EXO_VENV").map(PathBuf::from))
@@ -61,4 +222,52 @@ fn main() -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn serve(cfg: CloudConfig, seconds: Option<f64>) -> Result<()> {
+    let store = cfg.store.clone();
+    let svc = Service::start(cfg).with_context(|| format!("serve {}", store.display()))?;
+    let stop = Arc::new(AtomicBool::new(false));
+    watch_signals(stop.clone())?;
+    eprintln!("exo-cloud serving store {}", store.display());
+    let start = std::time::Instant::now();
+    while !stop.load(Ordering::SeqCst) && svc.is_running() {
+        std::thread::sleep(Duration::from_millis(100));
+        if seconds.is_some_and(|s| start.elapsed().as_secs_f64() >= s) {
+            break;
+        }
+    }
+    let counters = svc.counters().snapshot();
+    svc.stop().context("stop")?;
+    println!("{}", serde_json::to_string_pretty(&counters)?);
+    Ok(())
+}
+
+/// Sets `flag` on SIGINT or SIGTERM (a small thread waits for them).
+fn watch_signals(flag: Arc<AtomicBool>) -> Result<()> {
+    std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(move || {
+            let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+            else {
+                return;
+            };
+            rt.block_on(async {
+                use tokio::signal::unix::{signal, SignalKind};
+                let (Ok(mut int), Ok(mut term)) = (
+                    signal(SignalKind::interrupt()),
+                    signal(SignalKind::terminate()),
+                ) else {
+                    return;
+                };
+                tokio::select! {
+                    _ = int.recv() => {}
+                    _ = term.recv() => {}
+                }
+                flag.store(true, Ordering::SeqCst);
+            });
+        })?;
+    Ok(())
 }

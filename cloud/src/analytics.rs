@@ -1,0 +1,615 @@
+//! Analytics with Polars over the stored Parquet: built-in queries and ad-hoc SQL.
+//!
+//! Tables (registered for SQL under these names, when they hold data):
+//! `samples_<layout>` (and `samples` when the store holds one layout), `estimates`,
+//! `events`, `status`, `sessions`, plus `models` and `templates` once the registry has
+//! entries. Hive partition columns (`fleet`, `device`, `date`, `session`) are strings.
+//!
+//! Built-in queries ([`BUILTIN`]): `sessions`, `session-summary`, `user-trends`,
+//! `estimator-quality`, `fleet-overview`. Stride figures come from the heel-strike labels of
+//! the samples (imported datasets, or retrospective labels); a stride counts when it lasts
+//! 0.4–3.0 s (shorter or longer intervals are pauses, turns or detector faults).
+
+use crate::CloudError;
+use polars::prelude::*;
+use polars::sql::SQLContext;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// The built-in queries and what they answer.
+pub const BUILTIN: [(&str, &str); 5] = [
+    ("sessions", "every stored session: source, layout, rate, samples, batches"),
+    (
+        "session-summary",
+        "per session: duration, strides, cadence mean and CV, time per terrain, left/right stride- and step-time asymmetry",
+    ),
+    (
+        "user-trends",
+        "per device (wearer) and day: sessions, walking minutes, strides, cadence, stride CV",
+    ),
+    (
+        "estimator-quality",
+        "per model version, terrain and stable/transition: phase RMSE (% of the cycle, circular) of the device estimates against the stored labels",
+    ),
+    (
+        "fleet-overview",
+        "per device: last seen, sessions, stored samples and hours, deadline misses, fallback time, tick p99",
+    ),
+];
+
+/// Shortest and longest interval between two heel strikes of one leg counted as a stride, s.
+pub const STRIDE_RANGE_S: (f64, f64) = (0.4, 3.0);
+
+/// Filters of the built-in queries.
+#[derive(Debug, Clone, Default)]
+pub struct QueryParams {
+    /// Only this fleet.
+    pub fleet: Option<String>,
+    /// Only this device.
+    pub device: Option<String>,
+    /// Only this session.
+    pub session: Option<String>,
+}
+
+/// The store's tables as lazy Polars frames.
+pub struct Tables {
+    root: PathBuf,
+    frames: BTreeMap<String, LazyFrame>,
+}
+
+fn pe(name: &str) -> impl Fn(PolarsError) -> CloudError + '_ {
+    move |e| CloudError::query(name, e)
+}
+
+fn hive_schema(table: &str) -> SchemaRef {
+    let mut cols = vec!["fleet", "device", "date"];
+    if table != "status" {
+        cols.push("session");
+    }
+    Arc::new(
+        cols.into_iter()
+            .map(|c| Field::new(c.into(), DataType::String))
+            .collect(),
+    )
+}
+
+fn has_parquet(dir: &Path) -> bool {
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return false;
+    };
+    rd.flatten().any(|e| {
+        let p = e.path();
+        if p.is_dir() {
+            has_parquet(&p)
+        } else {
+            p.extension().is_some_and(|x| x == "parquet")
+                && !e.file_name().to_string_lossy().starts_with('.')
+        }
+    })
+}
+
+impl Tables {
+    /// Registers every table of the store at `root` that holds data.
+    pub fn open(root: &Path) -> Result<Tables, CloudError> {
+        let tables = root.join("tables");
+        let mut frames = BTreeMap::new();
+        let rd = match std::fs::read_dir(&tables) {
+            Ok(rd) => rd,
+            Err(_) => {
+                return Err(CloudError::format(
+                    root,
+                    "no tables folder: not a store, or nothing stored yet",
+                ))
+            }
+        };
+        let mut names: Vec<String> = rd
+            .flatten()
+            .filter(|e| e.path().is_dir())
+            .map(|e| e.file_name().to_string_lossy().to_string())
+            .collect();
+        names.sort();
+        for name in names {
+            let dir = tables.join(&name);
+            if !has_parquet(&dir) {
+                continue;
+            }
+            let lf = if name == "sessions" || name == "models" || name == "templates" {
+                let p = dir.join(format!("{name}.parquet"));
+                LazyFrame::scan_parquet(
+                    PlRefPath::new(p.to_string_lossy().to_string()),
+                    ScanArgsParquet::default(),
+                )
+            } else {
+                let glob = format!("{}/**/*.parquet", dir.display());
+                let args = ScanArgsParquet {
+                    hive_options: HiveOptions {
+                        enabled: Some(true),
+                        hive_start_idx: 0,
+                        schema: Some(hive_schema(&name)),
+                        try_parse_dates: false,
+                    },
+                    ..Default::default()
+                };
+                LazyFrame::scan_parquet(PlRefPath::new(glob), args)
+            }
+            .map_err(pe(&name))?;
+            frames.insert(name, lf);
+        }
+        let layouts: Vec<String> = frames
+            .keys()
+            .filter(|k| k.starts_with("samples_"))
+            .cloned()
+            .collect();
+        if layouts.len() == 1 {
+            let lf = frames[&layouts[0]].clone();
+            frames.insert("samples".into(), lf);
+        }
+        Ok(Tables {
+            root: root.to_path_buf(),
+            frames,
+        })
+    }
+
+    /// The registered table names.
+    pub fn names(&self) -> Vec<String> {
+        self.frames.keys().cloned().collect()
+    }
+
+    /// One table.
+    pub fn table(&self, name: &str) -> Result<LazyFrame, CloudError> {
+        self.frames.get(name).cloned().ok_or_else(|| {
+            CloudError::query(
+                name,
+                format!(
+                    "table `{name}` has no data in {} (tables: {})",
+                    self.root.display(),
+                    self.names().join(", ")
+                ),
+            )
+        })
+    }
+
+    /// Runs SQL over the registered tables.
+    #[tracing::instrument(skip(self))]
+    pub fn sql(&self, query: &str) -> Result<DataFrame, CloudError> {
+        let mut ctx = SQLContext::new();
+        for (k, v) in &self.frames {
+            ctx.register(k, v.clone());
+        }
+        ctx.execute(query)
+            .and_then(|lf| lf.collect())
+            .map_err(pe("sql"))
+    }
+
+    /// Runs a built-in query.
+    #[tracing::instrument(skip(self))]
+    pub fn builtin(&self, name: &str, p: &QueryParams) -> Result<DataFrame, CloudError> {
+        let lf = match name {
+            "sessions" => filtered(self.table("sessions")?, p),
+            "session-summary" => self.session_summary(p)?,
+            "user-trends" => self.user_trends(p)?,
+            "estimator-quality" => self.estimator_quality(p)?,
+            "fleet-overview" => self.fleet_overview(p)?,
+            _ => {
+                return Err(CloudError::query(
+                    name,
+                    format!(
+                        "unknown query; built-in queries: {}",
+                        BUILTIN.map(|b| b.0).join(", ")
+                    ),
+                ))
+            }
+        };
+        lf.collect().map_err(pe(name))
+    }
+
+    /// Samples of every layout, with the columns every layout shares.
+    fn all_samples(&self) -> Result<LazyFrame, CloudError> {
+        let keep = [
+            "fleet",
+            "device",
+            "date",
+            "session",
+            "t_s",
+            "phase",
+            "terrain",
+            "transition",
+            "heel_strike",
+            "heel_strike_other",
+        ];
+        let parts: Vec<LazyFrame> = self
+            .frames
+            .iter()
+            .filter(|(k, _)| k.starts_with("samples_"))
+            .map(|(_, v)| v.clone().select(keep.map(col)))
+            .collect();
+        if parts.is_empty() {
+            return Err(CloudError::query("samples", "the store holds no samples"));
+        }
+        concat(parts, UnionArgs::default()).map_err(pe("samples"))
+    }
+
+    fn session_summary(&self, p: &QueryParams) -> Result<LazyFrame, CloudError> {
+        let keys = [col("fleet"), col("device"), col("date"), col("session")];
+        let samples = filtered(self.all_samples()?, p);
+        let rates = self.table("sessions")?.select([
+            col("fleet"),
+            col("device"),
+            col("session"),
+            col("rate_hz"),
+        ]);
+        let mut aggs = vec![
+            len().alias("samples"),
+            (col("t_s").max() - col("t_s").min()).alias("duration_s"),
+            col("heel_strike")
+                .cast(DataType::UInt32)
+                .sum()
+                .alias("heel_strikes"),
+            col("phase").is_not_null().sum().alias("labelled_samples"),
+        ];
+        for t in exo_schemas::Terrain::ALL {
+            aggs.push(
+                col("terrain")
+                    .eq(lit(t.code()))
+                    .cast(DataType::UInt32)
+                    .sum()
+                    .alias(format!("n_{}", t.code())),
+            );
+        }
+        let base = samples.clone().group_by(keys.clone()).agg(aggs).join(
+            rates,
+            [col("fleet"), col("device"), col("session")],
+            [col("fleet"), col("device"), col("session")],
+            JoinArgs::new(JoinType::Left),
+        );
+        let mut with_terrain = Vec::new();
+        for t in exo_schemas::Terrain::ALL {
+            with_terrain.push(
+                (col(format!("n_{}", t.code())).cast(DataType::Float64) / col("rate_hz"))
+                    .alias(format!("time_{}_s", t.code())),
+            );
+        }
+        let base = base.with_columns(with_terrain);
+        // Strides per leg from the heel-strike labels.
+        let strikes = |flag: &str, leg: &str| {
+            samples.clone().filter(col(flag).eq(lit(true))).select([
+                col("fleet"),
+                col("device"),
+                col("date"),
+                col("session"),
+                col("t_s"),
+                lit(leg).alias("leg"),
+            ])
+        };
+        let hs = concat(
+            [
+                strikes("heel_strike", "left"),
+                strikes("heel_strike_other", "right"),
+            ],
+            UnionArgs::default(),
+        )
+        .map_err(pe("session-summary"))?
+        .sort(
+            ["fleet", "device", "date", "session", "t_s"],
+            SortMultipleOptions::default(),
+        );
+        let by_leg = [
+            col("fleet"),
+            col("device"),
+            col("date"),
+            col("session"),
+            col("leg"),
+        ];
+        let ovr = |e: Expr, by: &[Expr]| e.over(by).map_err(pe("session-summary"));
+        let stride = (col("t_s") - ovr(col("t_s").shift(lit(1)), &by_leg)?).alias("stride_s");
+        let by_session = [col("fleet"), col("device"), col("date"), col("session")];
+        let step_dt = col("t_s") - ovr(col("t_s").shift(lit(1)), &by_session)?;
+        let other_before = ovr(col("leg").shift(lit(1)), &by_session)?.neq(col("leg"));
+        let in_range = |e: Expr| {
+            e.clone()
+                .gt_eq(lit(STRIDE_RANGE_S.0))
+                .and(e.lt_eq(lit(STRIDE_RANGE_S.1)))
+        };
+        let intervals = hs
+            .with_columns([
+                stride,
+                when(other_before)
+                    .then(step_dt)
+                    .otherwise(lit(NULL).cast(DataType::Float64))
+                    .alias("step_s"),
+            ])
+            .with_columns([
+                when(in_range(col("stride_s")))
+                    .then(col("stride_s"))
+                    .otherwise(lit(NULL).cast(DataType::Float64))
+                    .alias("stride_s"),
+                when(in_range(col("step_s") * lit(2.0)))
+                    .then(col("step_s"))
+                    .otherwise(lit(NULL).cast(DataType::Float64))
+                    .alias("step_s"),
+            ]);
+        let leg_mean = |leg: &str, c: &str| {
+            col(c)
+                .filter(col("leg").eq(lit(leg)))
+                .mean()
+                .alias(format!("{c}_{leg}"))
+        };
+        let strides = intervals.clone().group_by(keys.clone()).agg([
+            col("stride_s")
+                .filter(col("leg").eq(lit("left")))
+                .count()
+                .alias("strides"),
+            col("stride_s")
+                .filter(col("leg").eq(lit("left")))
+                .mean()
+                .alias("stride_mean_s"),
+            col("stride_s")
+                .filter(col("leg").eq(lit("left")))
+                .std(1)
+                .alias("stride_sd_s"),
+            leg_mean("left", "stride_s"),
+            leg_mean("right", "stride_s"),
+            leg_mean("left", "step_s"),
+            leg_mean("right", "step_s"),
+        ]);
+        let asym = |l: &str, r: &str| {
+            let d = col(l) - col(r);
+            lit(100.0) * (d.clone() * d).sqrt() / ((col(l) + col(r)) / lit(2.0))
+        };
+        let out = base
+            .join(
+                strides,
+                keys.clone(),
+                keys.clone(),
+                JoinArgs::new(JoinType::Left).with_coalesce(JoinCoalesce::CoalesceColumns),
+            )
+            .with_columns([
+                (lit(120.0) / col("stride_mean_s")).alias("cadence_steps_min"),
+                (lit(100.0) * col("stride_sd_s") / col("stride_mean_s")).alias("stride_cv_pct"),
+                asym("stride_s_left", "stride_s_right").alias("stride_asymmetry_pct"),
+                asym("step_s_left", "step_s_right").alias("step_asymmetry_pct"),
+            ]);
+        let mut sel = vec![
+            col("fleet"),
+            col("device"),
+            col("date"),
+            col("session"),
+            col("samples"),
+            col("labelled_samples"),
+            col("duration_s"),
+            col("strides"),
+            col("cadence_steps_min"),
+            col("stride_mean_s"),
+            col("stride_cv_pct"),
+            col("stride_asymmetry_pct"),
+            col("step_asymmetry_pct"),
+        ];
+        for t in exo_schemas::Terrain::ALL {
+            sel.push(col(format!("time_{}_s", t.code())));
+        }
+        Ok(out.select(sel).sort(
+            ["fleet", "device", "date", "session"],
+            SortMultipleOptions::default(),
+        ))
+    }
+
+    fn user_trends(&self, p: &QueryParams) -> Result<LazyFrame, CloudError> {
+        let s = self.session_summary(p)?;
+        let walking = walking_seconds();
+        Ok(s.with_columns([walking.alias("walking_s")])
+            .group_by([col("fleet"), col("device"), col("date")])
+            .agg([
+                len().alias("sessions"),
+                (col("walking_s").sum() / lit(60.0)).alias("walking_min"),
+                col("strides").sum().alias("strides"),
+                col("cadence_steps_min").mean().alias("cadence_steps_min"),
+                col("stride_cv_pct").mean().alias("stride_cv_pct"),
+                col("step_asymmetry_pct").mean().alias("step_asymmetry_pct"),
+            ])
+            .sort(["fleet", "device", "date"], SortMultipleOptions::default()))
+    }
+
+    fn estimator_quality(&self, p: &QueryParams) -> Result<LazyFrame, CloudError> {
+        let key_us = |lf: LazyFrame| {
+            lf.with_column(
+                (col("t_s") * lit(1e6) + lit(0.5))
+                    .cast(DataType::Int64)
+                    .alias("t_us"),
+            )
+        };
+        let labels = key_us(
+            self.all_samples()?
+                .filter(col("phase").is_not_null())
+                .select([
+                    col("fleet"),
+                    col("device"),
+                    col("session"),
+                    col("t_s"),
+                    col("phase").alias("phase_true"),
+                    col("terrain").alias("terrain_true"),
+                    col("transition"),
+                ]),
+        );
+        let est = key_us(filtered(self.table("estimates")?, p).select([
+            col("fleet"),
+            col("device"),
+            col("session"),
+            col("t_s"),
+            col("phase"),
+            col("model_version"),
+            col("fallback"),
+        ]));
+        let k = [col("fleet"), col("device"), col("session"), col("t_us")];
+        let j = est.join(labels, k.clone(), k, JoinArgs::new(JoinType::Inner));
+        // Circular error in [-0.5, 0.5): w − floor(w) − 0.5 with w = d + 1.5.
+        let w = col("phase").cast(DataType::Float64) - col("phase_true").cast(DataType::Float64)
+            + lit(1.5);
+        let err = w.clone() - w.floor_div(lit(1.0)) - lit(0.5);
+        Ok(j.filter(col("terrain_true").neq(lit("ST")))
+            .with_column(err.alias("err"))
+            .group_by([col("model_version"), col("terrain_true"), col("transition")])
+            .agg([
+                len().alias("samples"),
+                (lit(100.0) * (col("err") * col("err")).mean().sqrt()).alias("phase_rmse_pct"),
+                (lit(100.0) * col("fallback").cast(DataType::Float64).mean()).alias("fallback_pct"),
+                col("device").n_unique().alias("devices"),
+            ])
+            .rename(["terrain_true"], ["terrain"], true)
+            .sort(
+                ["model_version", "terrain", "transition"],
+                SortMultipleOptions::default(),
+            ))
+    }
+
+    fn fleet_overview(&self, p: &QueryParams) -> Result<LazyFrame, CloudError> {
+        let sessions = filtered(self.table("sessions")?, p)
+            .group_by([col("fleet"), col("device")])
+            .agg([
+                len().alias("sessions"),
+                col("samples").sum().alias("samples"),
+                (col("samples").cast(DataType::Float64) / col("rate_hz") / lit(3600.0))
+                    .sum()
+                    .alias("hours"),
+                col("last_received_ms").max().alias("last_seen_ms"),
+            ]);
+        let k = [col("fleet"), col("device")];
+        let out = match self.table("status") {
+            Ok(st) => {
+                let per_session = filtered(st, p)
+                    .group_by([col("fleet"), col("device"), col("session")])
+                    .agg([
+                        col("deadline_misses").max().alias("deadline_misses"),
+                        col("fallback_s").max().alias("fallback_s"),
+                        col("tick_p99_us").max().alias("tick_p99_us"),
+                    ])
+                    .group_by(k.clone())
+                    .agg([
+                        col("deadline_misses").sum().alias("deadline_misses"),
+                        col("fallback_s").sum().alias("fallback_s"),
+                        col("tick_p99_us").max().alias("tick_p99_max_us"),
+                    ]);
+                sessions.join(
+                    per_session,
+                    k.clone(),
+                    k,
+                    JoinArgs::new(JoinType::Left).with_coalesce(JoinCoalesce::CoalesceColumns),
+                )
+            }
+            Err(_) => sessions,
+        };
+        Ok(out.sort(["fleet", "device"], SortMultipleOptions::default()))
+    }
+}
+
+fn walking_seconds() -> Expr {
+    exo_schemas::Terrain::ALL
+        .into_iter()
+        .filter(|t| *t != exo_schemas::Terrain::ST)
+        .map(|t| col(format!("time_{}_s", t.code())))
+        .reduce(|a, b| a + b)
+        .expect("terrains")
+}
+
+fn filtered(lf: LazyFrame, p: &QueryParams) -> LazyFrame {
+    let mut lf = lf;
+    for (c, v) in [
+        ("fleet", &p.fleet),
+        ("device", &p.device),
+        ("session", &p.session),
+    ] {
+        if let Some(v) = v {
+            lf = lf.filter(col(c).eq(lit(v.as_str())));
+        }
+    }
+    lf
+}
+
+/// Output formats of query results.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Format {
+    /// An aligned text table.
+    Table,
+    /// A JSON array of row objects.
+    Json,
+    /// CSV with a header row.
+    Csv,
+}
+
+fn any_to_json(v: AnyValue) -> serde_json::Value {
+    use serde_json::Value as J;
+    match v {
+        AnyValue::Null => J::Null,
+        AnyValue::Boolean(b) => J::Bool(b),
+        AnyValue::String(s) => J::String(s.to_string()),
+        AnyValue::StringOwned(s) => J::String(s.to_string()),
+        AnyValue::UInt8(x) => x.into(),
+        AnyValue::UInt16(x) => x.into(),
+        AnyValue::UInt32(x) => x.into(),
+        AnyValue::UInt64(x) => x.into(),
+        AnyValue::Int8(x) => x.into(),
+        AnyValue::Int16(x) => x.into(),
+        AnyValue::Int32(x) => x.into(),
+        AnyValue::Int64(x) => x.into(),
+        AnyValue::Float32(x) if x.is_finite() => (x as f64).into(),
+        AnyValue::Float64(x) if x.is_finite() => x.into(),
+        AnyValue::Float32(_) | AnyValue::Float64(_) => J::Null,
+        other => J::String(other.to_string()),
+    }
+}
+
+/// The rows of a frame as JSON objects.
+pub fn to_json(df: &DataFrame) -> serde_json::Value {
+    let cols = df.columns();
+    let rows: Vec<serde_json::Value> = (0..df.height())
+        .map(|i| {
+            let mut m = serde_json::Map::new();
+            for c in cols {
+                let v = c.get(i).map(any_to_json).unwrap_or(serde_json::Value::Null);
+                m.insert(c.name().to_string(), v);
+            }
+            serde_json::Value::Object(m)
+        })
+        .collect();
+    serde_json::Value::Array(rows)
+}
+
+/// A frame as CSV.
+pub fn to_csv(df: &DataFrame) -> String {
+    let cols = df.columns();
+    let esc = |s: String| {
+        if s.contains([',', '"', '\n']) {
+            format!("\"{}\"", s.replace('"', "\"\""))
+        } else {
+            s
+        }
+    };
+    let mut out = cols
+        .iter()
+        .map(|c| esc(c.name().to_string()))
+        .collect::<Vec<_>>()
+        .join(",");
+    out.push('\n');
+    for i in 0..df.height() {
+        let row: Vec<String> = cols
+            .iter()
+            .map(|c| match c.get(i) {
+                Ok(AnyValue::Null) | Err(_) => String::new(),
+                Ok(AnyValue::String(s)) => esc(s.to_string()),
+                Ok(v) => esc(v.to_string()),
+            })
+            .collect();
+        out += &row.join(",");
+        out.push('\n');
+    }
+    out
+}
+
+/// A frame in `format`.
+pub fn render(df: &DataFrame, format: Format) -> String {
+    match format {
+        Format::Table => format!("{df}"),
+        Format::Json => serde_json::to_string_pretty(&to_json(df)).unwrap_or_default(),
+        Format::Csv => to_csv(df),
+    }
+}

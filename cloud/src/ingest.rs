@@ -1,0 +1,548 @@
+//! Durable ingest: validate, deduplicate by (device, session, seq), append to the WAL,
+//! `fdatasync`, and only then acknowledge; segments are compacted into Parquet in the
+//! background.
+//!
+//! [`Ingestor`] is the single writer (no Zenoh in it, so it is tested on its own);
+//! [`crate::service`] feeds it from Zenoh subscribers and publishes the `Ack`s it returns.
+//!
+//! # Acknowledgements
+//! An `Ack` carries the highest seq h of a device session such that every batch 0..=h is
+//! durable (the device deletes its spooled batches up to h). A batch that arrives ahead of a
+//! gap is stored at once and acknowledged when the gap fills. A gap that stays open longer
+//! than `gap_timeout_s` (the device dropped those batches under its spool cap, or they were
+//! rejected as malformed) is given up on: counted in `gaps_skipped`, recorded in the session's
+//! `skipped` set, and acknowledged so that the device's spool does not stall; a batch of the
+//! gap that still arrives later is stored. A duplicate is not stored again and is answered
+//! with the current watermark (its ack was probably lost).
+
+use crate::store::{now_ms, SessionKey, SessionMeta, Store, StoreLock, StoreState};
+use crate::wal::{self, RecordKind, SegmentWriter};
+use crate::CloudError;
+use exo_schemas::{Ack, DeviceStatus, GaitEvent, ImuBatch, PhaseEstimate};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, HashMap};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, Sender};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Ingest tuning (the `ingest` section of the cloud config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IngestConfig {
+    /// Roll the WAL segment (and compact it) once it holds this many bytes.
+    pub roll_bytes: u64,
+    /// ... or once it is this many seconds old.
+    pub roll_s: f64,
+    /// Give up on a gap in a session's seqs after this many seconds (see the module docs).
+    pub gap_timeout_s: f64,
+    /// Most messages appended between two fsyncs.
+    pub max_group: usize,
+    /// Messages the subscriber → writer queue holds; a full queue drops (counted; unacked
+    /// batches are re-sent by the devices).
+    pub queue: usize,
+    /// Store `PhaseEstimate`s.
+    pub phase: bool,
+    /// Store `GaitEvent`s.
+    pub events: bool,
+    /// Store `DeviceStatus` heartbeats.
+    pub status: bool,
+}
+
+impl Default for IngestConfig {
+    fn default() -> Self {
+        IngestConfig {
+            roll_bytes: 64 << 20,
+            roll_s: 30.0,
+            gap_timeout_s: 600.0,
+            max_group: 4096,
+            queue: 65_536,
+            phase: true,
+            events: true,
+            status: true,
+        }
+    }
+}
+
+impl IngestConfig {
+    /// Checks the values.
+    pub fn validate(&self) -> Result<(), CloudError> {
+        let bad = |field: &str, reason: &str| {
+            Err(CloudError::Config {
+                field: format!("ingest.{field}"),
+                reason: reason.into(),
+            })
+        };
+        if self.roll_bytes < 4096 {
+            return bad("roll_bytes", "must be at least 4096");
+        }
+        if !(self.roll_s > 0.0 && self.roll_s.is_finite()) {
+            return bad("roll_s", "must be a positive number of seconds");
+        }
+        if self.gap_timeout_s.is_nan() || self.gap_timeout_s <= 0.0 {
+            return bad("gap_timeout_s", "must be positive");
+        }
+        if self.max_group == 0 || self.queue == 0 {
+            return bad("max_group/queue", "must be positive");
+        }
+        Ok(())
+    }
+}
+
+/// A decoded message from a device, with the bytes that go into the WAL.
+#[derive(Debug, Clone)]
+pub enum Incoming {
+    /// A sample batch.
+    Imu(Box<ImuBatch>, Vec<u8>),
+    /// A phase estimate.
+    Phase(Box<PhaseEstimate>, Vec<u8>),
+    /// A gait event.
+    Event(Box<GaitEvent>, Vec<u8>),
+    /// A heartbeat.
+    Status(Box<DeviceStatus>, Vec<u8>),
+}
+
+impl Incoming {
+    /// The (fleet, device, session) of the message.
+    pub fn session(&self) -> SessionKey {
+        let k = |f: &str, d: &str, s: &str| (f.to_string(), d.to_string(), s.to_string());
+        match self {
+            Incoming::Imu(m, _) => k(&m.fleet, &m.device, &m.session),
+            Incoming::Phase(m, _) => k(&m.fleet, &m.device, &m.session),
+            Incoming::Event(m, _) => k(&m.fleet, &m.device, &m.session),
+            Incoming::Status(m, _) => k(&m.fleet, &m.device, &m.session),
+        }
+    }
+}
+
+/// The ingest's counters (shared with the service and its status query).
+#[derive(Debug, Default)]
+pub struct Counters {
+    /// Messages received per stream, valid or not.
+    pub received: AtomicU64,
+    /// Batches stored.
+    pub stored_batches: AtomicU64,
+    /// Samples stored.
+    pub stored_samples: AtomicU64,
+    /// Estimates, events and statuses stored.
+    pub stored_other: AtomicU64,
+    /// Batches already stored (not stored again).
+    pub duplicates: AtomicU64,
+    /// Payloads that failed to decode or validate.
+    pub malformed: AtomicU64,
+    /// Payloads over the size cap.
+    pub oversized: AtomicU64,
+    /// Payloads whose ids differ from the key they were published on.
+    pub key_mismatch: AtomicU64,
+    /// Messages dropped because the writer queue was full.
+    pub queue_full: AtomicU64,
+    /// `Ack`s published.
+    pub acks: AtomicU64,
+    /// WAL group commits (fsyncs).
+    pub syncs: AtomicU64,
+    /// WAL write or sync failures (nothing of that group was acknowledged).
+    pub wal_errors: AtomicU64,
+    /// Segments compacted into Parquet.
+    pub compacted_segments: AtomicU64,
+    /// Compaction failures (the segment stays in the WAL and is retried).
+    pub compaction_errors: AtomicU64,
+    /// Batches given up on after the gap timeout.
+    pub gaps_skipped: AtomicU64,
+    /// Torn WAL bytes found at recovery.
+    pub torn_bytes: AtomicU64,
+}
+
+impl Counters {
+    /// A snapshot by name.
+    pub fn snapshot(&self) -> BTreeMap<&'static str, u64> {
+        let g = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        BTreeMap::from([
+            ("received", g(&self.received)),
+            ("stored_batches", g(&self.stored_batches)),
+            ("stored_samples", g(&self.stored_samples)),
+            ("stored_other", g(&self.stored_other)),
+            ("duplicates", g(&self.duplicates)),
+            ("malformed", g(&self.malformed)),
+            ("oversized", g(&self.oversized)),
+            ("key_mismatch", g(&self.key_mismatch)),
+            ("queue_full", g(&self.queue_full)),
+            ("acks", g(&self.acks)),
+            ("syncs", g(&self.syncs)),
+            ("wal_errors", g(&self.wal_errors)),
+            ("compacted_segments", g(&self.compacted_segments)),
+            ("compaction_errors", g(&self.compaction_errors)),
+            ("gaps_skipped", g(&self.gaps_skipped)),
+            ("torn_bytes", g(&self.torn_bytes)),
+        ])
+    }
+}
+
+fn bump(a: &AtomicU64, n: u64) {
+    a.fetch_add(n, Ordering::Relaxed);
+}
+
+/// What [`Ingestor::accept`] did with a message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Accepted {
+    /// Appended to the WAL (durable at the next commit).
+    Stored,
+    /// Already stored; not stored again.
+    Duplicate,
+}
+
+struct Job {
+    segment: u64,
+    state: StoreState,
+}
+
+/// The single writer of a store.
+pub struct Ingestor {
+    store: Store,
+    _lock: StoreLock,
+    cfg: IngestConfig,
+    sessions: HashMap<SessionKey, SessionMeta>,
+    segment: Option<SegmentWriter>,
+    segment_opened: Instant,
+    next_segment: u64,
+    touched: HashMap<SessionKey, bool>,
+    last_acked: HashMap<SessionKey, u64>,
+    counters: Arc<Counters>,
+    jobs: Option<Sender<Job>>,
+    compactor: Option<std::thread::JoinHandle<()>>,
+    pending: Arc<Mutex<u64>>,
+}
+
+impl Ingestor {
+    /// Opens the store for writing: takes its lock, loads the session state, replays the WAL
+    /// segments not yet compacted (cutting a torn tail) and queues them for compaction.
+    #[tracing::instrument(skip_all, fields(store = %store.root().display()))]
+    pub fn open(
+        store: Store,
+        cfg: IngestConfig,
+        counters: Arc<Counters>,
+    ) -> Result<Ingestor, CloudError> {
+        cfg.validate()?;
+        let lock = store.lock()?;
+        let state = store.load_state()?;
+        let through = state.compacted_through;
+        let mut sessions = state.into_map();
+        let wal_dir = store.wal_dir();
+        let mut replay = Vec::new();
+        let mut next_segment = through.map_or(0, |t| t + 1);
+        for id in wal::list_segments(&wal_dir)? {
+            let p = wal::segment_path(&wal_dir, id);
+            if through.is_some_and(|t| id <= t) {
+                // Compacted before a crash took the deletion.
+                std::fs::remove_file(&p).map_err(CloudError::io(&p))?;
+                continue;
+            }
+            let read = wal::read_segment(&p)?;
+            if read.torn_bytes > 0 {
+                tracing::warn!(segment = id, bytes = read.torn_bytes, "torn WAL tail cut");
+                bump(&counters.torn_bytes, read.torn_bytes);
+            }
+            for r in &read.records {
+                if r.kind == RecordKind::Imu {
+                    if let Ok(b) = ImuBatch::decode(&r.payload) {
+                        let key = (b.fleet.clone(), b.device.clone(), b.session.clone());
+                        let m = sessions
+                            .entry(key.clone())
+                            .or_insert_with(|| SessionMeta::new(&key, r.received_ms, "live"));
+                        if !m.seqs.contains(b.seq) {
+                            m.add_batch(&b, r.received_ms);
+                        }
+                    }
+                } else if let Ok(key) = crate::store::session_of(r) {
+                    sessions
+                        .entry(key.clone())
+                        .or_insert_with(|| SessionMeta::new(&key, r.received_ms, "live"));
+                }
+            }
+            replay.push(id);
+            next_segment = next_segment.max(id + 1);
+        }
+        let (tx, rx) = std::sync::mpsc::channel::<Job>();
+        let pending = Arc::new(Mutex::new(0u64));
+        let compactor = {
+            let store = store.clone();
+            let counters = counters.clone();
+            let pending = pending.clone();
+            std::thread::Builder::new()
+                .name("compactor".into())
+                .spawn(move || compactor_loop(store, rx, counters, pending))
+                .map_err(|e| CloudError::Thread(e.to_string()))?
+        };
+        let mut ing = Ingestor {
+            store,
+            _lock: lock,
+            cfg,
+            sessions,
+            segment: None,
+            segment_opened: Instant::now(),
+            next_segment,
+            touched: HashMap::new(),
+            last_acked: HashMap::new(),
+            counters,
+            jobs: Some(tx),
+            compactor: Some(compactor),
+            pending,
+        };
+        for id in replay {
+            ing.queue_compaction(id);
+        }
+        tracing::info!(
+            sessions = ing.sessions.len(),
+            next_segment = ing.next_segment,
+            "store opened"
+        );
+        Ok(ing)
+    }
+
+    /// The counters.
+    pub fn counters(&self) -> &Arc<Counters> {
+        &self.counters
+    }
+
+    /// The sessions known so far.
+    pub fn sessions(&self) -> &HashMap<SessionKey, SessionMeta> {
+        &self.sessions
+    }
+
+    /// An `Ack` for every session with a watermark (published once at start, so devices
+    /// waiting on acks from before a restart resume at once).
+    pub fn all_acks(&mut self) -> Vec<Ack> {
+        let mut out = Vec::new();
+        for (k, m) in &self.sessions {
+            if let Some(w) = m.ack_watermark() {
+                self.last_acked.insert(k.clone(), w);
+                out.push(ack_of(k, w));
+            }
+        }
+        out
+    }
+
+    fn segment(&mut self) -> Result<&mut SegmentWriter, CloudError> {
+        if self.segment.is_none() {
+            let w = SegmentWriter::create(&self.store.wal_dir(), self.next_segment)?;
+            self.next_segment += 1;
+            self.segment_opened = Instant::now();
+            self.segment = Some(w);
+        }
+        Ok(self.segment.as_mut().expect("just set"))
+    }
+
+    /// Appends a message to the WAL (durable at the next [`commit`](Self::commit)).
+    pub fn accept(&mut self, msg: Incoming, received_ms: u64) -> Result<Accepted, CloudError> {
+        let key = msg.session();
+        let source_live = "live";
+        let meta = self
+            .sessions
+            .entry(key.clone())
+            .or_insert_with(|| SessionMeta::new(&key, received_ms, source_live));
+        let (kind, bytes, batch) = match msg {
+            Incoming::Imu(b, bytes) => {
+                if meta.seqs.contains(b.seq) {
+                    bump(&self.counters.duplicates, 1);
+                    self.touched.insert(key, true);
+                    return Ok(Accepted::Duplicate);
+                }
+                (RecordKind::Imu, bytes, Some(b))
+            }
+            Incoming::Phase(_, bytes) => (RecordKind::Phase, bytes, None),
+            Incoming::Event(_, bytes) => (RecordKind::Event, bytes, None),
+            Incoming::Status(_, bytes) => (RecordKind::Status, bytes, None),
+        };
+        if let Err(e) = self
+            .segment()
+            .and_then(|w| w.append(kind, received_ms, &bytes))
+        {
+            bump(&self.counters.wal_errors, 1);
+            return Err(e);
+        }
+        let meta = self.sessions.get_mut(&key).expect("inserted above");
+        match batch {
+            Some(b) => {
+                meta.add_batch(&b, received_ms);
+                bump(&self.counters.stored_batches, 1);
+                bump(&self.counters.stored_samples, b.n_samples() as u64);
+                self.touched.entry(key).or_insert(false);
+            }
+            None => {
+                meta.last_received_ms = meta.last_received_ms.max(received_ms);
+                bump(&self.counters.stored_other, 1);
+            }
+        }
+        Ok(Accepted::Stored)
+    }
+
+    /// Makes everything accepted so far durable (one `fdatasync`) and returns the `Ack`s it
+    /// earned: every touched session whose watermark advanced, or that saw a duplicate.
+    pub fn commit(&mut self) -> Result<Vec<Ack>, CloudError> {
+        if let Some(w) = self.segment.as_mut() {
+            if let Err(e) = w.sync() {
+                bump(&self.counters.wal_errors, 1);
+                // Nothing of this group is acknowledged; the devices re-send it.
+                self.touched.clear();
+                return Err(e);
+            }
+            bump(&self.counters.syncs, 1);
+        }
+        let now = now_ms();
+        let timeout_ms = (self.cfg.gap_timeout_s * 1000.0) as u64;
+        let mut acks = Vec::new();
+        for (key, dup) in std::mem::take(&mut self.touched) {
+            let Some(m) = self.sessions.get_mut(&key) else {
+                continue;
+            };
+            skip_stale_gap(m, now, timeout_ms, &self.counters);
+            let Some(w) = m.ack_watermark() else {
+                continue;
+            };
+            let prev = self.last_acked.get(&key).copied();
+            if dup || prev.is_none_or(|p| w > p) {
+                self.last_acked.insert(key.clone(), w);
+                acks.push(ack_of(&key, w));
+            }
+        }
+        bump(&self.counters.acks, acks.len() as u64);
+        Ok(acks)
+    }
+
+    /// Rolls the segment when it is big or old enough, queueing it for compaction.
+    pub fn maybe_roll(&mut self) -> Result<(), CloudError> {
+        let due = self.segment.as_ref().is_some_and(|w| {
+            w.bytes() >= self.cfg.roll_bytes
+                || (w.records() > 0
+                    && self.segment_opened.elapsed().as_secs_f64() >= self.cfg.roll_s)
+        });
+        if due {
+            self.roll()?;
+        }
+        Ok(())
+    }
+
+    /// Closes the current segment (if it holds anything) and queues it for compaction.
+    pub fn roll(&mut self) -> Result<(), CloudError> {
+        if let Some(w) = self.segment.take() {
+            if w.records() == 0 {
+                let p = wal::segment_path(&self.store.wal_dir(), w.id());
+                drop(w);
+                std::fs::remove_file(&p).map_err(CloudError::io(&p))?;
+                self.next_segment -= 1;
+                return Ok(());
+            }
+            let id = w.close()?;
+            self.queue_compaction(id);
+        }
+        Ok(())
+    }
+
+    fn queue_compaction(&mut self, segment: u64) {
+        let state = StoreState {
+            compacted_through: Some(segment),
+            sessions: self.sessions.values().cloned().collect(),
+        };
+        *self.pending.lock().expect("pending") += 1;
+        if let Some(tx) = &self.jobs {
+            let _ = tx.send(Job { segment, state });
+        }
+    }
+
+    /// Segments waiting for compaction.
+    pub fn pending_compactions(&self) -> u64 {
+        *self.pending.lock().expect("pending")
+    }
+
+    /// Rolls the last segment, waits for every compaction, and releases the store.
+    pub fn close(mut self) -> Result<(), CloudError> {
+        self.commit()?;
+        self.roll()?;
+        self.jobs = None;
+        if let Some(h) = self.compactor.take() {
+            h.join()
+                .map_err(|_| CloudError::Thread("compactor panicked".into()))?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Ingestor {
+    fn drop(&mut self) {
+        self.jobs = None;
+        if let Some(h) = self.compactor.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+fn ack_of(key: &SessionKey, seq: u64) -> Ack {
+    Ack {
+        fleet: key.0.clone(),
+        device: key.1.clone(),
+        session: key.2.clone(),
+        seq,
+    }
+}
+
+fn skip_stale_gap(m: &mut SessionMeta, now: u64, timeout_ms: u64, counters: &Counters) {
+    let mut all = m.seqs.clone();
+    for &(lo, hi) in &m.skipped.0 {
+        all.insert_range(lo, hi);
+    }
+    match all.first_gap() {
+        None => m.gap_since_ms = None,
+        Some((lo, hi)) => match m.gap_since_ms {
+            None => m.gap_since_ms = Some(now),
+            Some(since) if now.saturating_sub(since) >= timeout_ms => {
+                tracing::warn!(
+                    device = %m.device, session = %m.session, from = lo, to = hi,
+                    "gap older than the gap timeout: given up on and acknowledged"
+                );
+                m.skipped.insert_range(lo, hi);
+                bump(&counters.gaps_skipped, hi - lo + 1);
+                m.gap_since_ms = None;
+            }
+            Some(_) => {}
+        },
+    }
+}
+
+fn compactor_loop(
+    store: Store,
+    rx: Receiver<Job>,
+    counters: Arc<Counters>,
+    pending: Arc<Mutex<u64>>,
+) {
+    // Once a segment cannot be compacted, later ones are left in the WAL too: the state's
+    // compacted-through mark must never pass a segment that is not in Parquet.
+    let mut stuck = false;
+    for job in rx {
+        let _span = tracing::info_span!("compact", segment = job.segment).entered();
+        for attempt in 1..=3 {
+            if stuck {
+                break;
+            }
+            match store.compact_segment(job.segment, &job.state) {
+                Ok(r) => {
+                    tracing::debug!(?r, "compacted");
+                    bump(&counters.compacted_segments, 1);
+                    break;
+                }
+                Err(e) => {
+                    // The segment stays in the WAL: it is compacted again at the next start.
+                    tracing::error!(error = %e, attempt, "compaction failed");
+                    bump(&counters.compaction_errors, 1);
+                    if attempt < 3 {
+                        std::thread::sleep(Duration::from_secs(2));
+                    } else {
+                        tracing::error!(
+                            "compaction stopped; the WAL keeps the data until a restart"
+                        );
+                        stuck = true;
+                    }
+                }
+            }
+        }
+        *pending.lock().expect("pending") -= 1;
+    }
+}

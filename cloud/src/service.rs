@@ -1,0 +1,448 @@
+//! `exo-cloud serve`: the Zenoh side of the service. Subscribers decode and check every
+//! message and queue it to the single writer thread ([`Ingestor`]), which group-commits to the
+//! WAL and publishes the `Ack`s; a query thread answers `exo/cloud/query/**`.
+//!
+//! # Queries over Zenoh
+//! `get exo/cloud/query/<name>?fleet=F;device=D;session=S;format=json|csv|table` runs a
+//! built-in query ([`crate::analytics::BUILTIN`]); `exo/cloud/query/sql` runs the SQL text in
+//! the query payload; `exo/cloud/query/ingest` returns the ingest counters; `…/tables` the
+//! table names. Replies are UTF-8 text in the requested format (JSON by default); a failing
+//! query gets an error reply with the reason.
+
+use crate::analytics::{self, Format, QueryParams, Tables};
+use crate::ingest::{Counters, Incoming, IngestConfig, Ingestor};
+use crate::store::{now_ms, Store};
+use crate::CloudError;
+use exo_schemas::keys::{self, parse_device_key, Stream};
+use exo_schemas::messages::JsonMessage;
+use exo_schemas::{DeviceStatus, GaitEvent, ImuBatch, PhaseEstimate, SchemaError};
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// The Zenoh section of the cloud config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ZenohConfig {
+    /// `peer`, `client` or `router`.
+    pub mode: String,
+    /// Endpoints to connect to (e.g. the site router `tcp/10.0.0.2:7447`).
+    pub connect: Vec<String>,
+    /// Endpoints to listen on.
+    pub listen: Vec<String>,
+    /// Multicast scouting (off by default: explicit endpoints).
+    pub multicast_scouting: bool,
+    /// A full Zenoh config file (JSON5: TLS, ACL, …) applied first; the fields above override it.
+    pub config_file: Option<PathBuf>,
+}
+
+impl Default for ZenohConfig {
+    fn default() -> Self {
+        ZenohConfig {
+            mode: "peer".into(),
+            connect: vec![],
+            listen: vec![],
+            multicast_scouting: false,
+            config_file: None,
+        }
+    }
+}
+
+impl ZenohConfig {
+    /// The Zenoh config.
+    pub fn build(&self) -> Result<zenoh::Config, CloudError> {
+        let mut c = match &self.config_file {
+            Some(p) => zenoh::Config::from_file(p)
+                .map_err(|e| CloudError::Zenoh(format!("{}: {e}", p.display())))?,
+            None => zenoh::Config::default(),
+        };
+        let mut set = |k: &str, v: serde_json::Value| {
+            c.insert_json5(k, &v.to_string())
+                .map_err(|e| CloudError::Zenoh(format!("{k} = {v}: {e}")))
+        };
+        set("mode", self.mode.clone().into())?;
+        set("scouting/multicast/enabled", self.multicast_scouting.into())?;
+        if !self.connect.is_empty() {
+            set("connect/endpoints", self.connect.clone().into())?;
+        }
+        if !self.listen.is_empty() {
+            set("listen/endpoints", self.listen.clone().into())?;
+        }
+        Ok(c)
+    }
+}
+
+/// The cloud's configuration (`exo-cloud serve --config F`, JSON5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CloudConfig {
+    /// The store folder.
+    pub store: PathBuf,
+    /// Zenoh.
+    pub zenoh: ZenohConfig,
+    /// Device key prefixes this instance ingests, `exo/<fleet>/<device>` with wildcards
+    /// (default `exo/*/*`: everything). Shards split the fleet by these.
+    pub subscribe: Vec<String>,
+    /// Ingest tuning.
+    pub ingest: IngestConfig,
+    /// Answer `exo/cloud/query/**`.
+    pub queryable: bool,
+    /// Seconds between two counter lines in the log (and `state/ingest-stats.json`).
+    pub stats_period_s: f64,
+}
+
+impl Default for CloudConfig {
+    fn default() -> Self {
+        CloudConfig {
+            store: PathBuf::from("store"),
+            zenoh: ZenohConfig::default(),
+            subscribe: vec!["exo/*/*".into()],
+            ingest: IngestConfig::default(),
+            queryable: true,
+            stats_period_s: 10.0,
+        }
+    }
+}
+
+impl CloudConfig {
+    /// Reads a JSON5 config file (unknown fields are errors naming the field).
+    pub fn from_file(path: &std::path::Path) -> Result<CloudConfig, CloudError> {
+        let text = std::fs::read_to_string(path).map_err(CloudError::io(path))?;
+        let cfg: CloudConfig = json5::from_str(&text).map_err(|e| CloudError::Config {
+            field: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        Ok(cfg)
+    }
+
+    /// Checks the values.
+    pub fn validate(&self) -> Result<(), CloudError> {
+        self.ingest.validate()?;
+        if self.subscribe.is_empty() {
+            return Err(CloudError::Config {
+                field: "subscribe".into(),
+                reason: "at least one key prefix".into(),
+            });
+        }
+        for s in &self.subscribe {
+            let parts: Vec<&str> = s.split('/').collect();
+            if parts.len() != 3 || parts[0] != keys::ROOT || parts.iter().any(|p| p.is_empty()) {
+                return Err(CloudError::Config {
+                    field: "subscribe".into(),
+                    reason: format!("`{s}` is not exo/<fleet>/<device> (wildcards allowed)"),
+                });
+            }
+        }
+        if self.stats_period_s.is_nan() || self.stats_period_s <= 0.0 {
+            return Err(CloudError::Config {
+                field: "stats_period_s".into(),
+                reason: "must be positive".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// A running service.
+pub struct Service {
+    stop: Arc<AtomicBool>,
+    writer: Option<std::thread::JoinHandle<Result<(), CloudError>>>,
+    query: Option<std::thread::JoinHandle<()>>,
+    session: zenoh::Session,
+    counters: Arc<Counters>,
+    subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+    queryable: Option<zenoh::query::Queryable<()>>,
+}
+
+fn zerr(e: impl std::fmt::Display) -> CloudError {
+    CloudError::Zenoh(e.to_string())
+}
+
+/// Decodes and checks one message published on `key`; counts what it rejects.
+pub fn decode_message(key: &str, bytes: &[u8], counters: &Counters) -> Option<Incoming> {
+    counters.received.fetch_add(1, Ordering::Relaxed);
+    let Ok((fleet, device, stream)) = parse_device_key(key) else {
+        counters.malformed.fetch_add(1, Ordering::Relaxed);
+        return None;
+    };
+    let b = bytes.to_vec();
+    let r: Result<Incoming, SchemaError> = match stream {
+        Stream::Imu => ImuBatch::decode(bytes).map(|m| Incoming::Imu(Box::new(m), b)),
+        Stream::Phase => PhaseEstimate::decode(bytes).map(|m| Incoming::Phase(Box::new(m), b)),
+        Stream::Event => GaitEvent::decode(bytes).map(|m| Incoming::Event(Box::new(m), b)),
+        Stream::Status => DeviceStatus::decode(bytes).map(|m| Incoming::Status(Box::new(m), b)),
+        _ => return None,
+    };
+    match r {
+        Ok(m) => {
+            let (f, d, _) = m.session();
+            if f != fleet || d != device {
+                tracing::warn!(key, payload_device = %d, "ids differ from the key: rejected");
+                counters.key_mismatch.fetch_add(1, Ordering::Relaxed);
+                return None;
+            }
+            Some(m)
+        }
+        Err(SchemaError::Oversized { .. }) => {
+            counters.oversized.fetch_add(1, Ordering::Relaxed);
+            None
+        }
+        Err(e) => {
+            tracing::debug!(key, error = %e, "malformed payload");
+            counters.malformed.fetch_add(1, Ordering::Relaxed);
+            None
+        }
+    }
+}
+
+impl Service {
+    /// Opens the store (recovering the WAL), opens Zenoh, subscribes and starts serving.
+    #[tracing::instrument(skip_all, fields(store = %cfg.store.display()))]
+    pub fn start(cfg: CloudConfig) -> Result<Service, CloudError> {
+        cfg.validate()?;
+        let counters = Arc::new(Counters::default());
+        let store = Store::open(&cfg.store)?;
+        let mut ingestor = Ingestor::open(store.clone(), cfg.ingest.clone(), counters.clone())?;
+        let session = zenoh::open(cfg.zenoh.build()?).wait().map_err(zerr)?;
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Incoming>(cfg.ingest.queue);
+        let mut streams = vec![Stream::Imu];
+        if cfg.ingest.phase {
+            streams.push(Stream::Phase);
+        }
+        if cfg.ingest.events {
+            streams.push(Stream::Event);
+        }
+        if cfg.ingest.status {
+            streams.push(Stream::Status);
+        }
+        let mut subscribers = Vec::new();
+        for prefix in &cfg.subscribe {
+            for s in &streams {
+                let key = format!("{prefix}/{}", s.suffix());
+                let tx: SyncSender<Incoming> = tx.clone();
+                let c = counters.clone();
+                let sub = session
+                    .declare_subscriber(key.clone())
+                    .callback(move |sample| {
+                        let bytes = sample.payload().to_bytes();
+                        if let Some(m) = decode_message(sample.key_expr().as_str(), &bytes, &c) {
+                            if let Err(TrySendError::Full(_)) = tx.try_send(m) {
+                                c.queue_full.fetch_add(1, Ordering::Relaxed);
+                            }
+                        }
+                    })
+                    .wait()
+                    .map_err(zerr)?;
+                subscribers.push(sub);
+            }
+        }
+        drop(tx);
+        // Devices waiting on acks from before a restart resume at once.
+        for a in ingestor.all_acks() {
+            put_ack(&session, &a);
+        }
+        let stop = Arc::new(AtomicBool::new(false));
+        let writer = {
+            let stop = stop.clone();
+            let session = session.clone();
+            let counters = counters.clone();
+            let cfg = cfg.clone();
+            std::thread::Builder::new()
+                .name("writer".into())
+                .spawn(move || writer_loop(ingestor, rx, session, stop, counters, cfg))
+                .map_err(|e| CloudError::Thread(e.to_string()))?
+        };
+        let (queryable, query) = if cfg.queryable {
+            let (qtx, qrx) = std::sync::mpsc::sync_channel::<zenoh::query::Query>(64);
+            let q = session
+                .declare_queryable(keys::query_space())
+                .callback(move |q| {
+                    if let Err(TrySendError::Full(q)) = qtx.try_send(q) {
+                        let _ = q.reply_err("busy: too many queries queued").wait();
+                    }
+                })
+                .wait()
+                .map_err(zerr)?;
+            let root = cfg.store.clone();
+            let c = counters.clone();
+            let h = std::thread::Builder::new()
+                .name("query".into())
+                .spawn(move || query_loop(qrx, root, c))
+                .map_err(|e| CloudError::Thread(e.to_string()))?;
+            (Some(q), Some(h))
+        } else {
+            (None, None)
+        };
+        tracing::info!(subscribe = ?cfg.subscribe, "serving");
+        Ok(Service {
+            stop,
+            writer: Some(writer),
+            query,
+            session,
+            counters,
+            subscribers,
+            queryable,
+        })
+    }
+
+    /// The ingest counters.
+    pub fn counters(&self) -> &Arc<Counters> {
+        &self.counters
+    }
+
+    /// Whether the writer is still running.
+    pub fn is_running(&self) -> bool {
+        self.writer.as_ref().is_some_and(|w| !w.is_finished())
+    }
+
+    /// Stops: unsubscribes, commits and compacts what is in the WAL, closes Zenoh.
+    pub fn stop(mut self) -> Result<(), CloudError> {
+        self.subscribers.clear();
+        self.queryable = None;
+        self.stop.store(true, Ordering::SeqCst);
+        let r = match self.writer.take() {
+            Some(h) => h
+                .join()
+                .map_err(|_| CloudError::Thread("writer panicked".into()))?,
+            None => Ok(()),
+        };
+        if let Some(h) = self.query.take() {
+            let _ = h.join();
+        }
+        let _ = self.session.close().wait();
+        r
+    }
+}
+
+fn put_ack(session: &zenoh::Session, a: &exo_schemas::Ack) {
+    if let (Ok(key), Ok(bytes)) = (
+        keys::device_key(&a.fleet, &a.device, Stream::Ack),
+        a.encode(),
+    ) {
+        if let Err(e) = session.put(key, bytes).wait() {
+            tracing::warn!(error = %e, "ack not published");
+        }
+    }
+}
+
+fn writer_loop(
+    mut ing: Ingestor,
+    rx: Receiver<Incoming>,
+    session: zenoh::Session,
+    stop: Arc<AtomicBool>,
+    counters: Arc<Counters>,
+    cfg: CloudConfig,
+) -> Result<(), CloudError> {
+    let mut last_stats = Instant::now();
+    let stats_path = cfg.store.join("state").join("ingest-stats.json");
+    let handle = |ing: &mut Ingestor, m: Incoming| {
+        if let Err(e) = ing.accept(m, now_ms()) {
+            tracing::error!(error = %e, "WAL append failed; not acknowledged");
+        }
+    };
+    while !stop.load(Ordering::SeqCst) {
+        match rx.recv_timeout(Duration::from_millis(50)) {
+            Ok(m) => {
+                handle(&mut ing, m);
+                for _ in 1..cfg.ingest.max_group {
+                    match rx.try_recv() {
+                        Ok(m) => handle(&mut ing, m),
+                        Err(_) => break,
+                    }
+                }
+                match ing.commit() {
+                    Ok(acks) => {
+                        for a in &acks {
+                            put_ack(&session, a);
+                        }
+                    }
+                    Err(e) => {
+                        tracing::error!(error = %e, "WAL sync failed; group not acknowledged")
+                    }
+                }
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+        if let Err(e) = ing.maybe_roll() {
+            tracing::error!(error = %e, "WAL roll failed");
+        }
+        if last_stats.elapsed().as_secs_f64() >= cfg.stats_period_s {
+            last_stats = Instant::now();
+            let snap = counters.snapshot();
+            tracing::info!(counters = ?snap, sessions = ing.sessions().len(), "ingest");
+            let text = serde_json::to_vec_pretty(&serde_json::json!({
+                "t_ms": now_ms(),
+                "sessions": ing.sessions().len(),
+                "pending_compactions": ing.pending_compactions(),
+                "counters": snap,
+            }))
+            .unwrap_or_default();
+            let _ = crate::store::write_atomic(&stats_path, &text);
+        }
+    }
+    // Drain what is queued, then make it durable and compact it.
+    while let Ok(m) = rx.try_recv() {
+        handle(&mut ing, m);
+    }
+    if let Ok(acks) = ing.commit() {
+        for a in &acks {
+            put_ack(&session, a);
+        }
+    }
+    ing.close()
+}
+
+fn query_loop(rx: Receiver<zenoh::query::Query>, root: PathBuf, counters: Arc<Counters>) {
+    for q in rx {
+        let key = q.key_expr().as_str().to_string();
+        let name = key.rsplit('/').next().unwrap_or_default().to_string();
+        let params = q.parameters();
+        let format = match params.get("format") {
+            None | Some("json") => Format::Json,
+            Some("csv") => Format::Csv,
+            Some("table") => Format::Table,
+            Some(other) => {
+                let _ = q
+                    .reply_err(format!("unknown format `{other}` (json, csv, table)"))
+                    .wait();
+                continue;
+            }
+        };
+        let p = QueryParams {
+            fleet: params.get("fleet").map(String::from),
+            device: params.get("device").map(String::from),
+            session: params.get("session").map(String::from),
+        };
+        let result: Result<String, CloudError> = match name.as_str() {
+            "ingest" => serde_json::to_string_pretty(&counters.snapshot())
+                .map_err(|e| CloudError::query("ingest", e)),
+            "tables" => {
+                Tables::open(&root).map(|t| serde_json::to_string(&t.names()).unwrap_or_default())
+            }
+            "sql" => {
+                let sql = q
+                    .payload()
+                    .map(|p| String::from_utf8_lossy(&p.to_bytes()).to_string())
+                    .unwrap_or_default();
+                Tables::open(&root)
+                    .and_then(|t| t.sql(&sql))
+                    .map(|df| analytics::render(&df, format))
+            }
+            _ => Tables::open(&root)
+                .and_then(|t| t.builtin(&name, &p))
+                .map(|df| analytics::render(&df, format)),
+        };
+        let r = match result {
+            Ok(text) => q.reply(q.key_expr().clone(), text).wait(),
+            Err(e) => q.reply_err(e.to_string()).wait(),
+        };
+        if let Err(e) = r {
+            tracing::warn!(error = %e, "query reply failed");
+        }
+    }
+}
