@@ -61,13 +61,10 @@ fn pe(name: &str) -> impl Fn(PolarsError) -> CloudError + '_ {
     move |e| CloudError::query(name, e)
 }
 
-fn hive_schema(table: &str) -> SchemaRef {
-    let mut cols = vec!["fleet", "device", "date"];
-    if table != "status" {
-        cols.push("session");
-    }
+fn hive_schema() -> SchemaRef {
     Arc::new(
-        cols.into_iter()
+        ["fleet", "device", "date", "session"]
+            .into_iter()
             .map(|c| Field::new(c.into(), DataType::String))
             .collect(),
     )
@@ -125,7 +122,7 @@ impl Tables {
                     hive_options: HiveOptions {
                         enabled: Some(true),
                         hive_start_idx: 0,
-                        schema: Some(hive_schema(&name)),
+                        schema: Some(hive_schema()),
                         try_parse_dates: false,
                     },
                     ..Default::default()

@@ -10,7 +10,7 @@
 //! STORE/tables/samples_<layout>/fleet=F/device=D/date=YYYY-MM-DD/session=S/part-*.parquet
 //! STORE/tables/estimates/fleet=F/device=D/date=…/session=S/part-*.parquet
 //! STORE/tables/events/fleet=F/device=D/date=…/session=S/part-*.parquet
-//! STORE/tables/status/fleet=F/device=D/date=…/part-*.parquet
+//! STORE/tables/status/fleet=F/device=D/date=…/session=S/part-*.parquet
 //! STORE/tables/sessions/sessions.parquet
 //! ```
 //! The columns of each table are in `docs/storage.md`. A part file compacted from WAL

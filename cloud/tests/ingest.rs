@@ -1,0 +1,603 @@
+//! Ingest, store and analytics: the single writer on its own (dedup, acks, gaps, crash
+//! recovery), the service over real Zenoh on loopback (acks, a malformed flood, queries), a
+//! `kill -9` of the real `exo-cloud serve` process mid-stream, and dataset import with the
+//! built-in queries checked against SQL.
+
+use exo_cloud::analytics::{QueryParams, Tables};
+use exo_cloud::ingest::{Accepted, Counters, Incoming, IngestConfig, Ingestor};
+use exo_cloud::service::{CloudConfig, Service};
+use exo_cloud::store::Store;
+use exo_schemas::keys::{device_key, Stream};
+use exo_schemas::messages::JsonMessage;
+use exo_schemas::{Ack, DeviceStatus, ImuBatch, PhaseEstimate, PhaseFlags};
+use polars::prelude::*;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+const N: usize = 10;
+
+fn batch(device: &str, session: &str, seq: u64) -> ImuBatch {
+    let c = exo_schemas::layout("hipexo10").unwrap().n_channels();
+    let t: Vec<f64> = (0..N)
+        .map(|i| (seq as usize * N + i) as f64 * 0.01)
+        .collect();
+    let samples: Vec<f32> = (0..N * c)
+        .map(|k| ((seq as usize * N * c + k) % 97) as f32 * 0.01)
+        .collect();
+    ImuBatch {
+        fleet: "f1".into(),
+        device: device.into(),
+        session: session.into(),
+        seq,
+        sample_rate_hz: 100.0,
+        layout: "hipexo10".into(),
+        t_s: t,
+        samples,
+    }
+}
+
+fn incoming(b: ImuBatch) -> Incoming {
+    let bytes = b.encode().unwrap();
+    Incoming::Imu(Box::new(b), bytes)
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn peer(connect: u16) -> zenoh::Session {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", r#""peer""#).unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    c.insert_json5(
+        "connect/endpoints",
+        &format!(r#"["tcp/127.0.0.1:{connect}"]"#),
+    )
+    .unwrap();
+    zenoh::open(c).wait().unwrap()
+}
+
+/// (session, seq) → number of stored samples, read back from the Parquet tables with SQL.
+fn stored(root: &Path) -> BTreeMap<(String, u64), u32> {
+    let t = Tables::open(root).unwrap();
+    let df = t
+        .sql("SELECT session, seq, COUNT(*) AS n FROM samples GROUP BY session, seq")
+        .unwrap();
+    let s = df.column("session").unwrap().str().unwrap().clone();
+    let q = df.column("seq").unwrap().u64().unwrap().clone();
+    let n = df
+        .column("n")
+        .unwrap()
+        .cast(&DataType::UInt32)
+        .unwrap()
+        .u32()
+        .unwrap()
+        .clone();
+    (0..df.height())
+        .map(|i| {
+            (
+                (s.get(i).unwrap().to_string(), q.get(i).unwrap()),
+                n.get(i).unwrap(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn the_writer_deduplicates_acks_the_contiguous_prefix_and_recovers_its_wal() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(dir.path()).unwrap();
+    let counters = Arc::new(Counters::default());
+    let mut ing = Ingestor::open(store.clone(), IngestConfig::default(), counters.clone()).unwrap();
+    for seq in [0, 1, 3] {
+        assert_eq!(
+            ing.accept(incoming(batch("d1", "s1", seq)), 1).unwrap(),
+            Accepted::Stored
+        );
+    }
+    assert_eq!(
+        ing.accept(incoming(batch("d1", "s1", 1)), 1).unwrap(),
+        Accepted::Duplicate
+    );
+    let acks = ing.commit().unwrap();
+    assert_eq!(acks.len(), 1);
+    assert_eq!(
+        acks[0].seq, 1,
+        "seq 2 is missing: only 0..=1 may be acknowledged"
+    );
+    ing.accept(incoming(batch("d1", "s1", 2)), 2).unwrap();
+    assert_eq!(ing.commit().unwrap()[0].seq, 3);
+    // Nothing new: no ack; a duplicate: the watermark again.
+    assert!(ing.commit().unwrap().is_empty());
+    ing.accept(incoming(batch("d1", "s1", 0)), 3).unwrap();
+    assert_eq!(ing.commit().unwrap()[0].seq, 3);
+    // A crash: the writer goes away without rolling or compacting; a torn record follows.
+    drop(ing);
+    let seg = exo_cloud::wal::list_segments(&store.wal_dir()).unwrap();
+    assert_eq!(seg.len(), 1);
+    let p = exo_cloud::wal::segment_path(&store.wal_dir(), seg[0]);
+    let mut bytes = std::fs::read(&p).unwrap();
+    bytes.extend_from_slice(b"EXOW\x01garbage");
+    std::fs::write(&p, bytes).unwrap();
+
+    let counters = Arc::new(Counters::default());
+    let mut ing = Ingestor::open(store.clone(), IngestConfig::default(), counters.clone()).unwrap();
+    assert!(counters.torn_bytes.load(Ordering::Relaxed) > 0);
+    assert_eq!(
+        ing.accept(incoming(batch("d1", "s1", 2)), 4).unwrap(),
+        Accepted::Duplicate,
+        "the replayed WAL still deduplicates"
+    );
+    assert_eq!(ing.all_acks()[0].seq, 3);
+    ing.accept(incoming(batch("d1", "s1", 4)), 5).unwrap();
+    ing.close().unwrap();
+    let got = stored(dir.path());
+    let want: BTreeMap<(String, u64), u32> =
+        (0..5).map(|s| (("s1".to_string(), s), N as u32)).collect();
+    assert_eq!(got, want, "every batch exactly once");
+    assert!(exo_cloud::wal::list_segments(&store.wal_dir())
+        .unwrap()
+        .is_empty());
+    // The lock: a second writer is refused while one is open.
+    let _held = store.lock().unwrap();
+    assert!(matches!(
+        Ingestor::open(store, IngestConfig::default(), counters),
+        Err(exo_cloud::CloudError::Locked(_))
+    ));
+}
+
+#[test]
+fn a_gap_older_than_the_timeout_is_given_up_and_a_late_batch_is_still_stored() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(dir.path()).unwrap();
+    let counters = Arc::new(Counters::default());
+    let cfg = IngestConfig {
+        gap_timeout_s: 0.2,
+        ..Default::default()
+    };
+    let mut ing = Ingestor::open(store, cfg, counters.clone()).unwrap();
+    ing.accept(incoming(batch("d1", "s1", 0)), 1).unwrap();
+    ing.accept(incoming(batch("d1", "s1", 2)), 1).unwrap();
+    assert_eq!(ing.commit().unwrap()[0].seq, 0);
+    std::thread::sleep(Duration::from_millis(300));
+    ing.accept(incoming(batch("d1", "s1", 3)), 2).unwrap();
+    assert_eq!(ing.commit().unwrap()[0].seq, 3);
+    assert_eq!(counters.gaps_skipped.load(Ordering::Relaxed), 1);
+    assert_eq!(
+        ing.accept(incoming(batch("d1", "s1", 1)), 3).unwrap(),
+        Accepted::Stored
+    );
+    ing.close().unwrap();
+    assert_eq!(stored(dir.path()).len(), 4);
+}
+
+fn service(port: u16, store: &Path) -> Service {
+    let mut cfg = CloudConfig {
+        store: store.to_path_buf(),
+        ..Default::default()
+    };
+    cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
+    cfg.ingest.roll_s = 0.5;
+    cfg.stats_period_s = 0.5;
+    Service::start(cfg).unwrap()
+}
+
+fn wait_for(what: &str, secs: f64, mut ok: impl FnMut() -> bool) {
+    let t = Instant::now();
+    while !ok() {
+        assert!(
+            t.elapsed().as_secs_f64() < secs,
+            "timed out after {secs} s waiting for {what}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn ack_watch(
+    s: &zenoh::Session,
+) -> (
+    Arc<Mutex<BTreeMap<String, u64>>>,
+    zenoh::pubsub::Subscriber<()>,
+) {
+    let acks: Arc<Mutex<BTreeMap<String, u64>>> = Arc::default();
+    let a2 = acks.clone();
+    let sub = s
+        .declare_subscriber("exo/*/*/ack")
+        .callback(move |smp| {
+            if let Ok(a) = Ack::decode(&smp.payload().to_bytes()) {
+                let mut m = a2.lock().unwrap();
+                let e = m.entry(format!("{}/{}", a.device, a.session)).or_insert(0);
+                *e = (*e).max(a.seq);
+            }
+        })
+        .wait()
+        .unwrap();
+    (acks, sub)
+}
+
+fn phase(device: &str, t: f64) -> PhaseEstimate {
+    PhaseEstimate {
+        fleet: "f1".into(),
+        device: device.into(),
+        session: "s1".into(),
+        t_s: t,
+        phase: 0.5,
+        phase_rate_hz: 0.9,
+        phase_rate_pct_per_sample: 0.9,
+        g: [-1.0, 0.0, 0.9],
+        phase_other: 0.0,
+        terrain: None,
+        terrain_confidence: 0.0,
+        model_version: 1,
+        flags: PhaseFlags(0),
+    }
+}
+
+#[test]
+fn the_service_acks_over_zenoh_survives_a_malformed_flood_and_answers_queries() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let svc = service(port, dir.path());
+    let dev = peer(port);
+    let (acks, _sub) = ack_watch(&dev);
+    std::thread::sleep(Duration::from_millis(500));
+    let imu = device_key("f1", "d1", Stream::Imu).unwrap();
+    let phase_key = device_key("f1", "d1", Stream::Phase).unwrap();
+    for seq in 0..50 {
+        dev.put(&imu, batch("d1", "s1", seq).encode().unwrap())
+            .wait()
+            .unwrap();
+        dev.put(&phase_key, phase("d1", seq as f64 * 0.1).encode().unwrap())
+            .wait()
+            .unwrap();
+    }
+    wait_for("ack of seq 49", 10.0, || {
+        acks.lock().unwrap().get("d1/s1") == Some(&49)
+    });
+    // The flood: garbage, a truncated batch, an oversized payload, another device's batch on
+    // d1's key, garbage JSON on the phase and status keys.
+    let c = svc.counters().clone();
+    let before = c.snapshot();
+    let good = batch("d1", "s1", 50).encode().unwrap();
+    for i in 0..300u32 {
+        dev.put(&imu, i.to_le_bytes().repeat(i as usize % 40 + 1))
+            .wait()
+            .unwrap();
+    }
+    dev.put(&imu, good[..good.len() / 2].to_vec())
+        .wait()
+        .unwrap();
+    dev.put(&imu, vec![0u8; 5 * 1024 * 1024]).wait().unwrap();
+    dev.put(&imu, batch("d2", "s1", 0).encode().unwrap())
+        .wait()
+        .unwrap();
+    for _ in 0..100 {
+        dev.put(
+            &phase_key,
+            "{\"kind\":\"PhaseEstimate\",\"v\":1,\"phase\":7}",
+        )
+        .wait()
+        .unwrap();
+        dev.put(device_key("f1", "d1", Stream::Status).unwrap(), "not json")
+            .wait()
+            .unwrap();
+    }
+    wait_for("flood counted", 10.0, || {
+        let s = c.snapshot();
+        s["malformed"] - before["malformed"] == 300 + 1 + 200
+            && s["oversized"] - before["oversized"] == 1
+            && s["key_mismatch"] - before["key_mismatch"] == 1
+    });
+    assert!(svc.is_running());
+    // Still serving: the next batch is stored and acknowledged.
+    dev.put(&imu, good).wait().unwrap();
+    wait_for("ack of seq 50", 10.0, || {
+        acks.lock().unwrap().get("d1/s1") == Some(&50)
+    });
+    // Queries over Zenoh once a segment is compacted.
+    wait_for("compaction", 10.0, || {
+        c.snapshot()["compacted_segments"] >= 1
+    });
+    wait_for("sessions query", 10.0, || {
+        let replies = dev
+            .get("exo/cloud/query/sessions?device=d1;format=json")
+            .wait()
+            .unwrap();
+        let Ok(Some(r)) = replies.recv_timeout(Duration::from_secs(5)) else {
+            return false;
+        };
+        let Ok(r) = r.into_result() else {
+            return false;
+        };
+        let v: serde_json::Value =
+            serde_json::from_slice(&r.payload().to_bytes()).unwrap_or_default();
+        v.as_array().is_some_and(|a| {
+            a.len() == 1 && a[0]["device"] == "d1" && a[0]["batches"].as_u64() >= Some(1)
+        })
+    });
+    let replies = dev.get("exo/cloud/query/nope").wait().unwrap();
+    let r = replies
+        .recv_timeout(Duration::from_secs(5))
+        .unwrap()
+        .unwrap();
+    assert!(
+        r.into_result().is_err(),
+        "an unknown query is an error reply"
+    );
+    svc.stop().unwrap();
+    let got = stored(dir.path());
+    assert_eq!(got.len(), 51);
+    assert!(got.values().all(|n| *n == N as u32));
+    // The estimates were stored too (the malformed ones were not).
+    let t = Tables::open(dir.path()).unwrap();
+    let df = t.sql("SELECT COUNT(*) AS n FROM estimates").unwrap();
+    assert_eq!(
+        df.column("n")
+            .unwrap()
+            .cast(&DataType::UInt64)
+            .unwrap()
+            .u64()
+            .unwrap()
+            .get(0),
+        Some(50)
+    );
+}
+
+/// A device stand-in that keeps every unacknowledged batch and re-sends it after 1 s, as the
+/// edge spool does (the real agent is exercised against the real cloud in `tests/`).
+struct Device {
+    sent: BTreeMap<u64, Instant>,
+    next: u64,
+}
+
+#[test]
+fn kill_9_of_the_cloud_mid_stream_loses_no_acknowledged_batch_and_stores_nothing_twice() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let bin = env!("CARGO_BIN_EXE_exo-cloud");
+    let cfg = dir.path().join("cloud.json5");
+    std::fs::write(
+        &cfg,
+        format!(
+            "{{ store: {:?}, zenoh: {{ listen: [\"tcp/127.0.0.1:{port}\"] }}, ingest: {{ roll_s: 0.3 }} }}",
+            dir.path().join("store")
+        ),
+    )
+    .unwrap();
+    let spawn = || {
+        std::process::Command::new(bin)
+            .args(["serve", "--config"])
+            .arg(&cfg)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap()
+    };
+    let mut cloud = spawn();
+    let dev = peer(port);
+    let (acks, _sub) = ack_watch(&dev);
+    let imu = device_key("f1", "d9", Stream::Imu).unwrap();
+    let mut d = Device {
+        sent: BTreeMap::new(),
+        next: 0,
+    };
+    let total = 600u64;
+    // Batch 0 until the first ack: the cloud is up and the device connected.
+    wait_for("the first ack", 30.0, || {
+        dev.put(&imu, batch("d9", "s1", 0).encode().unwrap())
+            .wait()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+        acks.lock().unwrap().contains_key("d9/s1")
+    });
+    d.next = 1;
+    let start = Instant::now();
+    let mut killed = false;
+    let mut acked_before_kill = 0;
+    while d.next < total || !d.sent.is_empty() {
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "stalled: {:?}",
+            acks.lock().unwrap()
+        );
+        let acked = acks.lock().unwrap().get("d9/s1").copied();
+        if let Some(a) = acked {
+            d.sent.retain(|s, _| *s > a);
+        }
+        if !killed && d.next >= total / 2 {
+            // Mid-stream: SIGKILL, then a restart on the same store.
+            acked_before_kill = acked.unwrap_or(0);
+            cloud.kill().unwrap();
+            cloud.wait().unwrap();
+            killed = true;
+            std::thread::sleep(Duration::from_millis(300));
+            cloud = spawn();
+        }
+        if d.next < total {
+            for _ in 0..5.min(total - d.next) {
+                dev.put(&imu, batch("d9", "s1", d.next).encode().unwrap())
+                    .wait()
+                    .unwrap();
+                d.sent.insert(d.next, Instant::now());
+                d.next += 1;
+            }
+        }
+        let now = Instant::now();
+        let due: Vec<u64> = d
+            .sent
+            .iter()
+            .filter(|(_, t)| now.duration_since(**t) > Duration::from_secs(1))
+            .map(|(s, _)| *s)
+            .take(50)
+            .collect();
+        for s in due {
+            dev.put(&imu, batch("d9", "s1", s).encode().unwrap())
+                .wait()
+                .unwrap();
+            d.sent.insert(s, now);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(
+        acked_before_kill > 0,
+        "some batches were acknowledged before the kill"
+    );
+    // SIGTERM: the service compacts what is in its WAL and exits.
+    // SAFETY: signalling our own child process.
+    unsafe { libc::kill(cloud.id() as i32, libc::SIGTERM) };
+    assert!(cloud.wait().unwrap().success());
+    let got = stored(&dir.path().join("store"));
+    let seqs: BTreeSet<u64> = got.keys().map(|k| k.1).collect();
+    let want: BTreeSet<u64> = (0..total).collect();
+    let missing: Vec<_> = want.difference(&seqs).collect();
+    let extra: Vec<_> = seqs.difference(&want).collect();
+    assert!(
+        missing.is_empty() && extra.is_empty(),
+        "missing {missing:?}, unexpected {extra:?}"
+    );
+    assert!(
+        got.values().all(|n| *n == N as u32),
+        "no batch stored twice"
+    );
+}
+
+#[test]
+fn imported_datasets_answer_the_built_in_queries_as_sql_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let recs = exo_sim::simulate_sessions("hipexo10", 100.0, 5, 0..2, 1.5).unwrap();
+    for r in &recs {
+        exo_sim::dataset::write_recording(&data, r, true).unwrap();
+    }
+    exo_sim::dataset::DatasetInfo {
+        format: "exo-dataset".into(),
+        version: 1,
+        layout: "hipexo10".into(),
+        rate_hz: 100.0,
+        source: "simulator".into(),
+        seed: Some(5),
+        generator: "test".into(),
+        subjects: recs.iter().map(|r| r.subject.clone()).collect(),
+        notes: serde_json::json!({}),
+    }
+    .write(&data)
+    .unwrap();
+    let store = Store::open(&dir.path().join("store")).unwrap();
+    let r =
+        exo_cloud::import::import_dataset(&store, &data, "lab", Some("2026-12-01"), |_, _, _| {})
+            .unwrap();
+    assert_eq!(r.sessions, 2);
+    let again =
+        exo_cloud::import::import_dataset(&store, &data, "lab", None, |_, _, _| {}).unwrap();
+    assert_eq!(
+        (again.sessions, again.skipped.len()),
+        (0, 2),
+        "an import repeats safely"
+    );
+
+    let t = Tables::open(store.root()).unwrap();
+    let summary = t
+        .builtin("session-summary", &QueryParams::default())
+        .unwrap();
+    assert_eq!(summary.height(), 2);
+    let sql = t
+        .sql(
+            "SELECT device, COUNT(*) AS samples, MAX(t_s) - MIN(t_s) AS duration_s, \
+             SUM(CASE WHEN terrain = 'LW' THEN 1 ELSE 0 END) / 100.0 AS time_lw_s \
+             FROM samples GROUP BY device ORDER BY device",
+        )
+        .unwrap();
+    let f = |df: &DataFrame, c: &str| -> Vec<f64> {
+        df.column(c)
+            .unwrap()
+            .cast(&DataType::Float64)
+            .unwrap()
+            .f64()
+            .unwrap()
+            .into_no_null_iter()
+            .collect()
+    };
+    assert_eq!(f(&summary, "samples"), f(&sql, "samples"));
+    assert_eq!(f(&summary, "duration_s"), f(&sql, "duration_s"));
+    assert_eq!(f(&summary, "time_LW_s"), f(&sql, "time_lw_s"));
+    // Strides against the simulator's own strides (left heel strike to left heel strike).
+    for (i, r) in recs.iter().enumerate() {
+        let hs: Vec<f64> = r
+            .t_s
+            .iter()
+            .zip(&r.labels.heel_strike)
+            .filter(|(_, h)| **h)
+            .map(|(t, _)| *t)
+            .collect();
+        let strides: Vec<f64> = hs
+            .windows(2)
+            .map(|w| w[1] - w[0])
+            .filter(|d| (0.4..=3.0).contains(d))
+            .collect();
+        assert_eq!(f(&summary, "strides")[i], strides.len() as f64);
+        let mean = strides.iter().sum::<f64>() / strides.len() as f64;
+        assert!((f(&summary, "stride_mean_s")[i] - mean).abs() < 1e-9);
+        assert!((f(&summary, "cadence_steps_min")[i] - 120.0 / mean).abs() < 1e-6);
+    }
+    // The other built-ins run on the same data.
+    for q in ["sessions", "user-trends", "fleet-overview"] {
+        let df = t.builtin(q, &QueryParams::default()).unwrap();
+        assert!(df.height() >= 2, "{q}: {df}");
+    }
+    let e = t.builtin("estimator-quality", &QueryParams::default());
+    assert!(
+        e.is_err(),
+        "no estimates stored: a clear error, not a panic"
+    );
+}
+
+#[test]
+fn status_messages_are_stored_for_the_fleet_overview() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(dir.path()).unwrap();
+    let mut ing = Ingestor::open(store, IngestConfig::default(), Arc::default()).unwrap();
+    ing.accept(incoming(batch("d1", "s1", 0)), 1).unwrap();
+    let st = DeviceStatus {
+        fleet: "f1".into(),
+        device: "d1".into(),
+        session: "s1".into(),
+        t_s: 1.0,
+        model_version: 3,
+        template_versions: Default::default(),
+        tick_p50_us: 900.0,
+        tick_p99_us: 1500.0,
+        tick_max_us: 2000.0,
+        deadline_misses: 2,
+        ticks: 100,
+        spool_depth: 0,
+        spool_bytes: 0,
+        fallback: false,
+        fallback_s: 0.5,
+        counters: Default::default(),
+        last_update: None,
+    };
+    let bytes = st.encode().unwrap();
+    ing.accept(Incoming::Status(Box::new(st), bytes), 2)
+        .unwrap();
+    ing.close().unwrap();
+    let t = Tables::open(dir.path()).unwrap();
+    let df = t
+        .builtin("fleet-overview", &QueryParams::default())
+        .unwrap();
+    assert_eq!(df.height(), 1);
+    let misses = df
+        .column("deadline_misses")
+        .unwrap()
+        .cast(&DataType::UInt64)
+        .unwrap();
+    assert_eq!(misses.u64().unwrap().get(0), Some(2));
+}
