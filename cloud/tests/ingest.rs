@@ -601,3 +601,23 @@ fn status_messages_are_stored_for_the_fleet_overview() {
         .unwrap();
     assert_eq!(misses.u64().unwrap().get(0), Some(2));
 }
+
+#[test]
+fn the_example_config_parses_and_a_bad_one_names_the_field() {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/example.json5");
+    let cfg = CloudConfig::from_file(&p).unwrap();
+    cfg.validate().unwrap();
+    assert_eq!(cfg.subscribe, vec!["exo/*/*".to_string()]);
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.json5");
+    std::fs::write(&bad, "{ ingest: { roll_sec: 3 } }").unwrap();
+    let e = CloudConfig::from_file(&bad).unwrap_err().to_string();
+    assert!(e.contains("roll_sec"), "{e}");
+    std::fs::write(&bad, "{ subscribe: [\"exo/only-two\"] }").unwrap();
+    let e = CloudConfig::from_file(&bad)
+        .unwrap()
+        .validate()
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("subscribe"), "{e}");
+}
