@@ -6,6 +6,7 @@
 //! * [`ingest`]: the single writer: validate, deduplicate, append, sync, acknowledge.
 //! * [`service`]: Zenoh subscribers, `Ack` publisher and the query queryable around it.
 //! * [`import`]: recorded datasets into the store.
+//! * [`labels`]: retrospective labels (offline heel strikes, φ, φ', terrain) and their quality.
 //! * [`analytics`]: built-in Polars queries and SQL over the tables.
 //! * [`doctor`]: environment checks (Zenoh, Polars, Clarabel, embedded Python).
 
@@ -16,6 +17,7 @@ pub mod doctor;
 mod error;
 pub mod import;
 pub mod ingest;
+pub mod labels;
 pub mod service;
 pub mod store;
 pub mod wal;

@@ -79,6 +79,12 @@ enum Cmd {
         #[arg(long)]
         session: Option<String>,
     },
+    /// Retrospective labels: fit the offline heel-strike detector and terrain classifier on
+    /// labelled recordings, and measure label quality against reference labels.
+    Labels {
+        #[command(subcommand)]
+        cmd: LabelsCmd,
+    },
     /// Check the environment: Zenoh on loopback, Polars, Clarabel, embedded Python + torch.
     Doctor {
         /// The venv with the training package (default: $EXO_VENV, else ./.venv).
@@ -87,6 +93,37 @@ enum Cmd {
         /// Print JSON.
         #[arg(long)]
         json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum LabelsCmd {
+    /// Fit a calibration on labelled dataset folders (lab recordings of the device type, or
+    /// simulated data) and write it as JSON.
+    Calibrate {
+        /// Labelled dataset folders.
+        #[arg(long, num_args = 1.., required = true)]
+        data: Vec<PathBuf>,
+        /// Only these subjects.
+        #[arg(long, num_args = 1..)]
+        subjects: Vec<String>,
+        /// Output file.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Label labelled datasets again and compare: heel-strike timing, missed + extra, phase
+    /// RMSE, terrain accuracy (JSON).
+    Evaluate {
+        /// Labelled dataset folder.
+        #[arg(long)]
+        data: PathBuf,
+        /// Only these subjects.
+        #[arg(long, num_args = 1..)]
+        subjects: Vec<String>,
+        /// A calibration file; without it, a calibration fitted on simulated data of the
+        /// dataset's layout (seed 424242, 6 subjects × 10 min, never the evaluated data).
+        #[arg(long)]
+        calibration: Option<PathBuf>,
     },
 }
 
@@ -194,6 +231,7 @@ fn main() -> Result<()> {
             println!("{}", analytics::render(&df, format));
             Ok(())
         }
+        Cmd::Labels { cmd } => labels(cmd),
         Cmd::Doctor { venv, json } => {
             let venv = venv
                 .or_else(|| std::env::var_os("EXO_VENV").map(PathBuf::from))
@@ -219,6 +257,72 @@ fn main() -> Result<()> {
             if checks.iter().any(|c| !c.ok) {
                 anyhow::bail!("some checks failed");
             }
+            Ok(())
+        }
+    }
+}
+
+fn labels(cmd: LabelsCmd) -> Result<()> {
+    use exo_cloud::labels::{evaluate, read_dataset, Calibration};
+    match cmd {
+        LabelsCmd::Calibrate {
+            data,
+            subjects,
+            out,
+        } => {
+            let mut recs = Vec::new();
+            for d in &data {
+                recs.extend(
+                    read_dataset(d, &subjects).with_context(|| format!("{}", d.display()))?,
+                );
+            }
+            let what = format!(
+                "{} ({} sessions{})",
+                data.iter()
+                    .map(|d| d.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                recs.len(),
+                if subjects.is_empty() {
+                    String::new()
+                } else {
+                    format!(", subjects {}", subjects.join(" "))
+                }
+            );
+            let cal = Calibration::fit(&recs, &what)?;
+            std::fs::write(&out, serde_json::to_string_pretty(&cal)? + "\n")
+                .with_context(|| format!("write {}", out.display()))?;
+            eprintln!(
+                "calibration: anchor sign {:+}, offset {:.1} % of the stride, snap {}, fit median |error| {:.1} ms → {}",
+                cal.anchor_sign,
+                cal.anchor_offset_frac * 100.0,
+                cal.snap.as_ref().map(|s| s.channel.as_str()).unwrap_or("none"),
+                cal.fit_median_abs_ms,
+                out.display()
+            );
+            Ok(())
+        }
+        LabelsCmd::Evaluate {
+            data,
+            subjects,
+            calibration,
+        } => {
+            let recs =
+                read_dataset(&data, &subjects).with_context(|| format!("{}", data.display()))?;
+            let cal = match &calibration {
+                Some(p) => Calibration::read(p)?,
+                None => {
+                    Calibration::from_simulation(recs[0].layout, recs[0].rate_hz, 424_242, 6, 10.0)?
+                }
+            };
+            let q = evaluate(&cal, &recs, &data.display().to_string())?;
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&serde_json::json!({
+                    "quality": q,
+                    "calibration": cal.fitted_on,
+                }))?
+            );
             Ok(())
         }
     }

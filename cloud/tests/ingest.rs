@@ -621,3 +621,28 @@ fn the_example_config_parses_and_a_bad_one_names_the_field() {
         .to_string();
     assert!(e.contains("subscribe"), "{e}");
 }
+
+#[test]
+fn retrospective_labels_time_simulated_heel_strikes() {
+    use exo_cloud::labels::{evaluate, Calibration};
+    // Fitted on one simulated population, measured on another (other seed, other subjects).
+    let cal = Calibration::from_simulation("hipexo10", 100.0, 77, 6, 5.0).unwrap();
+    let recs = exo_sim::simulate_sessions("hipexo10", 100.0, 78, 3..6, 4.0).unwrap();
+    let q = evaluate(&cal, &recs, "sim seed 78").unwrap();
+    assert!(q.heel_strikes.truth > 500, "{q:?}");
+    assert!(q.heel_strikes.median_abs_ms <= 20.0, "{q:?}");
+    assert!(q.missed_plus_extra_pct <= 5.0, "{q:?}");
+    assert!(q.phase_rmse_pct < 10.0, "{q:?}");
+    // The labels follow the paper's definitions on every labelled sample.
+    let s = exo_cloud::labels::Session::of(&recs[0]).unwrap();
+    let lab = cal.label(&s).unwrap();
+    for (p, r) in lab.phase.iter().zip(&lab.phase_rate) {
+        if let (Some(p), Some(r)) = (p, r) {
+            assert!((0.0..1.0).contains(p));
+            assert!(
+                *r == 0.0 || (1.0 / 300.0..=1.0 / 40.0).contains(r),
+                "rate {r}"
+            );
+        }
+    }
+}

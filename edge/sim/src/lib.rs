@@ -21,6 +21,7 @@ pub mod curves;
 pub mod dataset;
 pub mod generic;
 pub mod import;
+pub mod metrics;
 pub mod realism;
 pub mod sim;
 pub mod subject;
