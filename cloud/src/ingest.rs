@@ -223,6 +223,7 @@ impl Ingestor {
     ) -> Result<Ingestor, CloudError> {
         cfg.validate()?;
         let lock = store.lock()?;
+        crate::labels::finish_replacement(&store)?;
         let state = store.load_state()?;
         let through = state.compacted_through;
         let mut sessions = state.into_map();

@@ -125,6 +125,18 @@ enum LabelsCmd {
         #[arg(long)]
         calibration: Option<PathBuf>,
     },
+    /// Label the stored sessions that have no labels yet (not while `serve` runs on the store).
+    Apply {
+        /// The store folder.
+        #[arg(long)]
+        store: PathBuf,
+        /// A calibration file (default: fitted on simulated data of each session's layout).
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        /// Label every session again.
+        #[arg(long)]
+        relabel: bool,
+    },
 }
 
 fn main() -> Result<()> {
@@ -323,6 +335,41 @@ fn labels(cmd: LabelsCmd) -> Result<()> {
                     "calibration": cal.fitted_on,
                 }))?
             );
+            Ok(())
+        }
+        LabelsCmd::Apply {
+            store,
+            calibration,
+            relabel,
+        } => {
+            let st = Store::open_existing(&store)?;
+            let fixed = calibration.as_deref().map(Calibration::read).transpose()?;
+            let mut cache: std::collections::BTreeMap<String, Calibration> = Default::default();
+            let bar = indicatif::ProgressBar::new(0);
+            let report = exo_cloud::labels::label_store(
+                &st,
+                |layout, rate| {
+                    if let Some(c) = &fixed {
+                        return Ok(c.clone());
+                    }
+                    let key = format!("{layout}@{rate}");
+                    if let Some(c) = cache.get(&key) {
+                        return Ok(c.clone());
+                    }
+                    let c = Calibration::from_simulation(layout, rate, 424_242, 6, 10.0)?;
+                    cache.insert(key, c.clone());
+                    Ok(c)
+                },
+                relabel,
+                |i, n, what| {
+                    bar.set_length(n as u64);
+                    bar.set_position(i as u64);
+                    bar.set_message(what.to_string());
+                },
+            )
+            .with_context(|| format!("label {}", store.display()))?;
+            bar.finish_and_clear();
+            println!("{}", serde_json::to_string_pretty(&report)?);
             Ok(())
         }
     }
