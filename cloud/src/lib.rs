@@ -7,6 +7,7 @@
 //! * [`service`]: Zenoh subscribers, `Ack` publisher and the query queryable around it.
 //! * [`import`]: recorded datasets into the store.
 //! * [`labels`]: retrospective labels (offline heel strikes, φ, φ', terrain) and their quality.
+//! * [`refit`]: per-wearer trajectory templates as a QP solved with Clarabel.
 //! * [`analytics`]: built-in Polars queries and SQL over the tables.
 //! * [`doctor`]: environment checks (Zenoh, Polars, Clarabel, embedded Python).
 
@@ -18,6 +19,7 @@ mod error;
 pub mod import;
 pub mod ingest;
 pub mod labels;
+pub mod refit;
 pub mod service;
 pub mod store;
 pub mod wal;

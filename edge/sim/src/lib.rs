@@ -25,6 +25,7 @@ pub mod metrics;
 pub mod realism;
 pub mod sim;
 pub mod subject;
+pub mod templates;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

@@ -1,0 +1,305 @@
+//! Per-wearer trajectory templates θ(φ), refit as a quadratic program solved with Clarabel.
+//!
+//! θ(φ) = a0 + Σ_{k=1..K} a_k cos 2πkφ + b_k sin 2πkφ (periodic by construction), fitted to
+//! the wearer's recent strides placed on their retrospective phases:
+//!
+//! ```text
+//! minimise   (1/n) Σ_i (θ(φ_i) − y_i)²                       data: the wearer's samples
+//!          + λ Σ_k (2πk)⁴ (a_k² + b_k²) / 2                  smoothness: ∫ θ''(φ)² dφ
+//!          + w(N) (1/G) Σ_j (θ(φ_j) − θ_fleet(φ_j))²         prior toward the fleet template
+//! subject to min ≤ θ(φ_j) ≤ max                              on the template's grid φ_j = j/G
+//!            |θ(φ_{j+1}) − θ(φ_j)| · G / T ≤ v_max           joint velocity at the nominal stride T
+//! ```
+//! with w(N) = N₀ / (N₀ + N): a wearer with few strides stays near the fleet template, one
+//! with many is fitted to their own. The velocity constraint is exactly the check the edge
+//! applies to a template (`TrajectoryTemplate::validate`), so a solved template is never
+//! refused for it.
+
+use crate::CloudError;
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus,
+};
+use exo_schemas::messages::TemplateBounds;
+use exo_schemas::{Terrain, TrajectoryTemplate};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::f64::consts::TAU;
+
+/// Settings of the refit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RefitConfig {
+    /// Harmonics K.
+    pub harmonics: usize,
+    /// Grid points G of the template (and of the constraints).
+    pub grid: usize,
+    /// Smoothness weight λ.
+    pub smoothness: f64,
+    /// N₀: strides at which the prior and the wearer's data weigh the same.
+    pub prior_strides: f64,
+}
+
+impl Default for RefitConfig {
+    fn default() -> Self {
+        RefitConfig {
+            harmonics: 6,
+            grid: 100,
+            smoothness: 1e-6,
+            prior_strides: 10.0,
+        }
+    }
+}
+
+/// One refit problem.
+#[derive(Debug, Clone)]
+pub struct RefitProblem {
+    /// Phase of each sample in [0, 1).
+    pub phase: Vec<f64>,
+    /// Joint angle of each sample, degrees.
+    pub angle_deg: Vec<f64>,
+    /// Strides the samples come from.
+    pub strides: usize,
+    /// The fleet template (its grid angles are the prior).
+    pub prior: TrajectoryTemplate,
+    /// Angle and velocity bounds.
+    pub bounds: TemplateBounds,
+}
+
+/// The QP in Clarabel's form: minimise ½ xᵀPx + qᵀx subject to Ax ≤ b (dense, row-major),
+/// exported so that an independent solver can be run on exactly the same problem.
+#[derive(Debug, Clone, Serialize)]
+pub struct Qp {
+    /// P (upper and lower triangle), n × n.
+    pub p: Vec<Vec<f64>>,
+    /// q.
+    pub q: Vec<f64>,
+    /// A, m × n.
+    pub a: Vec<Vec<f64>>,
+    /// b.
+    pub b: Vec<f64>,
+}
+
+/// A solved refit.
+#[derive(Debug, Clone, Serialize)]
+pub struct RefitSolution {
+    /// `[a0, a1, b1, …]`.
+    pub coefficients: Vec<f64>,
+    /// θ on the grid, degrees.
+    pub angles_deg: Vec<f64>,
+    /// The prior's weight w(N).
+    pub prior_weight: f64,
+    /// Solver iterations.
+    pub iterations: u32,
+    /// Solver wall time, ms.
+    pub solve_ms: f64,
+    /// RMS of the fit to the wearer's samples, degrees.
+    pub fit_rms_deg: f64,
+}
+
+fn basis_row(phi: f64, k: usize) -> Vec<f64> {
+    let mut r = Vec::with_capacity(2 * k + 1);
+    r.push(1.0);
+    for h in 1..=k {
+        let w = TAU * h as f64 * phi;
+        r.push(w.cos());
+        r.push(w.sin());
+    }
+    r
+}
+
+/// Builds the QP of `p`.
+pub fn build_qp(p: &RefitProblem, cfg: &RefitConfig) -> Result<Qp, CloudError> {
+    let bad = |reason: String| CloudError::Config {
+        field: "refit".into(),
+        reason,
+    };
+    if p.phase.len() != p.angle_deg.len() || p.phase.is_empty() {
+        return Err(bad(format!(
+            "{} phases for {} angles",
+            p.phase.len(),
+            p.angle_deg.len()
+        )));
+    }
+    if p.phase.iter().chain(&p.angle_deg).any(|v| !v.is_finite()) {
+        return Err(bad("non-finite sample".into()));
+    }
+    if p.prior.angles_deg.is_empty() || cfg.grid < 8 || cfg.harmonics == 0 {
+        return Err(bad("empty prior, grid < 8 or no harmonics".into()));
+    }
+    let nv = 2 * cfg.harmonics + 1;
+    let g = cfg.grid;
+    let n = p.phase.len() as f64;
+    let w = cfg.prior_strides / (cfg.prior_strides + p.strides as f64);
+    let mut pm = vec![vec![0.0; nv]; nv];
+    let mut q = vec![0.0; nv];
+    for (phi, y) in p.phase.iter().zip(&p.angle_deg) {
+        let r = basis_row(*phi, cfg.harmonics);
+        for i in 0..nv {
+            q[i] -= 2.0 * r[i] * y / n;
+            for j in 0..nv {
+                pm[i][j] += 2.0 * r[i] * r[j] / n;
+            }
+        }
+    }
+    let grid_rows: Vec<Vec<f64>> = (0..g)
+        .map(|j| basis_row(j as f64 / g as f64, cfg.harmonics))
+        .collect();
+    for (j, r) in grid_rows.iter().enumerate() {
+        let prior = p.prior.angle_at(j as f64 / g as f64);
+        for i in 0..nv {
+            q[i] -= 2.0 * w * r[i] * prior / g as f64;
+            for k in 0..nv {
+                pm[i][k] += 2.0 * w * r[i] * r[k] / g as f64;
+            }
+        }
+    }
+    for h in 1..=cfg.harmonics {
+        let s = cfg.smoothness * (TAU * h as f64).powi(4);
+        pm[2 * h - 1][2 * h - 1] += s;
+        pm[2 * h][2 * h] += s;
+    }
+    let b = p.bounds;
+    let mut a = Vec::with_capacity(4 * g);
+    let mut bv = Vec::with_capacity(4 * g);
+    for r in &grid_rows {
+        a.push(r.clone());
+        bv.push(b.max_deg);
+        a.push(r.iter().map(|v| -v).collect());
+        bv.push(-b.min_deg);
+    }
+    let scale = g as f64 / b.nominal_stride_s;
+    for j in 0..g {
+        let d: Vec<f64> = grid_rows[(j + 1) % g]
+            .iter()
+            .zip(&grid_rows[j])
+            .map(|(x, y)| (x - y) * scale)
+            .collect();
+        a.push(d.clone());
+        bv.push(b.max_vel_deg_s);
+        a.push(d.iter().map(|v| -v).collect());
+        bv.push(b.max_vel_deg_s);
+    }
+    Ok(Qp { p: pm, q, a, b: bv })
+}
+
+fn csc(m: &[Vec<f64>], upper_only: bool) -> CscMatrix<f64> {
+    let rows = m.len();
+    let cols = m.first().map_or(0, |r| r.len());
+    let (mut colptr, mut rowval, mut nzval) = (vec![0usize], Vec::new(), Vec::new());
+    for j in 0..cols {
+        for (i, row) in m
+            .iter()
+            .enumerate()
+            .take(if upper_only { j + 1 } else { rows })
+        {
+            if row[j] != 0.0 {
+                rowval.push(i);
+                nzval.push(row[j]);
+            }
+        }
+        colptr.push(rowval.len());
+    }
+    CscMatrix::new(rows, cols, colptr, rowval, nzval)
+}
+
+/// Solves the refit with Clarabel.
+#[tracing::instrument(skip_all, fields(samples = p.phase.len(), strides = p.strides))]
+pub fn solve(p: &RefitProblem, cfg: &RefitConfig) -> Result<RefitSolution, CloudError> {
+    let qp = build_qp(p, cfg)?;
+    let t0 = std::time::Instant::now();
+    let settings = DefaultSettingsBuilder::default()
+        .verbose(false)
+        .tol_gap_abs(1e-10)
+        .tol_gap_rel(1e-10)
+        .tol_feas(1e-10)
+        .build()
+        .map_err(|e| CloudError::Config {
+            field: "refit solver".into(),
+            reason: e.to_string(),
+        })?;
+    let pm = csc(&qp.p, true);
+    let am = csc(&qp.a, false);
+    let cones = [NonnegativeConeT(qp.b.len())];
+    let mut solver = DefaultSolver::new(&pm, &qp.q, &am, &qp.b, &cones, settings).map_err(|e| {
+        CloudError::Config {
+            field: "refit solver".into(),
+            reason: e.to_string(),
+        }
+    })?;
+    solver.solve();
+    let solve_ms = t0.elapsed().as_secs_f64() * 1e3;
+    if !matches!(
+        solver.solution.status,
+        SolverStatus::Solved | SolverStatus::AlmostSolved
+    ) {
+        return Err(CloudError::Config {
+            field: "refit".into(),
+            reason: format!(
+                "Clarabel: {:?} (bounds infeasible for this wearer?)",
+                solver.solution.status
+            ),
+        });
+    }
+    let x = solver.solution.x.clone();
+    let eval = |phi: f64| -> f64 {
+        basis_row(phi, cfg.harmonics)
+            .iter()
+            .zip(&x)
+            .map(|(a, b)| a * b)
+            .sum()
+    };
+    let angles_deg: Vec<f64> = (0..cfg.grid)
+        .map(|j| eval(j as f64 / cfg.grid as f64))
+        .collect();
+    let se: f64 = p
+        .phase
+        .iter()
+        .zip(&p.angle_deg)
+        .map(|(f, y)| (eval(*f) - y).powi(2))
+        .sum();
+    Ok(RefitSolution {
+        coefficients: x,
+        angles_deg,
+        prior_weight: cfg.prior_strides / (cfg.prior_strides + p.strides as f64),
+        iterations: solver.info.iterations,
+        solve_ms,
+        fit_rms_deg: (se / p.phase.len() as f64).sqrt(),
+    })
+}
+
+/// The refit as an unsigned template for `user` (the caller signs it).
+pub fn template(
+    p: &RefitProblem,
+    sol: &RefitSolution,
+    user: &str,
+    version: u64,
+    cfg: &RefitConfig,
+) -> TrajectoryTemplate {
+    let mut provenance = BTreeMap::new();
+    provenance.insert("method".into(), serde_json::json!("clarabel QP refit"));
+    provenance.insert("strides".into(), serde_json::json!(p.strides));
+    provenance.insert("samples".into(), serde_json::json!(p.phase.len()));
+    provenance.insert("prior".into(), serde_json::json!(p.prior.id));
+    provenance.insert("prior_weight".into(), serde_json::json!(sol.prior_weight));
+    provenance.insert("fit_rms_deg".into(), serde_json::json!(sol.fit_rms_deg));
+    provenance.insert(
+        "config".into(),
+        serde_json::to_value(cfg).unwrap_or_default(),
+    );
+    let terrain: Terrain = p.prior.terrain;
+    TrajectoryTemplate {
+        id: format!("{user}-{}-{}", terrain.code().to_lowercase(), p.prior.joint),
+        version,
+        user: user.into(),
+        terrain,
+        joint: p.prior.joint.clone(),
+        angles_deg: sol.angles_deg.clone(),
+        basis: "fourier".into(),
+        coefficients: sol.coefficients.clone(),
+        bounds: p.bounds,
+        provenance,
+        key_id: String::new(),
+        signature: None,
+    }
+}
