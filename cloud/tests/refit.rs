@@ -197,7 +197,10 @@ fn a_wearers_refit_beats_the_fleet_template_on_a_session_it_never_saw() {
             exo_sim::simulate_sessions("hipexo10", 100.0, seed, subject..subject + 1, 6.0).unwrap();
         let (fleet_rmse, _) = planned_rmse(&p.prior.angles_deg, &later);
         let (refit_rmse, r) = planned_rmse(&sol.angles_deg, &later);
-        eprintln!("wearer {subject}: fleet {fleet_rmse:.2}°, refit {refit_rmse:.2}° (r = {r:.3})");
+        eprintln!(
+            "wearer {subject}: {} labelled strides, fleet {fleet_rmse:.2}°, refit {refit_rmse:.2}° (r = {r:.3})",
+            p.strides
+        );
         assert!(
             refit_rmse < 4.19,
             "refit {refit_rmse:.2}° ≥ the paper's 4.19°"
