@@ -49,6 +49,16 @@ pub enum CloudError {
     /// A dataset could not be read.
     #[error(transparent)]
     Dataset(#[from] exo_sim::SimError),
+    /// The training package raised an exception.
+    #[error("python {kind}: {message}\n{traceback}")]
+    Python {
+        /// Exception type.
+        kind: String,
+        /// Its message.
+        message: String,
+        /// The formatted traceback.
+        traceback: String,
+    },
     /// A thread could not be started or ended abnormally.
     #[error("thread {0}")]
     Thread(String),

@@ -8,6 +8,7 @@
 //! * [`import`]: recorded datasets into the store.
 //! * [`labels`]: retrospective labels (offline heel strikes, φ, φ', terrain) and their quality.
 //! * [`refit`]: per-wearer trajectory templates as a QP solved with Clarabel.
+//! * `trainer` (feature `trainer`): per-wearer fine-tuning through the embedded CPython.
 //! * [`analytics`]: built-in Polars queries and SQL over the tables.
 //! * [`doctor`]: environment checks (Zenoh, Polars, Clarabel, embedded Python).
 
@@ -22,6 +23,8 @@ pub mod labels;
 pub mod refit;
 pub mod service;
 pub mod store;
+#[cfg(feature = "trainer")]
+pub mod trainer;
 pub mod wal;
 
 pub use error::CloudError;

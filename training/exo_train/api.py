@@ -126,3 +126,50 @@ def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: fl
                                                          "budget": "finetune", "seed": 0},
                                                  "splits": {"train": ds.subjects}}, indent=2) + "\n")
     return r
+
+
+def init_checkpoint(table: pa.Table, layout: str, rate_hz: float, preset_name: str = "tiny", window: int = 100,
+                    seed: int = 0) -> bytes:
+    """An untrained model of `preset_name` whose normalisation is fitted on `table` (a starting
+    point where no base model exists yet, and the fine-tuning tests' base)."""
+    from .models import build, preset
+
+    torch.manual_seed(seed)
+    sessions = sessions_from_table(table, layout)
+    ds = D.Dataset(layout, rate_hz, sessions)
+    mean, std = D.norm_stats(ds)
+    mcfg = preset(preset_name, n_channels=len(ds.channels), window=window)
+    model = build(mcfg)
+    model.norm.set(mean, std)
+    state = {"model": model.state_dict(), "model_config": mcfg.to_dict(), "mode": "fit", "layout": layout,
+             "rate_hz": float(rate_hz), "window": window,
+             "norm": {"mean": mean.tolist(), "std": std.tolist(), "fitted_on": ["init"]}, "pretrain": None}
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    return buf.getvalue()
+
+
+def fine_tune_onnx(base_ckpt: bytes, table: pa.Table | pa.RecordBatch, layout: str, rate_hz: float,
+                   seconds: float = 30.0, holdout: float = 0.25, threads: int = 1, model_id: str = "user",
+                   version: int = 2, parent_version: int | None = None, seed: int = 0) -> dict:
+    """The cloud's fine-tuning entry point: a user's labelled samples (Arrow) in; the new
+    model's ONNX bytes, its manifest (JSON text, unsigned), its checkpoint and the metrics
+    before and after on the user's most recent held-out data out. The export is verified
+    (onnxruntime and tract against torch) as `exo-train export` does."""
+    import tempfile
+
+    from .export import export_checkpoint
+
+    if isinstance(table, pa.RecordBatch):
+        table = pa.Table.from_batches([table])
+    r = fine_tune(base_ckpt, table, layout, rate_hz, seconds, holdout, threads, seed=seed)
+    ck = torch.load(io.BytesIO(r["checkpoint"]), map_location="cpu", weights_only=False)
+    metrics = {f"after_{k}": float(v) for k, v in r["after"].items() if isinstance(v, (int, float))}
+    metrics.update({f"before_{k}": float(v) for k, v in r["before"].items() if isinstance(v, (int, float))})
+    with tempfile.TemporaryDirectory() as d:
+        man = export_checkpoint(ck, Path(d), None, model_id, version, parent_version, metrics,
+                                {"finetune": {"seconds": r["seconds"], "steps": r["steps"],
+                                              "windows_train": r["windows_train"], "holdout": holdout}})
+        onnx = (Path(d) / "model.onnx").read_bytes()
+    return {"onnx": onnx, "manifest": json.dumps(man), "checkpoint": r["checkpoint"], "before": r["before"],
+            "after": r["after"], "seconds": r["seconds"], "steps": r["steps"], "windows_train": r["windows_train"]}
