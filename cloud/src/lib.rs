@@ -9,6 +9,8 @@
 //! * [`labels`]: retrospective labels (offline heel strikes, φ, φ', terrain) and their quality.
 //! * [`refit`]: per-wearer trajectory templates as a QP solved with Clarabel.
 //! * `trainer` (feature `trainer`): per-wearer fine-tuning through the embedded CPython.
+//! * `finetune` (feature `trainer`): the continuous per-wearer fine-tuning policy.
+//! * [`rollout`]: fleet-key signing, model and template pushes, the model registry.
 //! * [`analytics`]: built-in Polars queries and SQL over the tables.
 //! * [`doctor`]: environment checks (Zenoh, Polars, Clarabel, embedded Python).
 
@@ -17,10 +19,13 @@
 pub mod analytics;
 pub mod doctor;
 mod error;
+#[cfg(feature = "trainer")]
+pub mod finetune;
 pub mod import;
 pub mod ingest;
 pub mod labels;
 pub mod refit;
+pub mod rollout;
 pub mod service;
 pub mod store;
 #[cfg(feature = "trainer")]

@@ -60,18 +60,20 @@ pub struct FineTuneResult {
     pub seconds: f64,
 }
 
+struct InitRequest {
+    samples: RecordBatch,
+    layout: String,
+    rate_hz: f64,
+    preset: String,
+    window: usize,
+}
+
 enum Job {
     FineTune(
         Box<FineTuneRequest>,
         Sender<Result<FineTuneResult, CloudError>>,
     ),
-    Init(
-        RecordBatch,
-        String,
-        f64,
-        String,
-        Sender<Result<Vec<u8>, CloudError>>,
-    ),
+    Init(Box<InitRequest>, Sender<Result<Vec<u8>, CloudError>>),
 }
 
 /// The dedicated Python thread.
@@ -189,23 +191,25 @@ impl Trainer {
             .map_err(|_| CloudError::Thread("python thread ended".into()))?
     }
 
-    /// An untrained model of `preset` with normalisation fitted on `samples` (a base where no
-    /// trained one exists).
+    /// An untrained model of `preset` over windows of `window` samples, with normalisation
+    /// fitted on `samples` (a base where no trained one exists).
     pub fn init_checkpoint(
         &self,
         samples: RecordBatch,
         layout: &str,
         rate_hz: f64,
         preset: &str,
+        window: usize,
     ) -> Result<Vec<u8>, CloudError> {
         let (tx, rx) = std::sync::mpsc::channel();
-        self.send(Job::Init(
+        let req = InitRequest {
             samples,
-            layout.into(),
+            layout: layout.into(),
             rate_hz,
-            preset.into(),
-            tx,
-        ))?;
+            preset: preset.into(),
+            window,
+        };
+        self.send(Job::Init(Box::new(req), tx))?;
         rx.recv()
             .map_err(|_| CloudError::Thread("python thread ended".into()))?
     }
@@ -235,17 +239,23 @@ fn python_loop(rx: Receiver<Job>) {
                 let r = Python::attach(|py| run_fine_tune(py, &req));
                 let _ = reply.send(r);
             }
-            Job::Init(batch, layout, rate, preset, reply) => {
+            Job::Init(req, reply) => {
                 let r = Python::attach(|py| {
                     let go = || -> PyResult<Vec<u8>> {
                         let api = py.import("exo_train.api")?;
-                        let t = batch.to_pyarrow(py)?;
+                        let t = req.samples.to_pyarrow(py)?;
                         let pa = py.import("pyarrow")?;
                         let table = pa
                             .getattr("Table")?
                             .call_method1("from_batches", (vec![t],))?;
                         api.getattr("init_checkpoint")?
-                            .call1((table, layout.as_str(), rate, preset.as_str()))?
+                            .call1((
+                                table,
+                                req.layout.as_str(),
+                                req.rate_hz,
+                                req.preset.as_str(),
+                                req.window,
+                            ))?
                             .extract()
                     };
                     go().map_err(|e| py_err(py, e))

@@ -65,7 +65,7 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
     let trainer = Trainer::start(Some(venv)).unwrap();
     let batch = wearer_batch(3.0);
     let base = trainer
-        .init_checkpoint(batch.clone(), "hipexo10", 100.0, "tiny")
+        .init_checkpoint(batch.clone(), "hipexo10", 100.0, "tiny", 100)
         .unwrap();
     let r = trainer
         .fine_tune(FineTuneRequest {
@@ -97,7 +97,7 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
 
     // Samples of another layout: the package raises; the error carries type and traceback.
     let e = trainer
-        .init_checkpoint(batch.clone(), "paper21", 100.0, "tiny")
+        .init_checkpoint(batch.clone(), "paper21", 100.0, "tiny", 100)
         .unwrap_err();
     match &e {
         CloudError::Python {
@@ -110,6 +110,6 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
     }
     // The Python thread is still serving.
     trainer
-        .init_checkpoint(batch, "hipexo10", 100.0, "tiny")
+        .init_checkpoint(batch, "hipexo10", 100.0, "tiny", 100)
         .unwrap();
 }

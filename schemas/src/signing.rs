@@ -102,3 +102,83 @@ pub fn sign_template(key: &SigningKey, t: &mut TrajectoryTemplate) -> Result<(),
 pub fn verify_template(key: &VerifyingKey, t: &TrajectoryTemplate) -> Result<(), SchemaError> {
     verify_bytes(key, &template_signing_bytes(t)?, t.signature.as_deref())
 }
+
+/// Key files of a fleet: `DIR/fleet.key` (the secret key in hex, mode 0600) and
+/// `DIR/fleet.pub` (the public key in hex, what devices pin).
+pub mod files {
+    use ed25519_dalek::SigningKey;
+    use std::io::{Error, ErrorKind, Result};
+    use std::path::Path;
+
+    /// Writes a new key pair into `dir`; refuses to overwrite an existing secret key.
+    pub fn generate(dir: &Path) -> Result<SigningKey> {
+        std::fs::create_dir_all(dir)?;
+        let sk = dir.join("fleet.key");
+        if sk.exists() {
+            return Err(Error::new(
+                ErrorKind::AlreadyExists,
+                format!("{} exists; refusing to overwrite a fleet key", sk.display()),
+            ));
+        }
+        let key = SigningKey::generate(&mut rand::rngs::OsRng);
+        write_secret(&sk, &key)?;
+        std::fs::write(
+            dir.join("fleet.pub"),
+            hex::encode(key.verifying_key().as_bytes()) + "\n",
+        )?;
+        Ok(key)
+    }
+
+    fn write_secret(path: &Path, key: &SigningKey) -> Result<()> {
+        use std::io::Write;
+        let mut opts = std::fs::OpenOptions::new();
+        opts.write(true).create_new(true);
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::OpenOptionsExt;
+            opts.mode(0o600);
+        }
+        let mut f = opts.open(path)?;
+        f.write_all((hex::encode(key.to_bytes()) + "\n").as_bytes())?;
+        f.sync_all()
+    }
+
+    /// Reads a secret key file (hex), refusing one that others can read.
+    pub fn read(path: &Path) -> Result<SigningKey> {
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = std::fs::metadata(path)?.permissions().mode();
+            if mode & 0o077 != 0 {
+                return Err(Error::new(
+                    ErrorKind::PermissionDenied,
+                    format!(
+                        "{} is readable by others (mode {:o}); chmod 600 it",
+                        path.display(),
+                        mode & 0o777
+                    ),
+                ));
+            }
+        }
+        let text = std::fs::read_to_string(path)?;
+        let bytes = hex::decode(text.trim())
+            .map_err(|e| Error::new(ErrorKind::InvalidData, format!("{}: {e}", path.display())))?;
+        let arr: [u8; 32] = bytes.as_slice().try_into().map_err(|_| {
+            Error::new(
+                ErrorKind::InvalidData,
+                format!("{}: not a 32-byte key", path.display()),
+            )
+        })?;
+        Ok(SigningKey::from_bytes(&arr))
+    }
+
+    /// Rotates the fleet key: the current pair is kept as `fleet-<key id>.key`/`.pub`
+    /// (retired: to verify what it signed), a new pair takes its place. Returns (old id, new key).
+    pub fn rotate(dir: &Path) -> Result<(String, SigningKey)> {
+        let old = read(&dir.join("fleet.key"))?;
+        let id = super::key_id(&old.verifying_key());
+        std::fs::rename(dir.join("fleet.key"), dir.join(format!("fleet-{id}.key")))?;
+        std::fs::rename(dir.join("fleet.pub"), dir.join(format!("fleet-{id}.pub")))?;
+        Ok((id, generate(dir)?))
+    }
+}

@@ -160,3 +160,141 @@ fn agents_stream_into_the_cloud_exactly_once_across_a_cloud_restart() {
     let ov = t.builtin("fleet-overview", &Default::default()).unwrap();
     assert_eq!(ov.height(), 2, "{ov}");
 }
+
+/// The whole per-wearer loop on loopback: an agent streams into the cloud; the cloud labels
+/// the stored walking, fine-tunes a model for that wearer through the embedded Python, decides
+/// by its policy, signs it with the fleet key and pushes it; the agent verifies, canaries and
+/// hot-swaps it while it keeps estimating.
+#[test]
+fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
+    use exo_cloud::finetune::{run_policy, BaseModel, Policy};
+    use exo_schemas::messages::JsonMessage;
+    use exo_schemas::{signing, ModelManifest};
+    let venv = std::env::var_os("EXO_VENV")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv"));
+    if !venv.join("bin/python").exists() {
+        eprintln!(
+            "SKIPPED: no training venv at {} (run `make venv`)",
+            venv.display()
+        );
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let key = signing::files::generate(&dir.path().join("keys")).unwrap();
+    // The device's startup model: the committed fixture, signed by the fleet key as v1.
+    let fixture =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../edge/tests/fixtures/tiny-hipexo10");
+    let model_dir = dir.path().join("model-v1");
+    std::fs::create_dir_all(&model_dir).unwrap();
+    let mut man =
+        ModelManifest::decode(&std::fs::read(fixture.join("manifest.json")).unwrap()).unwrap();
+    man.version = 1;
+    signing::sign_manifest(&key, &mut man).unwrap();
+    std::fs::write(model_dir.join("manifest.json"), man.encode().unwrap()).unwrap();
+    std::fs::copy(fixture.join("model.onnx"), model_dir.join("model.onnx")).unwrap();
+
+    let port = free_port();
+    let svc = cloud(port, &store);
+    let mut cfg = agent("exo-c", 2, port, &dir.path().join("spool"), 100_000.0);
+    cfg.speed = 4.0;
+    cfg.model = Some(model_dir);
+    cfg.require_signed_model = true;
+    cfg.fleet_public_key = Some(hex::encode(key.verifying_key().as_bytes()));
+    // Both models here are seconds-of-training models: loose output checks, and a canary that
+    // checks finiteness and validity but not agreement between two poor models.
+    cfg.core.checks.pair_norm = (0.05, 5.0);
+    cfg.core.checks.stride_s = (0.2, 50.0);
+    cfg.core.checks.standing_rate_hz = 0.0;
+    cfg.canary.max_disagreement_pct = 100.0;
+    cfg.canary.max_invalid_fraction = 0.5;
+    cfg.canary.seconds = 5.0;
+    cfg.canary.min_windows = 10;
+    cfg.canary.rollback_invalid = 1_000_000;
+    let agent = Agent::start(cfg).unwrap();
+    std::thread::sleep(Duration::from_secs(25)); // 100 s of walking at 4×
+                                                 // Label what is stored (the writer lock: the service pauses; the agent spools meanwhile).
+    svc.stop().unwrap();
+    let st = exo_cloud::store::Store::open_existing(&store).unwrap();
+    let cal =
+        exo_cloud::labels::Calibration::from_simulation("hipexo10", 100.0, 5, 4, 3.0).unwrap();
+    exo_cloud::labels::label_store(&st, |_, _| Ok(cal.clone()), false, |_, _, _| {}).unwrap();
+    let svc = cloud(port, &store);
+
+    let trainer = exo_cloud::trainer::Trainer::start(Some(venv)).unwrap();
+    let data = exo_cloud::finetune::wearer_data(&st, "clinic", "exo-c").unwrap();
+    assert!(data.strides >= 50, "{} labelled strides", data.strides);
+    // No trained checkpoint is committed for the fixture: the base is a fresh tiny model whose
+    // normalisation is fitted on the fleet's data (this wearer's, here), standing in as v1.
+    let base = BaseModel {
+        checkpoint: trainer
+            .init_checkpoint(data.batch.clone(), "hipexo10", 100.0, "tiny", man.window)
+            .unwrap(),
+        version: 1,
+    };
+    let policy = Policy {
+        min_new_strides: 20,
+        min_improvement_pct: 1.0,
+        seconds: 8.0,
+        ..Default::default()
+    };
+    let push = {
+        let mut c = zenoh::Config::default();
+        c.insert_json5("mode", r#""peer""#).unwrap();
+        c.insert_json5("scouting/multicast/enabled", "false")
+            .unwrap();
+        c.insert_json5("connect/endpoints", &format!(r#"["tcp/127.0.0.1:{port}"]"#))
+            .unwrap();
+        zenoh::Wait::wait(zenoh::open(c)).unwrap()
+    };
+    std::thread::sleep(Duration::from_secs(1));
+    let rec = run_policy(
+        &st,
+        &trainer,
+        &key,
+        Some(&push),
+        "clinic",
+        "exo-c",
+        &base,
+        &policy,
+    )
+    .unwrap()
+    .expect("enough strides");
+    assert_eq!(rec.decision, "deployed", "{rec:?}");
+    assert_eq!(rec.version, 2);
+    // The device takes it.
+    let t0 = std::time::Instant::now();
+    loop {
+        let s = agent.status();
+        if s.as_ref().is_some_and(|s| s.model_version == 2) {
+            let u = s.unwrap().last_update.unwrap();
+            assert!(u.accepted && u.version == 2, "{u:?}");
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(90),
+            "the agent did not swap to v2: {:?}",
+            s.map(|s| s.last_update)
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let report = agent.stop().unwrap();
+    assert_eq!(report.rt.counters.model_errors, 0);
+    assert!(
+        report.rt.counters.model_ticks > 1000,
+        "{:?}",
+        report.rt.counters
+    );
+    svc.stop().unwrap();
+    // The registry has the attempt; the `models` table answers SQL.
+    let t = Tables::open(&store).unwrap();
+    let m = t
+        .sql("SELECT device, version, decision FROM models WHERE deployed")
+        .unwrap();
+    assert_eq!(m.height(), 1, "{m}");
+    assert!(exo_cloud::rollout::Registry::of(&st)
+        .model_dir("clinic", "exo-c", 2)
+        .join("model.onnx")
+        .exists());
+}

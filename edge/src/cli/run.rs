@@ -110,36 +110,17 @@ pub fn run(config: Option<&Path>, o: RunOverrides, report: Option<&Path>) -> Res
 }
 
 fn read_signing_key(path: &Path) -> Result<SigningKey> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let bytes = hex::decode(text.trim()).with_context(|| format!("{}: not hex", path.display()))?;
-    let arr: [u8; 32] = bytes
-        .as_slice()
-        .try_into()
-        .map_err(|_| anyhow::anyhow!("{}: not a 32-byte key", path.display()))?;
-    Ok(SigningKey::from_bytes(&arr))
+    signing::files::read(path).with_context(|| format!("fleet key {}", path.display()))
 }
 
 /// Writes a new fleet key pair: `DIR/fleet.key` (secret, mode 0600) and `DIR/fleet.pub`.
 pub fn keygen(dir: &Path) -> Result<()> {
-    std::fs::create_dir_all(dir)?;
-    let key = SigningKey::generate(&mut rand::rngs::OsRng);
-    let sk = dir.join("fleet.key");
-    if sk.exists() {
-        bail!("{} exists; refusing to overwrite a fleet key", sk.display());
-    }
-    std::fs::write(&sk, hex::encode(key.to_bytes()) + "\n")?;
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(&sk, std::fs::Permissions::from_mode(0o600))?;
-    }
-    let pk = hex::encode(key.verifying_key().as_bytes());
-    std::fs::write(dir.join("fleet.pub"), pk.clone() + "\n")?;
+    let key = signing::files::generate(dir)?;
     println!(
-        "fleet key {} written to {} (public key {pk})",
+        "fleet key {} written to {} (public key {})",
         signing::key_id(&key.verifying_key()),
-        dir.display()
+        dir.display(),
+        hex::encode(key.verifying_key().as_bytes())
     );
     Ok(())
 }

@@ -1,0 +1,306 @@
+//! Signed rollout and the model registry.
+//!
+//! The cloud signs every model manifest and template with the fleet key
+//! ([`exo_schemas::signing::files`]: `fleet.key`, mode 0600; `fleet.pub` is what devices pin)
+//! and puts it on the device's `model` / `template` key. Every attempt is recorded in the
+//! registry, deployed or not, with the reason:
+//!
+//! ```text
+//! STORE/models/<fleet>/<device>/v<version>/{model.onnx, manifest.json, checkpoint.pt}
+//! STORE/state/registry.jsonl           one JSON record per attempt (append, fsync)
+//! STORE/tables/models/models.parquet   the same as a table (SQL `models`)
+//! STORE/state/templates.jsonl          one record per template pushed
+//! STORE/tables/templates/templates.parquet
+//! ```
+
+use crate::store::{now_ms, write_parquet, Store};
+use crate::CloudError;
+use arrow::array::{ArrayRef, BooleanArray, RecordBatch, StringArray, UInt64Array};
+use arrow::datatypes::{DataType, Field, Schema};
+use ed25519_dalek::SigningKey;
+use exo_schemas::keys::{device_key, Stream};
+use exo_schemas::messages::JsonMessage;
+use exo_schemas::{signing, ModelManifest, ModelUpdate, TrajectoryTemplate};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use zenoh::Wait;
+
+/// One registry record: a model the cloud made for a device, and what became of it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelRecord {
+    /// When, Unix ms.
+    pub t_ms: u64,
+    /// Fleet id.
+    pub fleet: String,
+    /// Device id.
+    pub device: String,
+    /// Model id.
+    pub model_id: String,
+    /// Version.
+    pub version: u64,
+    /// Version it was trained from.
+    pub parent_version: Option<u64>,
+    /// sha256 of the ONNX file.
+    pub sha256: String,
+    /// `deployed`, `rejected` (the policy) or `failed` (training or export).
+    pub decision: String,
+    /// Why.
+    pub reason: String,
+    /// Metrics before and after, training data, …
+    pub details: serde_json::Value,
+}
+
+/// A template pushed to a device.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TemplateRecord {
+    /// When, Unix ms.
+    pub t_ms: u64,
+    /// Fleet id.
+    pub fleet: String,
+    /// Device id.
+    pub device: String,
+    /// Template id.
+    pub id: String,
+    /// Version.
+    pub version: u64,
+    /// Terrain code.
+    pub terrain: String,
+    /// Joint.
+    pub joint: String,
+    /// Provenance (strides, prior weight, fit RMS, …).
+    pub provenance: serde_json::Value,
+}
+
+/// The registry of a store.
+pub struct Registry {
+    root: PathBuf,
+    tables: PathBuf,
+}
+
+fn append_jsonl(path: &Path, value: &impl Serialize) -> Result<(), CloudError> {
+    let dir = path.parent().expect("a file path");
+    std::fs::create_dir_all(dir).map_err(CloudError::io(dir))?;
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(CloudError::io(path))?;
+    let line = serde_json::to_string(value).map_err(|e| CloudError::format(path, e))? + "\n";
+    f.write_all(line.as_bytes()).map_err(CloudError::io(path))?;
+    f.sync_data().map_err(CloudError::io(path))
+}
+
+fn read_jsonl<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Vec<T>, CloudError> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(vec![]),
+        Err(e) => return Err(CloudError::io(path)(e)),
+    };
+    // A torn last line (a crash mid-append) is skipped; every complete record is kept.
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect())
+}
+
+impl Registry {
+    /// The registry of `store`.
+    pub fn of(store: &Store) -> Registry {
+        Registry {
+            root: store.root().to_path_buf(),
+            tables: store.tables_dir(),
+        }
+    }
+
+    /// Every model record, oldest first.
+    pub fn models(&self) -> Result<Vec<ModelRecord>, CloudError> {
+        read_jsonl(&self.root.join("state").join("registry.jsonl"))
+    }
+
+    /// The model deployed last to a device (its files and record).
+    pub fn deployed(&self, fleet: &str, device: &str) -> Result<Option<ModelRecord>, CloudError> {
+        Ok(self
+            .models()?
+            .into_iter()
+            .rev()
+            .find(|r| r.fleet == fleet && r.device == device && r.decision == "deployed"))
+    }
+
+    /// The highest version ever made for a device (deployed or not).
+    pub fn last_version(&self, fleet: &str, device: &str) -> Result<u64, CloudError> {
+        Ok(self
+            .models()?
+            .iter()
+            .filter(|r| r.fleet == fleet && r.device == device)
+            .map(|r| r.version)
+            .max()
+            .unwrap_or(0))
+    }
+
+    /// Folder of a device's model version.
+    pub fn model_dir(&self, fleet: &str, device: &str, version: u64) -> PathBuf {
+        self.root
+            .join("models")
+            .join(fleet)
+            .join(device)
+            .join(format!("v{version}"))
+    }
+
+    /// Keeps a model's files (ONNX, manifest, checkpoint) under `models/`.
+    pub fn keep_files(
+        &self,
+        fleet: &str,
+        device: &str,
+        manifest: &ModelManifest,
+        onnx: &[u8],
+        checkpoint: Option<&[u8]>,
+    ) -> Result<PathBuf, CloudError> {
+        let dir = self.model_dir(fleet, device, manifest.version);
+        crate::store::write_atomic(&dir.join("model.onnx"), onnx)?;
+        crate::store::write_atomic(&dir.join("manifest.json"), &manifest.encode()?)?;
+        if let Some(c) = checkpoint {
+            crate::store::write_atomic(&dir.join("checkpoint.pt"), c)?;
+        }
+        Ok(dir)
+    }
+
+    /// Appends a model record and refreshes the `models` table.
+    pub fn record(&self, r: &ModelRecord) -> Result<(), CloudError> {
+        append_jsonl(&self.root.join("state").join("registry.jsonl"), r)?;
+        let all = self.models()?;
+        let s = |f: fn(&ModelRecord) -> String| -> ArrayRef {
+            Arc::new(StringArray::from_iter_values(all.iter().map(f)))
+        };
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("t_ms", DataType::UInt64, false),
+            Field::new("fleet", DataType::Utf8, false),
+            Field::new("device", DataType::Utf8, false),
+            Field::new("model_id", DataType::Utf8, false),
+            Field::new("version", DataType::UInt64, false),
+            Field::new("parent_version", DataType::UInt64, true),
+            Field::new("sha256", DataType::Utf8, false),
+            Field::new("decision", DataType::Utf8, false),
+            Field::new("deployed", DataType::Boolean, false),
+            Field::new("reason", DataType::Utf8, false),
+            Field::new("details", DataType::Utf8, false),
+        ]));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(UInt64Array::from_iter_values(all.iter().map(|r| r.t_ms))),
+            s(|r| r.fleet.clone()),
+            s(|r| r.device.clone()),
+            s(|r| r.model_id.clone()),
+            Arc::new(UInt64Array::from_iter_values(all.iter().map(|r| r.version))),
+            Arc::new(UInt64Array::from_iter(all.iter().map(|r| r.parent_version))),
+            s(|r| r.sha256.clone()),
+            s(|r| r.decision.clone()),
+            Arc::new(BooleanArray::from_iter(
+                all.iter().map(|r| Some(r.decision == "deployed")),
+            )),
+            s(|r| r.reason.clone()),
+            s(|r| r.details.to_string()),
+        ];
+        let batch = RecordBatch::try_new(schema, cols)
+            .map_err(|e| CloudError::format(Path::new("models"), e))?;
+        write_parquet(&self.tables.join("models").join("models.parquet"), &batch)
+    }
+
+    /// Every template record, oldest first.
+    pub fn templates(&self) -> Result<Vec<TemplateRecord>, CloudError> {
+        read_jsonl(&self.root.join("state").join("templates.jsonl"))
+    }
+
+    /// Appends a template record and refreshes the `templates` table.
+    pub fn record_template(&self, r: &TemplateRecord) -> Result<(), CloudError> {
+        append_jsonl(&self.root.join("state").join("templates.jsonl"), r)?;
+        let all = self.templates()?;
+        let s = |f: fn(&TemplateRecord) -> String| -> ArrayRef {
+            Arc::new(StringArray::from_iter_values(all.iter().map(f)))
+        };
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("t_ms", DataType::UInt64, false),
+            Field::new("fleet", DataType::Utf8, false),
+            Field::new("device", DataType::Utf8, false),
+            Field::new("id", DataType::Utf8, false),
+            Field::new("version", DataType::UInt64, false),
+            Field::new("terrain", DataType::Utf8, false),
+            Field::new("joint", DataType::Utf8, false),
+            Field::new("provenance", DataType::Utf8, false),
+        ]));
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(UInt64Array::from_iter_values(all.iter().map(|r| r.t_ms))),
+            s(|r| r.fleet.clone()),
+            s(|r| r.device.clone()),
+            s(|r| r.id.clone()),
+            Arc::new(UInt64Array::from_iter_values(all.iter().map(|r| r.version))),
+            s(|r| r.terrain.clone()),
+            s(|r| r.joint.clone()),
+            s(|r| r.provenance.to_string()),
+        ];
+        let batch = RecordBatch::try_new(schema, cols)
+            .map_err(|e| CloudError::format(Path::new("templates"), e))?;
+        write_parquet(
+            &self.tables.join("templates").join("templates.parquet"),
+            &batch,
+        )
+    }
+}
+
+/// Signs `manifest` and puts the `ModelUpdate` on the device's model key.
+pub fn push_model(
+    session: &zenoh::Session,
+    key: &SigningKey,
+    fleet: &str,
+    device: &str,
+    manifest: &mut ModelManifest,
+    onnx: Vec<u8>,
+) -> Result<(), CloudError> {
+    if signing::sha256_hex(&onnx) != manifest.onnx_sha256 {
+        return Err(CloudError::Config {
+            field: "model".into(),
+            reason: "the ONNX bytes do not match the manifest's sha256".into(),
+        });
+    }
+    signing::sign_manifest(key, manifest)?;
+    let frame = ModelUpdate {
+        manifest: manifest.clone(),
+        onnx,
+    }
+    .encode()?;
+    let k = device_key(fleet, device, Stream::Model)?;
+    session
+        .put(k, frame)
+        .wait()
+        .map_err(|e| CloudError::Zenoh(e.to_string()))
+}
+
+/// Signs `template` and puts it on the device's template key.
+pub fn push_template(
+    session: &zenoh::Session,
+    key: &SigningKey,
+    fleet: &str,
+    device: &str,
+    template: &mut TrajectoryTemplate,
+) -> Result<(), CloudError> {
+    signing::sign_template(key, template)?;
+    let k = device_key(fleet, device, Stream::Template)?;
+    session
+        .put(k, template.encode()?)
+        .wait()
+        .map_err(|e| CloudError::Zenoh(e.to_string()))
+}
+
+/// A template record of `t` pushed to `device` now.
+pub fn template_record(fleet: &str, device: &str, t: &TrajectoryTemplate) -> TemplateRecord {
+    TemplateRecord {
+        t_ms: now_ms(),
+        fleet: fleet.into(),
+        device: device.into(),
+        id: t.id.clone(),
+        version: t.version,
+        terrain: t.terrain.code().into(),
+        joint: t.joint.clone(),
+        provenance: serde_json::to_value(&t.provenance).unwrap_or_default(),
+    }
+}
