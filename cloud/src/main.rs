@@ -85,6 +85,16 @@ enum Cmd {
         #[command(subcommand)]
         cmd: LabelsCmd,
     },
+    /// The fleet signing key: `fleet.key` (mode 0600) and `fleet.pub` (what devices pin).
+    Keys {
+        #[command(subcommand)]
+        cmd: KeysCmd,
+    },
+    /// Benchmarks (not tests): timings on this machine, as JSON.
+    Bench {
+        #[command(subcommand)]
+        cmd: BenchCmd,
+    },
     /// Check the environment: Zenoh on loopback, Polars, Clarabel, embedded Python + torch.
     Doctor {
         /// The venv with the training package (default: $EXO_VENV, else ./.venv).
@@ -93,6 +103,38 @@ enum Cmd {
         /// Print JSON.
         #[arg(long)]
         json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum KeysCmd {
+    /// Generate a new fleet key pair in DIR.
+    Gen {
+        /// Folder for fleet.key and fleet.pub.
+        #[arg(long)]
+        dir: PathBuf,
+    },
+    /// Retire the current key (kept as fleet-<id>.key/.pub) and generate a new one.
+    Rotate {
+        /// The key folder.
+        #[arg(long)]
+        dir: PathBuf,
+    },
+    /// Print the key id and public key.
+    Show {
+        /// The key folder.
+        #[arg(long)]
+        dir: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Template refit: Clarabel solve time per template over simulated wearers.
+    Refit {
+        /// Templates to fit.
+        #[arg(long, default_value_t = 50)]
+        n: usize,
     },
 }
 
@@ -244,6 +286,10 @@ fn main() -> Result<()> {
             Ok(())
         }
         Cmd::Labels { cmd } => labels(cmd),
+        Cmd::Keys { cmd } => keys(cmd),
+        Cmd::Bench {
+            cmd: BenchCmd::Refit { n },
+        } => bench_refit(n),
         Cmd::Doctor { venv, json } => {
             let venv = venv
                 .or_else(|| std::env::var_os("EXO_VENV").map(PathBuf::from))
@@ -272,6 +318,89 @@ fn main() -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn keys(cmd: KeysCmd) -> Result<()> {
+    use exo_schemas::signing::{self, files};
+    let show = |k: &ed25519_dalek::SigningKey, dir: &std::path::Path| {
+        println!(
+            "fleet key {} in {} (public key {})",
+            signing::key_id(&k.verifying_key()),
+            dir.display(),
+            hex::encode(k.verifying_key().as_bytes())
+        );
+    };
+    match cmd {
+        KeysCmd::Gen { dir } => {
+            let k = files::generate(&dir).with_context(|| format!("keys in {}", dir.display()))?;
+            show(&k, &dir);
+        }
+        KeysCmd::Rotate { dir } => {
+            let (old, k) =
+                files::rotate(&dir).with_context(|| format!("keys in {}", dir.display()))?;
+            println!("retired key {old} (kept as fleet-{old}.key/.pub)");
+            show(&k, &dir);
+        }
+        KeysCmd::Show { dir } => {
+            let k = files::read(&dir.join("fleet.key"))
+                .with_context(|| format!("keys in {}", dir.display()))?;
+            show(&k, &dir);
+        }
+    }
+    Ok(())
+}
+
+fn bench_refit(n: usize) -> Result<()> {
+    use exo_cloud::refit::{solve, RefitConfig, RefitProblem};
+    use exo_schemas::Terrain;
+    let fleet = exo_sim::simulate_sessions("hipexo10", 100.0, 9000, 20..26, 4.0)?;
+    let prior = exo_sim::templates::templates_from_recordings(&fleet, 0, false, "hip_l", "fleet")
+        .remove(&Terrain::LW)
+        .context("no level-walking fleet template")?;
+    let users = exo_sim::simulate_sessions("hipexo10", 100.0, 31, 0..n.clamp(1, 10), 2.0)?;
+    let cfg = RefitConfig::default();
+    let mut ms = Vec::new();
+    for k in 0..n {
+        let r = &users[k % users.len()];
+        let l = &r.labels;
+        let (mut phase, mut angle_deg, mut strides) = (vec![], vec![], 0);
+        for i in 0..r.len() {
+            if l.terrain[i] == Terrain::LW && !l.transition[i] && l.phase_rate[i] > 0.0 {
+                phase.push(l.phase[i] as f64);
+                angle_deg.push((r.channels[0][i] as f64).to_degrees());
+                strides += usize::from(l.heel_strike[i]);
+            }
+        }
+        let p = RefitProblem {
+            phase,
+            angle_deg,
+            strides,
+            prior: prior.clone(),
+            bounds: exo_schemas::messages::TemplateBounds {
+                min_deg: -60.0,
+                max_deg: 60.0,
+                max_vel_deg_s: 400.0,
+                nominal_stride_s: 1.15,
+            },
+        };
+        let t0 = std::time::Instant::now();
+        let s = solve(&p, &cfg)?;
+        ms.push((t0.elapsed().as_secs_f64() * 1e3, s.solve_ms, p.phase.len()));
+    }
+    let mut total: Vec<f64> = ms.iter().map(|m| m.0).collect();
+    let mut solver: Vec<f64> = ms.iter().map(|m| m.1).collect();
+    let pct = |v: &mut Vec<f64>, p: f64| exo_sim::metrics::percentile(v, p);
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "templates": n,
+            "samples_per_template_median": ms[ms.len() / 2].2,
+            "harmonics": cfg.harmonics, "grid": cfg.grid, "constraints": 4 * cfg.grid,
+            "per_template_ms": {"p50": pct(&mut total, 50.0), "p99": pct(&mut total, 99.0), "max": pct(&mut total, 100.0)},
+            "clarabel_solve_ms": {"p50": pct(&mut solver, 50.0), "p99": pct(&mut solver, 99.0)},
+        }))?
+    );
+    Ok(())
 }
 
 fn labels(cmd: LabelsCmd) -> Result<()> {

@@ -98,14 +98,21 @@ pub struct RefitSolution {
 }
 
 fn basis_row(phi: f64, k: usize) -> Vec<f64> {
-    let mut r = Vec::with_capacity(2 * k + 1);
-    r.push(1.0);
-    for h in 1..=k {
-        let w = TAU * h as f64 * phi;
-        r.push(w.cos());
-        r.push(w.sin());
-    }
+    let mut r = vec![0.0; 2 * k + 1];
+    fill_basis(phi, &mut r);
     r
+}
+
+/// [1, cos 2πφ, sin 2πφ, cos 4πφ, …] into `r` (harmonics by the angle-addition recurrence).
+fn fill_basis(phi: f64, r: &mut [f64]) {
+    r[0] = 1.0;
+    let (s1, c1) = (TAU * phi).sin_cos();
+    let (mut c, mut s) = (1.0, 0.0);
+    for h in 0..(r.len() - 1) / 2 {
+        (c, s) = (c * c1 - s * s1, s * c1 + c * s1);
+        r[2 * h + 1] = c;
+        r[2 * h + 2] = s;
+    }
 }
 
 /// Builds the QP of `p`.
@@ -133,13 +140,21 @@ pub fn build_qp(p: &RefitProblem, cfg: &RefitConfig) -> Result<Qp, CloudError> {
     let w = cfg.prior_strides / (cfg.prior_strides + p.strides as f64);
     let mut pm = vec![vec![0.0; nv]; nv];
     let mut q = vec![0.0; nv];
+    let mut r = vec![0.0; nv];
     for (phi, y) in p.phase.iter().zip(&p.angle_deg) {
-        let r = basis_row(*phi, cfg.harmonics);
+        fill_basis(*phi, &mut r);
         for i in 0..nv {
             q[i] -= 2.0 * r[i] * y / n;
-            for j in 0..nv {
-                pm[i][j] += 2.0 * r[i] * r[j] / n;
+            let ri = 2.0 * r[i] / n;
+            for j in i..nv {
+                pm[i][j] += ri * r[j];
             }
+        }
+    }
+    let upper = pm.clone();
+    for (i, row) in pm.iter_mut().enumerate() {
+        for (j, v) in row.iter_mut().enumerate().take(i) {
+            *v = upper[j][i];
         }
     }
     let grid_rows: Vec<Vec<f64>> = (0..g)
@@ -210,9 +225,9 @@ pub fn solve(p: &RefitProblem, cfg: &RefitConfig) -> Result<RefitSolution, Cloud
     let t0 = std::time::Instant::now();
     let settings = DefaultSettingsBuilder::default()
         .verbose(false)
-        .tol_gap_abs(1e-10)
-        .tol_gap_rel(1e-10)
-        .tol_feas(1e-10)
+        .tol_gap_abs(1e-9)
+        .tol_gap_rel(1e-9)
+        .tol_feas(1e-9)
         .build()
         .map_err(|e| CloudError::Config {
             field: "refit solver".into(),
