@@ -12,11 +12,13 @@
 //! * `finetune` (feature `trainer`): the continuous per-wearer fine-tuning policy.
 //! * [`rollout`]: fleet-key signing, model and template pushes, the model registry.
 //! * [`analytics`]: built-in Polars queries and SQL over the tables.
+//! * [`bench`]: the ingest benchmark against plain Zenoh.
 //! * [`doctor`]: environment checks (Zenoh, Polars, Clarabel, embedded Python).
 
 #![warn(missing_docs)]
 
 pub mod analytics;
+pub mod bench;
 pub mod doctor;
 mod error;
 #[cfg(feature = "trainer")]

@@ -130,6 +130,18 @@ enum KeysCmd {
 
 #[derive(Subcommand)]
 enum BenchCmd {
+    /// Ingest: simulated paper21 devices at 100 Hz into the service, against plain Zenoh.
+    Ingest {
+        /// Device counts to try, in order.
+        #[arg(long, value_delimiter = ',', default_values_t = [250usize, 500, 1000, 2000])]
+        devices: Vec<usize>,
+        /// Seconds per trial.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Folder for the trial stores (deleted and recreated).
+        #[arg(long, default_value = "runs/bench-ingest")]
+        store: PathBuf,
+    },
     /// Template refit: Clarabel solve time per template over simulated wearers.
     Refit {
         /// Templates to fit.
@@ -290,6 +302,18 @@ fn main() -> Result<()> {
         Cmd::Bench {
             cmd: BenchCmd::Refit { n },
         } => bench_refit(n),
+        Cmd::Bench {
+            cmd:
+                BenchCmd::Ingest {
+                    devices,
+                    seconds,
+                    store,
+                },
+        } => {
+            let r = exo_cloud::bench::run(&devices, seconds, &store)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+            Ok(())
+        }
         Cmd::Doctor { venv, json } => {
             let venv = venv
                 .or_else(|| std::env::var_os("EXO_VENV").map(PathBuf::from))
