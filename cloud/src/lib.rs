@@ -13,6 +13,7 @@
 //! * [`rollout`]: fleet-key signing, model and template pushes, the model registry.
 //! * [`analytics`]: built-in Polars queries and SQL over the tables.
 //! * [`bench`]: the ingest benchmark against plain Zenoh.
+//! * [`wearer`]: a wearer's labelled samples from the store.
 //! * [`doctor`]: environment checks (Zenoh, Polars, Clarabel, embedded Python).
 
 #![warn(missing_docs)]
@@ -33,5 +34,6 @@ pub mod store;
 #[cfg(feature = "trainer")]
 pub mod trainer;
 pub mod wal;
+pub mod wearer;
 
 pub use error::CloudError;

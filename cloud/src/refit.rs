@@ -318,3 +318,87 @@ pub fn template(
         signature: None,
     }
 }
+
+/// A column of a wearer's batch as f64.
+fn column(data: &crate::wearer::WearerData, name: &str) -> Result<Vec<f64>, CloudError> {
+    use arrow::array::{Array, Float32Array};
+    let c = data
+        .batch
+        .column_by_name(name)
+        .ok_or_else(|| CloudError::query("refit", format!("no column `{name}`")))?;
+    let a = c
+        .as_any()
+        .downcast_ref::<Float32Array>()
+        .ok_or_else(|| CloudError::query("refit", format!("`{name}` is not f32")))?;
+    Ok((0..a.len()).map(|i| a.value(i) as f64).collect())
+}
+
+/// Stable walking samples of one terrain: (phase, joint angle in degrees, strides), for the
+/// joint angle `channel` (rad) against the reference leg's phase or, with `other_leg`, the
+/// other leg's.
+pub fn wearer_samples(
+    data: &crate::wearer::WearerData,
+    channel: &str,
+    other_leg: bool,
+    terrain: Terrain,
+) -> Result<(Vec<f64>, Vec<f64>, usize), CloudError> {
+    use arrow::array::{Array, BooleanArray, StringArray};
+    let phase = column(data, if other_leg { "phase_other" } else { "phase" })?;
+    let rate = column(data, "phase_rate")?;
+    let angle = column(data, channel)?;
+    let b = &data.batch;
+    let ter = b
+        .column_by_name("terrain")
+        .and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned())
+        .ok_or_else(|| CloudError::query("refit", "no terrain column"))?;
+    let tr = b
+        .column_by_name("transition")
+        .and_then(|c| c.as_any().downcast_ref::<BooleanArray>().cloned())
+        .ok_or_else(|| CloudError::query("refit", "no transition column"))?;
+    let (mut p, mut a) = (Vec::new(), Vec::new());
+    let mut wraps = 0;
+    let mut last = f64::NAN;
+    for i in 0..b.num_rows() {
+        if ter.value(i) != terrain.code() || tr.value(i) || rate[i] <= 0.0 {
+            continue;
+        }
+        if !(phase[i].is_finite() && angle[i].is_finite()) {
+            continue;
+        }
+        if phase[i] < last - 0.5 {
+            wraps += 1;
+        }
+        last = phase[i];
+        p.push(phase[i]);
+        a.push(angle[i].to_degrees());
+    }
+    Ok((p, a, wraps))
+}
+
+/// The fleet-average templates of a joint per terrain from every wearer's labelled walking
+/// (the phase-binned mean, Fourier smoothed, as the edge's own builder).
+pub fn fleet_templates(
+    wearers: &[crate::wearer::WearerData],
+    channel: &str,
+    other_leg: bool,
+    joint: &str,
+) -> Result<BTreeMap<Terrain, TrajectoryTemplate>, CloudError> {
+    use exo_sim::templates::{template_from_grid, PhaseBins};
+    let mut out = BTreeMap::new();
+    for t in Terrain::ALL.into_iter().filter(|t| *t != Terrain::ST) {
+        let mut bins = PhaseBins::default();
+        for w in wearers {
+            let (p, a, _) = wearer_samples(w, channel, other_leg, t)?;
+            for (x, y) in p.iter().zip(&a) {
+                bins.add(*x, *y);
+            }
+        }
+        if let Some(means) = bins.means() {
+            out.insert(
+                t,
+                template_from_grid(&means, t, joint, "fleet", bins.count()),
+            );
+        }
+    }
+    Ok(out)
+}

@@ -223,7 +223,7 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
     let svc = cloud(port, &store);
 
     let trainer = exo_cloud::trainer::Trainer::start(Some(venv)).unwrap();
-    let data = exo_cloud::finetune::wearer_data(&st, "clinic", "exo-c").unwrap();
+    let data = exo_cloud::wearer::wearer_data(&st, "clinic", "exo-c").unwrap();
     assert!(data.strides >= 50, "{} labelled strides", data.strides);
     // No trained checkpoint is committed for the fixture: the base is a fresh tiny model whose
     // normalisation is fitted on the fleet's data (this wearer's, here), standing in as v1.
@@ -276,6 +276,54 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
             t0.elapsed() < Duration::from_secs(90),
             "the agent did not swap to v2: {:?}",
             s.map(|s| s.last_update)
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    // The wearer's level-walking hip template, refit on their stored strides with the fleet
+    // template (every wearer in the store: this one here) as the prior, signed and pushed.
+    let data = exo_cloud::wearer::wearer_data(&st, "clinic", "exo-c").unwrap();
+    let fleet = exo_cloud::refit::fleet_templates(
+        std::slice::from_ref(&data),
+        "hip_l_pos_rad",
+        false,
+        "hip_l",
+    )
+    .unwrap();
+    let prior = fleet[&exo_schemas::Terrain::LW].clone();
+    let (phase, angle_deg, strides) =
+        exo_cloud::refit::wearer_samples(&data, "hip_l_pos_rad", false, exo_schemas::Terrain::LW)
+            .unwrap();
+    let problem = exo_cloud::refit::RefitProblem {
+        phase,
+        angle_deg,
+        strides,
+        prior,
+        bounds: exo_schemas::messages::TemplateBounds {
+            min_deg: -60.0,
+            max_deg: 100.0,
+            max_vel_deg_s: 400.0,
+            nominal_stride_s: 1.15,
+        },
+    };
+    let rcfg = exo_cloud::refit::RefitConfig::default();
+    let sol = exo_cloud::refit::solve(&problem, &rcfg).unwrap();
+    let mut tpl = exo_cloud::refit::template(&problem, &sol, "exo-c", 2, &rcfg);
+    exo_cloud::rollout::push_template(&push, &key, "clinic", "exo-c", &mut tpl).unwrap();
+    exo_cloud::rollout::Registry::of(&st)
+        .record_template(&exo_cloud::rollout::template_record(
+            "clinic", "exo-c", &tpl,
+        ))
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while agent
+        .status()
+        .and_then(|s| s.template_versions.get("LW/hip_l").copied())
+        != Some(2)
+    {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the agent did not install the template: {:?}",
+            agent.status().map(|s| (s.template_versions, s.last_update))
         );
         std::thread::sleep(Duration::from_millis(200));
     }
