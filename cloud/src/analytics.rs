@@ -287,8 +287,8 @@ impl Tables {
         )
         .map_err(pe("session-summary"))?
         .sort(
-            ["fleet", "device", "date", "session", "t_s"],
-            SortMultipleOptions::default(),
+            ["fleet", "device", "date", "session", "t_s", "leg"],
+            SortMultipleOptions::default().with_maintain_order(true),
         );
         let by_leg = [
             col("fleet"),
