@@ -610,3 +610,80 @@ pub fn render(df: &DataFrame, format: Format) -> String {
         Format::Csv => to_csv(df),
     }
 }
+
+/// A frame as one Arrow record batch (numeric, boolean and string columns keep their types;
+/// any other column becomes text).
+pub fn to_record_batch(df: &DataFrame) -> Result<arrow::array::RecordBatch, CloudError> {
+    use arrow::array::{
+        ArrayRef, BooleanArray, Float32Array, Float64Array, Int32Array, Int64Array, StringArray,
+        UInt32Array, UInt64Array,
+    };
+    use arrow::datatypes::{DataType as A, Field as F, Schema as S};
+    let mut fields = Vec::new();
+    let mut cols: Vec<ArrayRef> = Vec::new();
+    for c in df.columns() {
+        let s = c.as_materialized_series();
+        let name = c.name().to_string();
+        let q = |e: PolarsError| CloudError::query("arrow", e);
+        let (dt, a): (A, ArrayRef) = match s.dtype() {
+            DataType::Float64 => (
+                A::Float64,
+                std::sync::Arc::new(Float64Array::from_iter(s.f64().map_err(q)?.iter())),
+            ),
+            DataType::Float32 => (
+                A::Float32,
+                std::sync::Arc::new(Float32Array::from_iter(s.f32().map_err(q)?.iter())),
+            ),
+            DataType::UInt64 => (
+                A::UInt64,
+                std::sync::Arc::new(UInt64Array::from_iter(s.u64().map_err(q)?.iter())),
+            ),
+            DataType::UInt32 => (
+                A::UInt32,
+                std::sync::Arc::new(UInt32Array::from_iter(s.u32().map_err(q)?.iter())),
+            ),
+            DataType::Int64 => (
+                A::Int64,
+                std::sync::Arc::new(Int64Array::from_iter(s.i64().map_err(q)?.iter())),
+            ),
+            DataType::Int32 => (
+                A::Int32,
+                std::sync::Arc::new(Int32Array::from_iter(s.i32().map_err(q)?.iter())),
+            ),
+            DataType::Boolean => (
+                A::Boolean,
+                std::sync::Arc::new(BooleanArray::from_iter(s.bool().map_err(q)?.iter())),
+            ),
+            DataType::String => (
+                A::Utf8,
+                std::sync::Arc::new(StringArray::from_iter(s.str().map_err(q)?.iter())),
+            ),
+            _ => (
+                A::Utf8,
+                std::sync::Arc::new(StringArray::from_iter((0..s.len()).map(|i| {
+                    s.get(i)
+                        .ok()
+                        .filter(|v| !v.is_null())
+                        .map(|v| v.to_string())
+                }))),
+            ),
+        };
+        fields.push(F::new(name, dt, true));
+        cols.push(a);
+    }
+    arrow::array::RecordBatch::try_new(std::sync::Arc::new(S::new(fields)), cols)
+        .map_err(|e| CloudError::query("arrow", e))
+}
+
+/// A frame as an Arrow IPC stream.
+pub fn to_arrow_ipc(df: &DataFrame) -> Result<Vec<u8>, CloudError> {
+    let batch = to_record_batch(df)?;
+    let mut out = Vec::new();
+    {
+        let mut w = arrow::ipc::writer::StreamWriter::try_new(&mut out, &batch.schema())
+            .map_err(|e| CloudError::query("arrow", e))?;
+        w.write(&batch).map_err(|e| CloudError::query("arrow", e))?;
+        w.finish().map_err(|e| CloudError::query("arrow", e))?;
+    }
+    Ok(out)
+}

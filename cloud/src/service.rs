@@ -6,8 +6,8 @@
 //! `get exo/cloud/query/<name>?fleet=F;device=D;session=S;format=json|csv|table` runs a
 //! built-in query ([`crate::analytics::BUILTIN`]); `exo/cloud/query/sql` runs the SQL text in
 //! the query payload; `exo/cloud/query/ingest` returns the ingest counters; `…/tables` the
-//! table names. Replies are UTF-8 text in the requested format (JSON by default); a failing
-//! query gets an error reply with the reason.
+//! table names. Replies are UTF-8 text in the requested format (JSON by default) or, with
+//! `format=arrow`, an Arrow IPC stream; a failing query gets an error reply with the reason.
 
 use crate::analytics::{self, Format, QueryParams, Tables};
 use crate::ingest::{Counters, Incoming, IngestConfig, Ingestor};
@@ -402,15 +402,25 @@ fn query_loop(rx: Receiver<zenoh::query::Query>, root: PathBuf, counters: Arc<Co
         let key = q.key_expr().as_str().to_string();
         let name = key.rsplit('/').next().unwrap_or_default().to_string();
         let params = q.parameters();
+        let arrow = params.get("format") == Some("arrow");
         let format = match params.get("format") {
-            None | Some("json") => Format::Json,
+            None | Some("json") | Some("arrow") => Format::Json,
             Some("csv") => Format::Csv,
             Some("table") => Format::Table,
             Some(other) => {
                 let _ = q
-                    .reply_err(format!("unknown format `{other}` (json, csv, table)"))
+                    .reply_err(format!(
+                        "unknown format `{other}` (json, csv, table, arrow)"
+                    ))
                     .wait();
                 continue;
+            }
+        };
+        let render = |df: polars::prelude::DataFrame| -> Result<Vec<u8>, CloudError> {
+            if arrow {
+                analytics::to_arrow_ipc(&df)
+            } else {
+                Ok(analytics::render(&df, format).into_bytes())
             }
         };
         let p = QueryParams {
@@ -418,11 +428,11 @@ fn query_loop(rx: Receiver<zenoh::query::Query>, root: PathBuf, counters: Arc<Co
             device: params.get("device").map(String::from),
             session: params.get("session").map(String::from),
         };
-        let result: Result<String, CloudError> = match name.as_str() {
-            "ingest" => serde_json::to_string_pretty(&counters.snapshot())
+        let result: Result<Vec<u8>, CloudError> = match name.as_str() {
+            "ingest" => serde_json::to_vec_pretty(&counters.snapshot())
                 .map_err(|e| CloudError::query("ingest", e)),
             "tables" => {
-                Tables::open(&root).map(|t| serde_json::to_string(&t.names()).unwrap_or_default())
+                Tables::open(&root).map(|t| serde_json::to_vec(&t.names()).unwrap_or_default())
             }
             "sql" => {
                 let sql = q
@@ -431,11 +441,11 @@ fn query_loop(rx: Receiver<zenoh::query::Query>, root: PathBuf, counters: Arc<Co
                     .unwrap_or_default();
                 Tables::open(&root)
                     .and_then(|t| t.sql(&sql))
-                    .map(|df| analytics::render(&df, format))
+                    .and_then(render)
             }
             _ => Tables::open(&root)
                 .and_then(|t| t.builtin(&name, &p))
-                .map(|df| analytics::render(&df, format)),
+                .and_then(render),
         };
         let r = match result {
             Ok(text) => q.reply(q.key_expr().clone(), text).wait(),

@@ -324,6 +324,20 @@ fn the_service_acks_over_zenoh_survives_a_malformed_flood_and_answers_queries() 
             a.len() == 1 && a[0]["device"] == "d1" && a[0]["batches"].as_u64() >= Some(1)
         })
     });
+    // The same query as an Arrow IPC stream.
+    let replies = dev
+        .get("exo/cloud/query/sessions?device=d1;format=arrow")
+        .wait()
+        .unwrap();
+    let r = replies
+        .recv_timeout(Duration::from_secs(5))
+        .unwrap()
+        .unwrap();
+    let bytes = r.into_result().unwrap().payload().to_bytes().to_vec();
+    let reader =
+        arrow::ipc::reader::StreamReader::try_new(std::io::Cursor::new(bytes), None).unwrap();
+    let rows: usize = reader.map(|b| b.unwrap().num_rows()).sum();
+    assert_eq!(rows, 1);
     let replies = dev.get("exo/cloud/query/nope").wait().unwrap();
     let r = replies
         .recv_timeout(Duration::from_secs(5))
