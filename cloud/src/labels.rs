@@ -1073,7 +1073,8 @@ pub struct StoreLabelReport {
     pub already_labelled: u64,
 }
 
-fn parquet_parts(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+/// The visible Parquet part files of a partition folder, sorted.
+pub(crate) fn parquet_parts(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
     let mut v: Vec<_> = std::fs::read_dir(dir)
         .map(|rd| {
             rd.flatten()

@@ -52,16 +52,7 @@ pub fn wearer_data(store: &Store, fleet: &str, device: &str) -> Result<WearerDat
         .filter(|m| m.layout.as_deref() == Some(lid.as_str()))
     {
         let dir = store.partition_dir(&format!("samples_{lid}"), m);
-        let mut parts: Vec<_> = std::fs::read_dir(&dir)
-            .map(|rd| rd.flatten().map(|e| e.path()).collect())
-            .unwrap_or_default();
-        parts.retain(|p: &std::path::PathBuf| {
-            p.extension().is_some_and(|x| x == "parquet")
-                && !p
-                    .file_name()
-                    .is_some_and(|n| n.to_string_lossy().starts_with('.'))
-        });
-        parts.sort();
+        let parts = crate::labels::parquet_parts(&dir);
         for p in parts {
             let f = std::fs::File::open(&p).map_err(CloudError::io(&p))?;
             let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
