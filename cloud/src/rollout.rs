@@ -304,3 +304,85 @@ pub fn template_record(fleet: &str, device: &str, t: &TrajectoryTemplate) -> Tem
         provenance: serde_json::to_value(&t.provenance).unwrap_or_default(),
     }
 }
+
+/// Keeps devices on the model the registry deployed to them: given each device's reported
+/// model version (from its heartbeat), re-pushes the deployed model when the device runs an
+/// older one (it was offline at the push, or rolled back), at most once per `min_interval`.
+pub struct Reconciler {
+    registry: Registry,
+    key: SigningKey,
+    min_interval: std::time::Duration,
+    last_push: std::collections::HashMap<(String, String), std::time::Instant>,
+    cache: Option<(std::time::SystemTime, Vec<ModelRecord>)>,
+    /// Pushes made.
+    pub pushes: u64,
+}
+
+impl Reconciler {
+    /// A reconciler for `store`, signing with `key`.
+    pub fn new(store: &Store, key: SigningKey, min_interval: std::time::Duration) -> Reconciler {
+        Reconciler {
+            registry: Registry::of(store),
+            key,
+            min_interval,
+            last_push: Default::default(),
+            cache: None,
+            pushes: 0,
+        }
+    }
+
+    fn deployed(&mut self, fleet: &str, device: &str) -> Result<Option<ModelRecord>, CloudError> {
+        let p = self.registry.root.join("state").join("registry.jsonl");
+        let mtime = std::fs::metadata(&p).and_then(|m| m.modified()).ok();
+        let fresh = matches!((&self.cache, mtime), (Some((t, _)), Some(m)) if *t == m);
+        if !fresh {
+            let all = self.registry.models()?;
+            self.cache = mtime.map(|m| (m, all));
+        }
+        Ok(self.cache.as_ref().and_then(|(_, all)| {
+            all.iter()
+                .rev()
+                .find(|r| r.fleet == fleet && r.device == device && r.decision == "deployed")
+                .cloned()
+        }))
+    }
+
+    /// Handles one heartbeat: re-pushes when the device is behind. Returns whether it pushed.
+    pub fn on_status(
+        &mut self,
+        session: &zenoh::Session,
+        fleet: &str,
+        device: &str,
+        running_version: u64,
+    ) -> Result<bool, CloudError> {
+        let Some(rec) = self.deployed(fleet, device)? else {
+            return Ok(false);
+        };
+        if running_version >= rec.version {
+            return Ok(false);
+        }
+        let k = (fleet.to_string(), device.to_string());
+        if self
+            .last_push
+            .get(&k)
+            .is_some_and(|t| t.elapsed() < self.min_interval)
+        {
+            return Ok(false);
+        }
+        let dir = self.registry.model_dir(fleet, device, rec.version);
+        let onnx = std::fs::read(dir.join("model.onnx")).map_err(CloudError::io(&dir))?;
+        let man = std::fs::read(dir.join("manifest.json")).map_err(CloudError::io(&dir))?;
+        let mut man = ModelManifest::decode(&man)?;
+        push_model(session, &self.key, fleet, device, &mut man, onnx)?;
+        tracing::info!(
+            fleet,
+            device,
+            running_version,
+            deployed = rec.version,
+            "re-pushed the deployed model"
+        );
+        self.last_push.insert(k, std::time::Instant::now());
+        self.pushes += 1;
+        Ok(true)
+    }
+}

@@ -93,6 +93,11 @@ pub struct CloudConfig {
     pub queryable: bool,
     /// Seconds between two counter lines in the log (and `state/ingest-stats.json`).
     pub stats_period_s: f64,
+    /// The fleet signing key (`fleet.key`): with it, a device whose heartbeat reports an older
+    /// model than the registry deployed to it gets the deployed model again.
+    pub signing_key: Option<PathBuf>,
+    /// Least seconds between two re-pushes to one device.
+    pub repush_interval_s: f64,
 }
 
 impl Default for CloudConfig {
@@ -104,6 +109,8 @@ impl Default for CloudConfig {
             ingest: IngestConfig::default(),
             queryable: true,
             stats_period_s: 10.0,
+            signing_key: None,
+            repush_interval_s: 60.0,
         }
     }
 }
@@ -152,6 +159,7 @@ pub struct Service {
     stop: Arc<AtomicBool>,
     writer: Option<std::thread::JoinHandle<Result<(), CloudError>>>,
     query: Option<std::thread::JoinHandle<()>>,
+    reconciler: Option<std::thread::JoinHandle<()>>,
     session: zenoh::Session,
     counters: Arc<Counters>,
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
@@ -220,16 +228,54 @@ impl Service {
             streams.push(Stream::Status);
         }
         let mut subscribers = Vec::new();
+        // Heartbeats also go to the reconciler (a thread of its own: it reads files and pushes).
+        let (status_tx, status_rx) = std::sync::mpsc::sync_channel::<(String, String, u64)>(4096);
+        let reconciler = match &cfg.signing_key {
+            Some(p) => {
+                let key = exo_schemas::signing::files::read(p).map_err(|e| CloudError::Config {
+                    field: "signing_key".into(),
+                    reason: format!("{}: {e}", p.display()),
+                })?;
+                let mut rec = crate::rollout::Reconciler::new(
+                    &store,
+                    key,
+                    Duration::from_secs_f64(cfg.repush_interval_s.max(0.0)),
+                );
+                let s = session.clone();
+                Some(
+                    std::thread::Builder::new()
+                        .name("rollout".into())
+                        .spawn(move || {
+                            for (f, d, v) in status_rx {
+                                if let Err(e) = rec.on_status(&s, &f, &d, v) {
+                                    tracing::warn!(device = %d, error = %e, "re-push failed");
+                                }
+                            }
+                        })
+                        .map_err(|e| CloudError::Thread(e.to_string()))?,
+                )
+            }
+            None => None,
+        };
+        let status_tx = reconciler.as_ref().map(|_| status_tx);
         for prefix in &cfg.subscribe {
             for s in &streams {
                 let key = format!("{prefix}/{}", s.suffix());
                 let tx: SyncSender<Incoming> = tx.clone();
                 let c = counters.clone();
+                let stx = status_tx.clone();
                 let sub = session
                     .declare_subscriber(key.clone())
                     .callback(move |sample| {
                         let bytes = sample.payload().to_bytes();
                         if let Some(m) = decode_message(sample.key_expr().as_str(), &bytes, &c) {
+                            if let (Incoming::Status(st, _), Some(stx)) = (&m, &stx) {
+                                let _ = stx.try_send((
+                                    st.fleet.clone(),
+                                    st.device.clone(),
+                                    st.model_version,
+                                ));
+                            }
                             if let Err(TrySendError::Full(_)) = tx.try_send(m) {
                                 c.queue_full.fetch_add(1, Ordering::Relaxed);
                             }
@@ -241,6 +287,7 @@ impl Service {
             }
         }
         drop(tx);
+        drop(status_tx);
         // Devices waiting on acks from before a restart resume at once.
         for a in ingestor.all_acks() {
             put_ack(&session, &a);
@@ -282,6 +329,7 @@ impl Service {
             stop,
             writer: Some(writer),
             query,
+            reconciler,
             session,
             counters,
             subscribers,
@@ -311,6 +359,9 @@ impl Service {
             None => Ok(()),
         };
         if let Some(h) = self.query.take() {
+            let _ = h.join();
+        }
+        if let Some(h) = self.reconciler.take() {
             let _ = h.join();
         }
         let _ = self.session.close().wait();

@@ -660,3 +660,94 @@ fn retrospective_labels_time_simulated_heel_strikes() {
         }
     }
 }
+
+#[test]
+fn a_device_behind_the_registry_gets_the_deployed_model_again() {
+    use exo_cloud::rollout::{ModelRecord, Registry};
+    use exo_schemas::{signing, ModelManifest, ModelUpdate};
+    let dir = tempfile::tempdir().unwrap();
+    let key = signing::files::generate(&dir.path().join("keys")).unwrap();
+    let store = Store::open(&dir.path().join("store")).unwrap();
+    // v2 deployed to d1 (the committed test model as its files).
+    let fx = Path::new(env!("CARGO_MANIFEST_DIR")).join("../edge/tests/fixtures/tiny-hipexo10");
+    let mut man = ModelManifest::decode(&std::fs::read(fx.join("manifest.json")).unwrap()).unwrap();
+    man.version = 2;
+    let onnx = std::fs::read(fx.join("model.onnx")).unwrap();
+    let reg = Registry::of(&store);
+    reg.keep_files("f1", "d1", &man, &onnx, None).unwrap();
+    reg.record(&ModelRecord {
+        t_ms: 1,
+        fleet: "f1".into(),
+        device: "d1".into(),
+        model_id: man.id.clone(),
+        version: 2,
+        parent_version: Some(1),
+        sha256: man.onnx_sha256.clone(),
+        decision: "deployed".into(),
+        reason: "test".into(),
+        details: serde_json::json!({}),
+    })
+    .unwrap();
+    let port = free_port();
+    let mut cfg = CloudConfig {
+        store: store.root().to_path_buf(),
+        signing_key: Some(dir.path().join("keys/fleet.key")),
+        repush_interval_s: 30.0,
+        ..Default::default()
+    };
+    cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
+    let svc = Service::start(cfg).unwrap();
+    let dev = peer(port);
+    let got: Arc<Mutex<Vec<ModelUpdate>>> = Arc::default();
+    let g2 = got.clone();
+    let _sub = dev
+        .declare_subscriber(device_key("f1", "d1", Stream::Model).unwrap())
+        .callback(move |s| {
+            if let Ok(u) = ModelUpdate::decode(&s.payload().to_bytes()) {
+                g2.lock().unwrap().push(u);
+            }
+        })
+        .wait()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let status = |v: u64| DeviceStatus {
+        fleet: "f1".into(),
+        device: "d1".into(),
+        session: "s1".into(),
+        t_s: 1.0,
+        model_version: v,
+        template_versions: Default::default(),
+        tick_p50_us: 1.0,
+        tick_p99_us: 1.0,
+        tick_max_us: 1.0,
+        deadline_misses: 0,
+        ticks: 1,
+        spool_depth: 0,
+        spool_bytes: 0,
+        fallback: false,
+        fallback_s: 0.0,
+        counters: Default::default(),
+        last_update: None,
+    };
+    let key_st = device_key("f1", "d1", Stream::Status).unwrap();
+    // Up to date: nothing is pushed.
+    dev.put(&key_st, status(2).encode().unwrap())
+        .wait()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(got.lock().unwrap().is_empty());
+    // Behind: the deployed model, signed by the fleet key, once per interval.
+    for _ in 0..5 {
+        dev.put(&key_st, status(1).encode().unwrap())
+            .wait()
+            .unwrap();
+    }
+    wait_for("the re-push", 10.0, || !got.lock().unwrap().is_empty());
+    std::thread::sleep(Duration::from_millis(500));
+    let g = got.lock().unwrap();
+    assert_eq!(g.len(), 1, "one push per interval");
+    assert_eq!(g[0].manifest.version, 2);
+    signing::verify_manifest(&key.verifying_key(), &g[0].manifest).unwrap();
+    drop(g);
+    svc.stop().unwrap();
+}
