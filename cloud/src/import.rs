@@ -57,6 +57,7 @@ pub fn import_dataset(
     let l = exo_schemas::layout(&info.layout)?;
     let _lock = store.lock()?;
     let mut state = store.load_state()?;
+    let mut marked = crate::labels::LabelledSet::load(store)?;
     let files = list_sessions(data)?;
     let mut report = ImportReport::default();
     let source = format!("import:{}", info.source);
@@ -113,6 +114,7 @@ pub fn import_dataset(
         meta.t_last_s = rec.t_s.last().copied();
         let dir = store.partition_dir(&format!("samples_{}", l.id), &meta);
         crate::store::write_parquet(&dir.join("part-import.parquet"), &batch)?;
+        marked.insert(&meta)?;
         state.sessions.push(meta);
         // Recorded after each session, so an interrupted import resumes where it stopped.
         store.save_state(&state)?;

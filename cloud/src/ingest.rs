@@ -47,6 +47,13 @@ pub struct IngestConfig {
     pub events: bool,
     /// Store `DeviceStatus` heartbeats.
     pub status: bool,
+    /// Label live sessions once they go quiet (retrospective labels, on the compactor thread).
+    pub label: bool,
+    /// A live session with no data for this long is labelled, s.
+    pub label_after_quiet_s: f64,
+    /// Labeller calibration file (`exo-cloud labels calibrate`); default: fitted on simulated
+    /// data of the session's layout.
+    pub label_calibration: Option<std::path::PathBuf>,
 }
 
 impl Default for IngestConfig {
@@ -60,6 +67,9 @@ impl Default for IngestConfig {
             phase: true,
             events: true,
             status: true,
+            label: true,
+            label_after_quiet_s: 60.0,
+            label_calibration: None,
         }
     }
 }
@@ -150,6 +160,10 @@ pub struct Counters {
     pub gaps_skipped: AtomicU64,
     /// Torn WAL bytes found at recovery.
     pub torn_bytes: AtomicU64,
+    /// Sessions labelled after they went quiet.
+    pub labelled_sessions: AtomicU64,
+    /// Labelling failures (logged; the session keeps its unlabelled samples).
+    pub label_errors: AtomicU64,
 }
 
 impl Counters {
@@ -173,6 +187,8 @@ impl Counters {
             ("compaction_errors", g(&self.compaction_errors)),
             ("gaps_skipped", g(&self.gaps_skipped)),
             ("torn_bytes", g(&self.torn_bytes)),
+            ("labelled_sessions", g(&self.labelled_sessions)),
+            ("label_errors", g(&self.label_errors)),
         ])
     }
 }
@@ -190,9 +206,9 @@ pub enum Accepted {
     Duplicate,
 }
 
-struct Job {
-    segment: u64,
-    state: StoreState,
+enum Job {
+    Compact { segment: u64, state: StoreState },
+    Label { sessions: Vec<SessionMeta> },
 }
 
 /// The single writer of a store.
@@ -210,6 +226,8 @@ pub struct Ingestor {
     jobs: Option<Sender<Job>>,
     compactor: Option<std::thread::JoinHandle<()>>,
     pending: Arc<Mutex<u64>>,
+    sent_for_labels: std::collections::HashSet<SessionKey>,
+    last_label_check: Instant,
 }
 
 impl Ingestor {
@@ -270,7 +288,10 @@ impl Ingestor {
             let pending = pending.clone();
             std::thread::Builder::new()
                 .name("compactor".into())
-                .spawn(move || compactor_loop(store, rx, counters, pending))
+                .spawn({
+                    let cal = cfg.label_calibration.clone();
+                    move || compactor_loop(store, rx, counters, pending, cal)
+                })
                 .map_err(|e| CloudError::Thread(e.to_string()))?
         };
         let mut ing = Ingestor {
@@ -287,6 +308,8 @@ impl Ingestor {
             jobs: Some(tx),
             compactor: Some(compactor),
             pending,
+            sent_for_labels: Default::default(),
+            last_label_check: Instant::now(),
         };
         for id in replay {
             ing.queue_compaction(id);
@@ -419,6 +442,42 @@ impl Ingestor {
         if due {
             self.roll()?;
         }
+        self.maybe_label()
+    }
+
+    /// Every few seconds: live sessions quiet for `label_after_quiet_s` go to the compactor
+    /// thread for labelling (after the current segment is rolled, so that their data are all
+    /// compacted before they are rewritten).
+    fn maybe_label(&mut self) -> Result<(), CloudError> {
+        if !self.cfg.label || self.last_label_check.elapsed() < Duration::from_secs(5) {
+            return Ok(());
+        }
+        self.last_label_check = Instant::now();
+        let quiet_ms = (self.cfg.label_after_quiet_s * 1000.0) as u64;
+        let now = now_ms();
+        let ready: Vec<SessionMeta> = self
+            .sessions
+            .iter()
+            .filter(|(k, m)| {
+                m.source == "live"
+                    && m.layout.is_some()
+                    && m.last_received_ms + quiet_ms < now
+                    && !self.sent_for_labels.contains(*k)
+            })
+            .map(|(_, m)| m.clone())
+            .collect();
+        if ready.is_empty() {
+            return Ok(());
+        }
+        self.roll()?;
+        for m in &ready {
+            self.sent_for_labels
+                .insert((m.fleet.clone(), m.device.clone(), m.session.clone()));
+        }
+        *self.pending.lock().expect("pending") += 1;
+        if let Some(tx) = &self.jobs {
+            let _ = tx.send(Job::Label { sessions: ready });
+        }
         Ok(())
     }
 
@@ -445,7 +504,7 @@ impl Ingestor {
         };
         *self.pending.lock().expect("pending") += 1;
         if let Some(tx) = &self.jobs {
-            let _ = tx.send(Job { segment, state });
+            let _ = tx.send(Job::Compact { segment, state });
         }
     }
 
@@ -513,36 +572,74 @@ fn compactor_loop(
     rx: Receiver<Job>,
     counters: Arc<Counters>,
     pending: Arc<Mutex<u64>>,
+    calibration: Option<std::path::PathBuf>,
 ) {
     // Once a segment cannot be compacted, later ones are left in the WAL too: the state's
     // compacted-through mark must never pass a segment that is not in Parquet.
     let mut stuck = false;
+    let mut cals: std::collections::BTreeMap<String, crate::labels::Calibration> =
+        Default::default();
     for job in rx {
-        let _span = tracing::info_span!("compact", segment = job.segment).entered();
-        for attempt in 1..=3 {
-            if stuck {
-                break;
-            }
-            match store.compact_segment(job.segment, &job.state) {
-                Ok(r) => {
-                    tracing::debug!(?r, "compacted");
-                    bump(&counters.compacted_segments, 1);
-                    break;
-                }
-                Err(e) => {
-                    // The segment stays in the WAL: it is compacted again at the next start.
-                    tracing::error!(error = %e, attempt, "compaction failed");
-                    bump(&counters.compaction_errors, 1);
-                    if attempt < 3 {
-                        std::thread::sleep(Duration::from_secs(2));
-                    } else {
-                        tracing::error!(
-                            "compaction stopped; the WAL keeps the data until a restart"
-                        );
-                        stuck = true;
+        match job {
+            Job::Compact { segment, state } => {
+                let _span = tracing::info_span!("compact", segment).entered();
+                for attempt in 1..=3 {
+                    if stuck {
+                        break;
+                    }
+                    match store.compact_segment(segment, &state) {
+                        Ok(r) => {
+                            tracing::debug!(?r, "compacted");
+                            bump(&counters.compacted_segments, 1);
+                            break;
+                        }
+                        Err(e) => {
+                            // The segment stays in the WAL: compacted again at the next start.
+                            tracing::error!(error = %e, attempt, "compaction failed");
+                            bump(&counters.compaction_errors, 1);
+                            if attempt < 3 {
+                                std::thread::sleep(Duration::from_secs(2));
+                            } else {
+                                tracing::error!(
+                                    "compaction stopped; the WAL keeps the data until a restart"
+                                );
+                                stuck = true;
+                            }
+                        }
                     }
                 }
             }
+            Job::Label { sessions } if !stuck => {
+                let _span = tracing::info_span!("label", sessions = sessions.len()).entered();
+                let r = crate::labels::label_sessions(
+                    &store,
+                    &sessions,
+                    |layout, rate| {
+                        let key = format!("{layout}@{rate}");
+                        if let Some(c) = cals.get(&key) {
+                            return Ok(c.clone());
+                        }
+                        let c = match &calibration {
+                            Some(p) => crate::labels::Calibration::read(p)?,
+                            None => crate::labels::Calibration::from_simulation(
+                                layout, rate, 424_242, 6, 10.0,
+                            )?,
+                        };
+                        cals.insert(key, c.clone());
+                        Ok(c)
+                    },
+                    false,
+                    |_, _, _| {},
+                );
+                match r {
+                    Ok(rep) => bump(&counters.labelled_sessions, rep.sessions),
+                    Err(e) => {
+                        tracing::error!(error = %e, "labelling failed");
+                        bump(&counters.label_errors, 1);
+                    }
+                }
+            }
+            Job::Label { .. } => {}
         }
         *pending.lock().expect("pending") -= 1;
     }

@@ -1168,9 +1168,9 @@ fn read_parts(parts: &[std::path::PathBuf], l: &SensorLayout) -> Result<StoredSa
 /// crash interrupted (the ingest and this function call it first).
 pub fn label_store(
     store: &crate::store::Store,
-    mut calibration: impl FnMut(&str, f64) -> Result<Calibration, CloudError>,
+    calibration: impl FnMut(&str, f64) -> Result<Calibration, CloudError>,
     relabel: bool,
-    mut progress: impl FnMut(usize, usize, &str),
+    progress: impl FnMut(usize, usize, &str),
 ) -> Result<StoreLabelReport, CloudError> {
     let _lock = store.lock()?;
     finish_replacement(store)?;
@@ -1182,14 +1182,61 @@ pub fn label_store(
         ));
     }
     let state = store.load_state()?;
+    label_sessions(store, &state.sessions, calibration, relabel, progress)
+}
+
+/// `state/labelled.json`: the sessions that carry labels (imported with them, or labelled).
+pub struct LabelledSet {
+    path: std::path::PathBuf,
+    keys: std::collections::BTreeSet<(String, String, String)>,
+}
+
+impl LabelledSet {
+    /// Reads the set of `store` (empty when none).
+    pub fn load(store: &crate::store::Store) -> Result<LabelledSet, CloudError> {
+        let path = store.root().join("state").join("labelled.json");
+        let keys = match std::fs::read(&path) {
+            Ok(b) => serde_json::from_slice(&b).map_err(|e| CloudError::format(&path, e))?,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Default::default(),
+            Err(e) => return Err(CloudError::io(&path)(e)),
+        };
+        Ok(LabelledSet { path, keys })
+    }
+
+    /// Whether a session has labels.
+    pub fn contains(&self, m: &crate::store::SessionMeta) -> bool {
+        self.keys
+            .contains(&(m.fleet.clone(), m.device.clone(), m.session.clone()))
+    }
+
+    /// Marks a session labelled and writes the set.
+    pub fn insert(&mut self, m: &crate::store::SessionMeta) -> Result<(), CloudError> {
+        self.keys
+            .insert((m.fleet.clone(), m.device.clone(), m.session.clone()));
+        let b = serde_json::to_vec(&self.keys).map_err(|e| CloudError::format(&self.path, e))?;
+        crate::store::write_atomic(&self.path, &b)
+    }
+}
+
+/// Labels `sessions` (those not labelled yet; `relabel`: all) in place. The caller holds the
+/// store's writer lock (`label_store`) or is the store's single Parquet writer (the ingest's
+/// compactor thread, for sessions whose data are all compacted).
+pub fn label_sessions(
+    store: &crate::store::Store,
+    sessions: &[crate::store::SessionMeta],
+    mut calibration: impl FnMut(&str, f64) -> Result<Calibration, CloudError>,
+    relabel: bool,
+    mut progress: impl FnMut(usize, usize, &str),
+) -> Result<StoreLabelReport, CloudError> {
+    let mut done = LabelledSet::load(store)?;
     let mut report = StoreLabelReport::default();
-    let sessions: Vec<_> = state
-        .sessions
-        .iter()
-        .filter(|s| s.layout.is_some())
-        .collect();
+    let sessions: Vec<_> = sessions.iter().filter(|s| s.layout.is_some()).collect();
     for (i, m) in sessions.iter().enumerate() {
         progress(i, sessions.len(), &format!("{}/{}", m.device, m.session));
+        if done.contains(m) && !relabel {
+            report.already_labelled += 1;
+            continue;
+        }
         let lid = m.layout.as_deref().expect("filtered");
         let l = layout(lid)?;
         let dir = store.partition_dir(&format!("samples_{lid}"), m);
@@ -1200,6 +1247,7 @@ pub fn label_store(
         let (seq, t, ch, labelled) = read_parts(&parts, l)?;
         if labelled && !relabel {
             report.already_labelled += 1;
+            done.insert(m)?;
             continue;
         }
         let cal = calibration(lid, m.rate_hz)?;
@@ -1231,6 +1279,7 @@ pub fn label_store(
         };
         let batch = crate::store::samples_from_columns(lid, seq, t.clone(), ch.clone(), labels)?;
         replace_files(store, &dir, &parts, &batch)?;
+        done.insert(m)?;
     }
     progress(sessions.len(), sessions.len(), "done");
     Ok(report)

@@ -751,3 +751,83 @@ fn a_device_behind_the_registry_gets_the_deployed_model_again() {
     drop(g);
     svc.stop().unwrap();
 }
+
+#[test]
+fn a_live_session_is_labelled_once_it_goes_quiet() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let mut cfg = CloudConfig {
+        store: dir.path().to_path_buf(),
+        ..Default::default()
+    };
+    cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
+    cfg.ingest.roll_s = 0.5;
+    cfg.ingest.label_after_quiet_s = 1.0;
+    let svc = Service::start(cfg).unwrap();
+    let dev = peer(port);
+    let (acks, _sub) = ack_watch(&dev);
+    std::thread::sleep(Duration::from_millis(500));
+    // 90 s of simulated walking as the agent would batch it.
+    let rec = &exo_sim::simulate_sessions("hipexo10", 100.0, 12, 0..1, 1.5).unwrap()[0];
+    let c = rec.channels.len();
+    let key = device_key("f1", "walker", Stream::Imu).unwrap();
+    let n_batches = rec.len() / N;
+    for seq in 0..n_batches {
+        let i0 = seq * N;
+        let b = ImuBatch {
+            fleet: "f1".into(),
+            device: "walker".into(),
+            session: "s1".into(),
+            seq: seq as u64,
+            sample_rate_hz: 100.0,
+            layout: "hipexo10".into(),
+            t_s: rec.t_s[i0..i0 + N].to_vec(),
+            samples: (i0..i0 + N)
+                .flat_map(|i| (0..c).map(move |j| (i, j)))
+                .map(|(i, j)| rec.channels[j][i])
+                .collect(),
+        };
+        dev.put(&key, b.encode().unwrap())
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .unwrap();
+    }
+    wait_for("all acked", 20.0, || {
+        acks.lock().unwrap().get("walker/s1") == Some(&(n_batches as u64 - 1))
+    });
+    let counters = svc.counters().clone();
+    wait_for("the quiet session labelled", 60.0, || {
+        counters.snapshot()["labelled_sessions"] >= 1
+    });
+    svc.stop().unwrap();
+    let t = Tables::open(dir.path()).unwrap();
+    let df = t
+        .sql("SELECT COUNT(*) AS n, COUNT(phase) AS labelled, SUM(CASE WHEN heel_strike THEN 1 ELSE 0 END) AS hs FROM samples")
+        .unwrap();
+    let get = |c: &str| {
+        df.column(c)
+            .unwrap()
+            .cast(&DataType::UInt64)
+            .unwrap()
+            .u64()
+            .unwrap()
+            .get(0)
+            .unwrap()
+    };
+    assert_eq!(
+        get("n"),
+        (n_batches * N) as u64,
+        "labelling kept every sample once"
+    );
+    assert!(get("labelled") > get("n") / 2, "{df}");
+    assert!(get("hs") > 50, "{df}");
+    let q = t
+        .builtin("session-summary", &QueryParams::default())
+        .unwrap();
+    let strides = q
+        .column("strides")
+        .unwrap()
+        .cast(&DataType::UInt64)
+        .unwrap();
+    assert!(strides.u64().unwrap().get(0).unwrap() > 40, "{q}");
+}
