@@ -254,9 +254,11 @@ fn the_service_acks_over_zenoh_survives_a_malformed_flood_and_answers_queries() 
     let phase_key = device_key("f1", "d1", Stream::Phase).unwrap();
     for seq in 0..50 {
         dev.put(&imu, batch("d1", "s1", seq).encode().unwrap())
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
             .unwrap();
         dev.put(&phase_key, phase("d1", seq as f64 * 0.1).encode().unwrap())
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
             .unwrap();
     }
@@ -270,14 +272,17 @@ fn the_service_acks_over_zenoh_survives_a_malformed_flood_and_answers_queries() 
     let good = batch("d1", "s1", 50).encode().unwrap();
     for i in 0..300u32 {
         dev.put(&imu, i.to_le_bytes().repeat(i as usize % 40 + 1))
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
             .unwrap();
     }
     dev.put(&imu, good[..good.len() / 2].to_vec())
+        .congestion_control(zenoh::qos::CongestionControl::Block)
         .wait()
         .unwrap();
     dev.put(&imu, vec![0u8; 5 * 1024 * 1024]).wait().unwrap();
     dev.put(&imu, batch("d2", "s1", 0).encode().unwrap())
+        .congestion_control(zenoh::qos::CongestionControl::Block)
         .wait()
         .unwrap();
     for _ in 0..100 {
@@ -285,9 +290,11 @@ fn the_service_acks_over_zenoh_survives_a_malformed_flood_and_answers_queries() 
             &phase_key,
             "{\"kind\":\"PhaseEstimate\",\"v\":1,\"phase\":7}",
         )
+        .congestion_control(zenoh::qos::CongestionControl::Block)
         .wait()
         .unwrap();
         dev.put(device_key("f1", "d1", Stream::Status).unwrap(), "not json")
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
             .unwrap();
     }
@@ -299,7 +306,10 @@ fn the_service_acks_over_zenoh_survives_a_malformed_flood_and_answers_queries() 
     });
     assert!(svc.is_running());
     // Still serving: the next batch is stored and acknowledged.
-    dev.put(&imu, good).wait().unwrap();
+    dev.put(&imu, good)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .unwrap();
     wait_for("ack of seq 50", 10.0, || {
         acks.lock().unwrap().get("d1/s1") == Some(&50)
     });
@@ -408,6 +418,7 @@ fn kill_9_of_the_cloud_mid_stream_loses_no_acknowledged_batch_and_stores_nothing
     // Batch 0 until the first ack: the cloud is up and the device connected.
     wait_for("the first ack", 30.0, || {
         dev.put(&imu, batch("d9", "s1", 0).encode().unwrap())
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
             .unwrap();
         std::thread::sleep(Duration::from_millis(100));
@@ -439,6 +450,7 @@ fn kill_9_of_the_cloud_mid_stream_loses_no_acknowledged_batch_and_stores_nothing
         if d.next < total {
             for _ in 0..5.min(total - d.next) {
                 dev.put(&imu, batch("d9", "s1", d.next).encode().unwrap())
+                    .congestion_control(zenoh::qos::CongestionControl::Block)
                     .wait()
                     .unwrap();
                 d.sent.insert(d.next, Instant::now());
@@ -455,6 +467,7 @@ fn kill_9_of_the_cloud_mid_stream_loses_no_acknowledged_batch_and_stores_nothing
             .collect();
         for s in due {
             dev.put(&imu, batch("d9", "s1", s).encode().unwrap())
+                .congestion_control(zenoh::qos::CongestionControl::Block)
                 .wait()
                 .unwrap();
             d.sent.insert(s, now);
