@@ -53,11 +53,14 @@ fn free_port() -> u16 {
         .port()
 }
 
+/// A device-side peer connected to one service only: no multicast and no gossip, so that the
+/// services of tests running in parallel in this process never mesh with each other.
 fn peer(connect: u16) -> zenoh::Session {
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", r#""peer""#).unwrap();
     c.insert_json5("scouting/multicast/enabled", "false")
         .unwrap();
+    c.insert_json5("scouting/gossip/enabled", "false").unwrap();
     c.insert_json5(
         "connect/endpoints",
         &format!(r#"["tcp/127.0.0.1:{connect}"]"#),
@@ -298,12 +301,23 @@ fn the_service_acks_over_zenoh_survives_a_malformed_flood_and_answers_queries() 
             .wait()
             .unwrap();
     }
-    wait_for("flood counted", 10.0, || {
+    let counted = || {
         let s = c.snapshot();
-        s["malformed"] - before["malformed"] == 300 + 1 + 200
-            && s["oversized"] - before["oversized"] == 1
-            && s["key_mismatch"] - before["key_mismatch"] == 1
-    });
+        (
+            s["malformed"] - before["malformed"],
+            s["oversized"] - before["oversized"],
+            s["key_mismatch"] - before["key_mismatch"],
+        )
+    };
+    let t0 = Instant::now();
+    while counted() != (300 + 1 + 200, 1, 1) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "flood counted as (malformed, oversized, key mismatch) = {:?}, expected (501, 1, 1)",
+            counted()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
     assert!(svc.is_running());
     // Still serving: the next batch is stored and acknowledged.
     dev.put(&imu, good)
