@@ -4,13 +4,21 @@
 //! improves by at least `min_improvement_pct` with no terrain worse by more than
 //! `max_terrain_worse_pct`. Every attempt goes into the registry with its reason.
 
+#[cfg(feature = "trainer")]
 use crate::rollout::{push_model, ModelRecord, Registry};
+#[cfg(feature = "trainer")]
 use crate::store::{now_ms, Store};
+#[cfg(feature = "trainer")]
 use crate::trainer::{FineTuneRequest, Trainer};
+#[cfg(feature = "trainer")]
 use crate::wearer::wearer_data;
+#[cfg(feature = "trainer")]
 use crate::CloudError;
+#[cfg(feature = "trainer")]
 use ed25519_dalek::SigningKey;
-use exo_schemas::{signing, Terrain};
+#[cfg(feature = "trainer")]
+use exo_schemas::signing;
+use exo_schemas::Terrain;
 use serde::{Deserialize, Serialize};
 
 /// The policy's thresholds (the `finetune` section of the cloud config).
@@ -40,6 +48,37 @@ impl Default for Policy {
             seconds: 60.0,
             holdout: 0.25,
             threads: 1,
+        }
+    }
+}
+
+/// The fine-tuning worker of `exo-cloud serve` (the `finetune` section of the cloud config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorkerConfig {
+    /// Run the policy in the service.
+    pub enabled: bool,
+    /// Seconds between two rounds over the wearers.
+    pub period_s: f64,
+    /// The fleet base model's torch checkpoint (for wearers with no personal model yet).
+    pub base_checkpoint: Option<std::path::PathBuf>,
+    /// Its version (what the devices run).
+    pub base_version: u64,
+    /// The venv with the training package (default: `$EXO_VENV`).
+    pub venv: Option<std::path::PathBuf>,
+    /// The decision thresholds and budget.
+    pub policy: Policy,
+}
+
+impl Default for WorkerConfig {
+    fn default() -> Self {
+        WorkerConfig {
+            enabled: false,
+            period_s: 600.0,
+            base_checkpoint: None,
+            base_version: 1,
+            venv: None,
+            policy: Policy::default(),
         }
     }
 }
@@ -93,6 +132,7 @@ pub fn decide(
 /// One round of the policy for one wearer: decides whether to fine-tune, fine-tunes, records
 /// the attempt, and pushes the model when it is deployed (`session`: the Zenoh session to push
 /// on; none: record only). Returns the record, or `None` when there were too few new strides.
+#[cfg(feature = "trainer")]
 #[allow(clippy::too_many_arguments)]
 pub fn run_policy(
     store: &Store,

@@ -9,7 +9,7 @@
 //! * [`labels`]: retrospective labels (offline heel strikes, φ, φ', terrain) and their quality.
 //! * [`refit`]: per-wearer trajectory templates as a QP solved with Clarabel.
 //! * `trainer` (feature `trainer`): per-wearer fine-tuning through the embedded CPython.
-//! * `finetune` (feature `trainer`): the continuous per-wearer fine-tuning policy.
+//! * [`finetune`]: the continuous per-wearer fine-tuning policy (runs with feature `trainer`).
 //! * [`rollout`]: fleet-key signing, model and template pushes, the model registry.
 //! * [`analytics`]: built-in Polars queries and SQL over the tables.
 //! * [`bench`]: the ingest benchmark against plain Zenoh.
@@ -22,7 +22,6 @@ pub mod analytics;
 pub mod bench;
 pub mod doctor;
 mod error;
-#[cfg(feature = "trainer")]
 pub mod finetune;
 pub mod import;
 pub mod ingest;

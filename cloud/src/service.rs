@@ -98,6 +98,8 @@ pub struct CloudConfig {
     pub signing_key: Option<PathBuf>,
     /// Least seconds between two re-pushes to one device.
     pub repush_interval_s: f64,
+    /// The per-wearer fine-tuning worker (needs `signing_key`).
+    pub finetune: crate::finetune::WorkerConfig,
 }
 
 impl Default for CloudConfig {
@@ -111,6 +113,7 @@ impl Default for CloudConfig {
             stats_period_s: 10.0,
             signing_key: None,
             repush_interval_s: 60.0,
+            finetune: Default::default(),
         }
     }
 }
@@ -144,6 +147,18 @@ impl CloudConfig {
                 });
             }
         }
+        if self.finetune.enabled && self.signing_key.is_none() {
+            return Err(CloudError::Config {
+                field: "finetune.enabled".into(),
+                reason: "the fine-tuning worker pushes signed models: set signing_key".into(),
+            });
+        }
+        if self.finetune.enabled && cfg!(not(feature = "trainer")) {
+            return Err(CloudError::Config {
+                field: "finetune.enabled".into(),
+                reason: "this build has no embedded Python (feature `trainer`)".into(),
+            });
+        }
         if self.stats_period_s.is_nan() || self.stats_period_s <= 0.0 {
             return Err(CloudError::Config {
                 field: "stats_period_s".into(),
@@ -160,6 +175,7 @@ pub struct Service {
     writer: Option<std::thread::JoinHandle<Result<(), CloudError>>>,
     query: Option<std::thread::JoinHandle<()>>,
     reconciler: Option<std::thread::JoinHandle<()>>,
+    worker: Option<std::thread::JoinHandle<()>>,
     session: zenoh::Session,
     counters: Arc<Counters>,
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
@@ -324,8 +340,23 @@ impl Service {
         } else {
             (None, None)
         };
+        #[cfg(feature = "trainer")]
+        let worker = if cfg.finetune.enabled {
+            let (st, s, stop, c) = (store.clone(), session.clone(), stop.clone(), cfg.clone());
+            Some(
+                std::thread::Builder::new()
+                    .name("finetune".into())
+                    .spawn(move || finetune_worker(st, s, stop, c))
+                    .map_err(|e| CloudError::Thread(e.to_string()))?,
+            )
+        } else {
+            None
+        };
+        #[cfg(not(feature = "trainer"))]
+        let worker = None;
         tracing::info!(subscribe = ?cfg.subscribe, "serving");
         Ok(Service {
+            worker,
             stop,
             writer: Some(writer),
             query,
@@ -364,8 +395,116 @@ impl Service {
         if let Some(h) = self.reconciler.take() {
             let _ = h.join();
         }
+        if let Some(h) = self.worker.take() {
+            let _ = h.join();
+        }
         let _ = self.session.close().wait();
         r
+    }
+}
+
+/// Every `period_s`: each labelled live wearer goes through the fine-tuning policy (from their
+/// deployed personal model, else the fleet base), and a deployed model is signed and pushed.
+#[cfg(feature = "trainer")]
+fn finetune_worker(store: Store, session: zenoh::Session, stop: Arc<AtomicBool>, cfg: CloudConfig) {
+    use crate::finetune::{run_policy, BaseModel};
+    let w = &cfg.finetune;
+    let key = match cfg
+        .signing_key
+        .as_deref()
+        .map(exo_schemas::signing::files::read)
+    {
+        Some(Ok(k)) => k,
+        other => {
+            tracing::error!(?other, "fine-tuning worker: no signing key; not running");
+            return;
+        }
+    };
+    let venv = w
+        .venv
+        .clone()
+        .or_else(|| std::env::var_os("EXO_VENV").map(PathBuf::from));
+    let mut trainer: Option<crate::trainer::Trainer> = None;
+    let mut next = Instant::now() + Duration::from_secs_f64(w.period_s.min(5.0));
+    while !stop.load(Ordering::SeqCst) {
+        if Instant::now() < next {
+            std::thread::sleep(Duration::from_millis(100));
+            continue;
+        }
+        next = Instant::now() + Duration::from_secs_f64(w.period_s.max(1.0));
+        if trainer.is_none() {
+            match crate::trainer::Trainer::start(venv.clone()) {
+                Ok(t) => trainer = Some(t),
+                Err(e) => {
+                    tracing::error!(error = %e, "fine-tuning worker: Python did not start");
+                    continue;
+                }
+            }
+        }
+        let t = trainer.as_ref().expect("started");
+        let (Ok(state), Ok(labelled)) =
+            (store.load_state(), crate::labels::LabelledSet::load(&store))
+        else {
+            continue;
+        };
+        let mut wearers: Vec<(String, String)> = state
+            .sessions
+            .iter()
+            .filter(|m| m.source == "live" && labelled.contains(m))
+            .map(|m| (m.fleet.clone(), m.device.clone()))
+            .collect();
+        wearers.sort();
+        wearers.dedup();
+        let reg = crate::rollout::Registry::of(&store);
+        for (fleet, device) in wearers {
+            if stop.load(Ordering::SeqCst) {
+                break;
+            }
+            let base = match reg.deployed(&fleet, &device) {
+                Ok(Some(r)) => std::fs::read(
+                    reg.model_dir(&fleet, &device, r.version)
+                        .join("checkpoint.pt"),
+                )
+                .ok()
+                .map(|c| BaseModel {
+                    checkpoint: c,
+                    version: r.version,
+                }),
+                _ => None,
+            }
+            .or_else(|| {
+                w.base_checkpoint
+                    .as_ref()
+                    .and_then(|p| std::fs::read(p).ok())
+                    .map(|c| BaseModel {
+                        checkpoint: c,
+                        version: w.base_version,
+                    })
+            });
+            let Some(base) = base else {
+                tracing::warn!(
+                    device,
+                    "no base model to fine-tune from (set finetune.base_checkpoint)"
+                );
+                continue;
+            };
+            match run_policy(
+                &store,
+                t,
+                &key,
+                Some(&session),
+                &fleet,
+                &device,
+                &base,
+                &w.policy,
+            ) {
+                Ok(Some(r)) => {
+                    tracing::info!(device, version = r.version, decision = %r.decision, reason = %r.reason, "fine-tune")
+                }
+                Ok(None) => {}
+                Err(e) => tracing::warn!(device, error = %e, "fine-tune round failed"),
+            }
+        }
     }
 }
 

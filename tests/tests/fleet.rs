@@ -167,7 +167,7 @@ fn agents_stream_into_the_cloud_exactly_once_across_a_cloud_restart() {
 /// hot-swaps it while it keeps estimating.
 #[test]
 fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
-    use exo_cloud::finetune::{run_policy, BaseModel, Policy};
+    use exo_cloud::finetune::{Policy, WorkerConfig};
     use exo_schemas::messages::JsonMessage;
     use exo_schemas::{signing, ModelManifest};
     let venv = std::env::var_os("EXO_VENV")
@@ -220,24 +220,44 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
     let cal =
         exo_cloud::labels::Calibration::from_simulation("hipexo10", 100.0, 5, 4, 3.0).unwrap();
     exo_cloud::labels::label_store(&st, |_, _| Ok(cal.clone()), false, |_, _, _| {}).unwrap();
-    let svc = cloud(port, &store);
-
-    let trainer = exo_cloud::trainer::Trainer::start(Some(venv)).unwrap();
+    let trainer = exo_cloud::trainer::Trainer::start(Some(venv.clone())).unwrap();
     let data = exo_cloud::wearer::wearer_data(&st, "clinic", "exo-c").unwrap();
     assert!(data.strides >= 50, "{} labelled strides", data.strides);
-    // No trained checkpoint is committed for the fixture: the base is a fresh tiny model whose
-    // normalisation is fitted on the fleet's data (this wearer's, here), standing in as v1.
-    let base = BaseModel {
-        checkpoint: trainer
+    // No trained checkpoint is committed for the fixture: the fleet base is a fresh tiny model
+    // whose normalisation is fitted on the fleet's data (this wearer's, here), standing in as v1.
+    let base = dir.path().join("base.pt");
+    std::fs::write(
+        &base,
+        trainer
             .init_checkpoint(data.batch.clone(), "hipexo10", 100.0, "tiny", man.window)
             .unwrap(),
-        version: 1,
-    };
-    let policy = Policy {
-        min_new_strides: 20,
-        min_improvement_pct: 1.0,
-        seconds: 8.0,
-        ..Default::default()
+    )
+    .unwrap();
+    drop(trainer);
+    // The service again, now with its fine-tuning worker: it finds the labelled wearer,
+    // fine-tunes, decides, signs and pushes on its own.
+    let svc = {
+        let mut cfg = CloudConfig {
+            store: store.clone(),
+            signing_key: Some(dir.path().join("keys/fleet.key")),
+            ..Default::default()
+        };
+        cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
+        cfg.ingest.roll_s = 1.0;
+        cfg.finetune = WorkerConfig {
+            enabled: true,
+            period_s: 2.0,
+            base_checkpoint: Some(base),
+            base_version: 1,
+            venv: Some(venv),
+            policy: Policy {
+                min_new_strides: 20,
+                min_improvement_pct: 1.0,
+                seconds: 8.0,
+                ..Default::default()
+            },
+        };
+        Service::start(cfg).unwrap()
     };
     let push = {
         let mut c = zenoh::Config::default();
@@ -248,21 +268,6 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
             .unwrap();
         zenoh::Wait::wait(zenoh::open(c)).unwrap()
     };
-    std::thread::sleep(Duration::from_secs(1));
-    let rec = run_policy(
-        &st,
-        &trainer,
-        &key,
-        Some(&push),
-        "clinic",
-        "exo-c",
-        &base,
-        &policy,
-    )
-    .unwrap()
-    .expect("enough strides");
-    assert_eq!(rec.decision, "deployed", "{rec:?}");
-    assert_eq!(rec.version, 2);
     // The device takes it.
     let t0 = std::time::Instant::now();
     loop {
@@ -273,12 +278,21 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
             break;
         }
         assert!(
-            t0.elapsed() < Duration::from_secs(90),
+            t0.elapsed() < Duration::from_secs(120),
             "the agent did not swap to v2: {:?}",
             s.map(|s| s.last_update)
         );
         std::thread::sleep(Duration::from_millis(200));
     }
+    let deployed = exo_cloud::rollout::Registry::of(&st)
+        .deployed("clinic", "exo-c")
+        .unwrap()
+        .expect("a deployed record");
+    assert_eq!(
+        (deployed.version, deployed.parent_version),
+        (2, Some(1)),
+        "{deployed:?}"
+    );
     // The wearer's level-walking hip template, refit on their stored strides with the fleet
     // template (every wearer in the store: this one here) as the prior, signed and pushed.
     let data = exo_cloud::wearer::wearer_data(&st, "clinic", "exo-c").unwrap();
