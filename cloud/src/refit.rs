@@ -402,3 +402,71 @@ pub fn fleet_templates(
     }
     Ok(out)
 }
+
+/// The joints of a layout the templates drive: (angle channel, joint name, other leg?).
+pub fn joints_of(layout_id: &str) -> Vec<(&'static str, &'static str, bool)> {
+    if layout_id == "hipexo10" {
+        vec![
+            ("hip_l_pos_rad", "hip_l", false),
+            ("hip_r_pos_rad", "hip_r", true),
+        ]
+    } else {
+        vec![
+            ("thigh_l_pitch", "thigh_l", false),
+            ("thigh_r_pitch", "thigh_r", true),
+        ]
+    }
+}
+
+/// Fewest labelled strides of a terrain for a wearer's refit of it.
+pub const MIN_REFIT_STRIDES: usize = 10;
+
+/// Refits every joint × terrain of one wearer that has at least [`MIN_REFIT_STRIDES`] labelled
+/// strides, against the fleet templates `priors` (joint → terrain → template), versioned after
+/// `last_version(id)`; skips a template whose data did not change since `last_strides(id)`.
+/// Returns the unsigned templates to push.
+pub fn refit_wearer(
+    data: &crate::wearer::WearerData,
+    device: &str,
+    priors: &BTreeMap<String, BTreeMap<Terrain, TrajectoryTemplate>>,
+    cfg: &RefitConfig,
+    last_version: impl Fn(&str) -> u64,
+    last_strides: impl Fn(&str) -> Option<u64>,
+) -> Result<Vec<TrajectoryTemplate>, CloudError> {
+    let mut out = Vec::new();
+    for (channel, joint, other) in joints_of(&data.layout) {
+        let Some(by_terrain) = priors.get(joint) else {
+            continue;
+        };
+        for (terrain, prior) in by_terrain {
+            let (phase, angle_deg, strides) = wearer_samples(data, channel, other, *terrain)?;
+            if strides < MIN_REFIT_STRIDES {
+                continue;
+            }
+            let id = format!("{device}-{}-{joint}", terrain.code().to_lowercase());
+            if last_strides(&id) == Some(strides as u64) {
+                continue;
+            }
+            let (lo, hi) = angle_deg
+                .iter()
+                .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+            // The device's own limits are −60..110° and 400 °/s (edge TemplateLimits).
+            let bounds = TemplateBounds {
+                min_deg: (lo - 15.0).max(-60.0),
+                max_deg: (hi + 15.0).min(110.0),
+                max_vel_deg_s: 400.0,
+                nominal_stride_s: prior.bounds.nominal_stride_s,
+            };
+            let p = RefitProblem {
+                phase,
+                angle_deg,
+                strides,
+                prior: prior.clone(),
+                bounds,
+            };
+            let sol = solve(&p, cfg)?;
+            out.push(template(&p, &sol, device, last_version(&id) + 1, cfg));
+        }
+    }
+    Ok(out)
+}

@@ -211,6 +211,30 @@ impl Registry {
         read_jsonl(&self.root.join("state").join("templates.jsonl"))
     }
 
+    /// Where the signed template `id` version `version` of a device is kept.
+    pub fn template_path(&self, fleet: &str, device: &str, id: &str, version: u64) -> PathBuf {
+        self.root
+            .join("models")
+            .join(fleet)
+            .join(device)
+            .join("templates")
+            .join(format!("{id}-v{version}.json"))
+    }
+
+    /// Keeps a signed template (what [`Reconciler`] re-pushes) and records it.
+    pub fn keep_template(
+        &self,
+        fleet: &str,
+        device: &str,
+        t: &TrajectoryTemplate,
+    ) -> Result<(), CloudError> {
+        crate::store::write_atomic(
+            &self.template_path(fleet, device, &t.id, t.version),
+            &t.encode()?,
+        )?;
+        self.record_template(&template_record(fleet, device, t))
+    }
+
     /// Appends a template record and refreshes the `templates` table.
     pub fn record_template(&self, r: &TemplateRecord) -> Result<(), CloudError> {
         append_jsonl(&self.root.join("state").join("templates.jsonl"), r)?;
@@ -345,6 +369,63 @@ impl Reconciler {
                 .find(|r| r.fleet == fleet && r.device == device && r.decision == "deployed")
                 .cloned()
         }))
+    }
+
+    /// Re-pushes the newest kept template of each (terrain, joint) the device runs an older
+    /// version of (`running`: its heartbeat's `TERRAIN/joint` → version). Returns how many.
+    pub fn on_templates(
+        &mut self,
+        session: &zenoh::Session,
+        fleet: &str,
+        device: &str,
+        running: &std::collections::BTreeMap<String, u64>,
+    ) -> Result<u64, CloudError> {
+        let k = (fleet.to_string(), format!("{device}#templates"));
+        if self
+            .last_push
+            .get(&k)
+            .is_some_and(|t| t.elapsed() < self.min_interval)
+        {
+            return Ok(0);
+        }
+        let mut newest: std::collections::BTreeMap<(String, String), &TemplateRecord> =
+            Default::default();
+        let all = self.registry.templates()?;
+        for r in all
+            .iter()
+            .filter(|r| r.fleet == fleet && r.device == device)
+        {
+            let e = newest
+                .entry((r.terrain.clone(), r.joint.clone()))
+                .or_insert(r);
+            if r.version > e.version {
+                *e = r;
+            }
+        }
+        let mut n = 0;
+        for ((terrain, joint), r) in newest {
+            if running
+                .get(&format!("{terrain}/{joint}"))
+                .is_some_and(|v| *v >= r.version)
+            {
+                continue;
+            }
+            let p = self.registry.template_path(fleet, device, &r.id, r.version);
+            let Ok(bytes) = std::fs::read(&p) else {
+                continue;
+            };
+            session
+                .put(device_key(fleet, device, Stream::Template)?, bytes)
+                .wait()
+                .map_err(|e| CloudError::Zenoh(e.to_string()))?;
+            n += 1;
+        }
+        if n > 0 {
+            tracing::info!(fleet, device, n, "re-pushed templates");
+            self.last_push.insert(k, std::time::Instant::now());
+            self.pushes += n;
+        }
+        Ok(n)
     }
 
     /// Handles one heartbeat: re-pushes when the device is behind. Returns whether it pushed.

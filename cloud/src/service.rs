@@ -245,7 +245,7 @@ impl Service {
         }
         let mut subscribers = Vec::new();
         // Heartbeats also go to the reconciler (a thread of its own: it reads files and pushes).
-        let (status_tx, status_rx) = std::sync::mpsc::sync_channel::<(String, String, u64)>(4096);
+        let (status_tx, status_rx) = std::sync::mpsc::sync_channel::<Box<DeviceStatus>>(4096);
         let reconciler = match &cfg.signing_key {
             Some(p) => {
                 let key = exo_schemas::signing::files::read(p).map_err(|e| CloudError::Config {
@@ -262,9 +262,12 @@ impl Service {
                     std::thread::Builder::new()
                         .name("rollout".into())
                         .spawn(move || {
-                            for (f, d, v) in status_rx {
-                                if let Err(e) = rec.on_status(&s, &f, &d, v) {
-                                    tracing::warn!(device = %d, error = %e, "re-push failed");
+                            for st in status_rx {
+                                if let Err(e) = rec.on_status(&s, &st.fleet, &st.device, st.model_version) {
+                                    tracing::warn!(device = %st.device, error = %e, "re-push failed");
+                                }
+                                if let Err(e) = rec.on_templates(&s, &st.fleet, &st.device, &st.template_versions) {
+                                    tracing::warn!(device = %st.device, error = %e, "template re-push failed");
                                 }
                             }
                         })
@@ -286,11 +289,7 @@ impl Service {
                         let bytes = sample.payload().to_bytes();
                         if let Some(m) = decode_message(sample.key_expr().as_str(), &bytes, &c) {
                             if let (Incoming::Status(st, _), Some(stx)) = (&m, &stx) {
-                                let _ = stx.try_send((
-                                    st.fleet.clone(),
-                                    st.device.clone(),
-                                    st.model_version,
-                                ));
+                                let _ = stx.try_send(st.clone());
                             }
                             if let Err(TrySendError::Full(_)) = tx.try_send(m) {
                                 c.queue_full.fetch_add(1, Ordering::Relaxed);
@@ -403,6 +402,62 @@ impl Service {
     }
 }
 
+/// Refits a wearer's templates (those whose data changed), signs, pushes and records them.
+#[cfg(feature = "trainer")]
+fn refit_and_push(
+    store: &Store,
+    session: &zenoh::Session,
+    key: &ed25519_dalek::SigningKey,
+    fleet: &str,
+    device: &str,
+    priors: &std::collections::BTreeMap<
+        String,
+        std::collections::BTreeMap<exo_schemas::Terrain, exo_schemas::TrajectoryTemplate>,
+    >,
+) {
+    let reg = crate::rollout::Registry::of(store);
+    let (Ok(data), Ok(done)) = (
+        crate::wearer::wearer_data(store, fleet, device),
+        reg.templates(),
+    ) else {
+        return;
+    };
+    let mine: Vec<_> = done
+        .iter()
+        .filter(|r| r.fleet == fleet && r.device == device)
+        .collect();
+    let last_version = |id: &str| {
+        mine.iter()
+            .filter(|r| r.id == id)
+            .map(|r| r.version)
+            .max()
+            .unwrap_or(0)
+    };
+    let last_strides = |id: &str| {
+        mine.iter()
+            .rev()
+            .find(|r| r.id == id)
+            .and_then(|r| r.provenance.get("strides").and_then(|v| v.as_u64()))
+    };
+    let cfg = crate::refit::RefitConfig::default();
+    match crate::refit::refit_wearer(&data, device, priors, &cfg, last_version, last_strides) {
+        Ok(ts) => {
+            for mut t in ts {
+                match crate::rollout::push_template(session, key, fleet, device, &mut t) {
+                    Ok(()) => {
+                        if let Err(e) = reg.keep_template(fleet, device, &t) {
+                            tracing::warn!(device, error = %e, "template not recorded");
+                        }
+                        tracing::info!(device, id = %t.id, version = t.version, "template refit pushed");
+                    }
+                    Err(e) => tracing::warn!(device, error = %e, "template push failed"),
+                }
+            }
+        }
+        Err(e) => tracing::warn!(device, error = %e, "template refit failed"),
+    }
+}
+
 /// Every `period_s`: each labelled live wearer goes through the fine-tuning policy (from their
 /// deployed personal model, else the fleet base), and a deployed model is signed and pushed.
 #[cfg(feature = "trainer")]
@@ -456,7 +511,21 @@ fn finetune_worker(store: Store, session: zenoh::Session, stop: Arc<AtomicBool>,
         wearers.sort();
         wearers.dedup();
         let reg = crate::rollout::Registry::of(&store);
+        // The fleet templates of this round, from every labelled wearer.
+        let datas: Vec<crate::wearer::WearerData> = wearers
+            .iter()
+            .filter_map(|(f, d)| crate::wearer::wearer_data(&store, f, d).ok())
+            .collect();
+        let mut priors: std::collections::BTreeMap<String, _> = Default::default();
+        if let Some(first) = datas.first() {
+            for (channel, joint, other) in crate::refit::joints_of(&first.layout) {
+                if let Ok(t) = crate::refit::fleet_templates(&datas, channel, other, joint) {
+                    priors.insert(joint.to_string(), t);
+                }
+            }
+        }
         for (fleet, device) in wearers {
+            refit_and_push(&store, &session, &key, &fleet, &device, &priors);
             if stop.load(Ordering::SeqCst) {
                 break;
             }

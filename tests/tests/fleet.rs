@@ -259,15 +259,6 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
         };
         Service::start(cfg).unwrap()
     };
-    let push = {
-        let mut c = zenoh::Config::default();
-        c.insert_json5("mode", r#""peer""#).unwrap();
-        c.insert_json5("scouting/multicast/enabled", "false")
-            .unwrap();
-        c.insert_json5("connect/endpoints", &format!(r#"["tcp/127.0.0.1:{port}"]"#))
-            .unwrap();
-        zenoh::Wait::wait(zenoh::open(c)).unwrap()
-    };
     // The device takes it.
     let t0 = std::time::Instant::now();
     loop {
@@ -284,7 +275,8 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
         );
         std::thread::sleep(Duration::from_millis(200));
     }
-    let deployed = exo_cloud::rollout::Registry::of(&st)
+    let t_reg = exo_cloud::rollout::Registry::of(&st);
+    let deployed = t_reg
         .deployed("clinic", "exo-c")
         .unwrap()
         .expect("a deployed record");
@@ -293,54 +285,27 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
         (2, Some(1)),
         "{deployed:?}"
     );
-    // The wearer's level-walking hip template, refit on their stored strides with the fleet
-    // template (every wearer in the store: this one here) as the prior, signed and pushed.
-    let data = exo_cloud::wearer::wearer_data(&st, "clinic", "exo-c").unwrap();
-    let fleet = exo_cloud::refit::fleet_templates(
-        std::slice::from_ref(&data),
-        "hip_l_pos_rad",
-        false,
-        "hip_l",
-    )
-    .unwrap();
-    let prior = fleet[&exo_schemas::Terrain::LW].clone();
-    let (phase, angle_deg, strides) =
-        exo_cloud::refit::wearer_samples(&data, "hip_l_pos_rad", false, exo_schemas::Terrain::LW)
-            .unwrap();
-    let problem = exo_cloud::refit::RefitProblem {
-        phase,
-        angle_deg,
-        strides,
-        prior,
-        bounds: exo_schemas::messages::TemplateBounds {
-            min_deg: -60.0,
-            max_deg: 100.0,
-            max_vel_deg_s: 400.0,
-            nominal_stride_s: 1.15,
-        },
-    };
-    let rcfg = exo_cloud::refit::RefitConfig::default();
-    let sol = exo_cloud::refit::solve(&problem, &rcfg).unwrap();
-    let mut tpl = exo_cloud::refit::template(&problem, &sol, "exo-c", 2, &rcfg);
-    exo_cloud::rollout::push_template(&push, &key, "clinic", "exo-c", &mut tpl).unwrap();
-    exo_cloud::rollout::Registry::of(&st)
-        .record_template(&exo_cloud::rollout::template_record(
-            "clinic", "exo-c", &tpl,
-        ))
-        .unwrap();
+    // The same worker refits the wearer's templates (both hips, each terrain with enough
+    // strides) against the fleet templates, signs and pushes them; the agent installs them.
     let t0 = std::time::Instant::now();
     while agent
         .status()
         .and_then(|s| s.template_versions.get("LW/hip_l").copied())
-        != Some(2)
+        .is_none_or(|v| v < 1)
     {
         assert!(
             t0.elapsed() < Duration::from_secs(30),
             "the agent did not install the template: {:?}",
-            agent.status().map(|s| (s.template_versions, s.last_update))
+            agent.status().map(|s| (s.template_versions, s.counters))
         );
         std::thread::sleep(Duration::from_millis(200));
     }
+    let templates = t_reg.templates().unwrap();
+    assert!(
+        templates.iter().any(|r| r.id == "exo-c-lw-hip_l")
+            && templates.iter().any(|r| r.joint == "hip_r"),
+        "{templates:?}"
+    );
     let report = agent.stop().unwrap();
     assert_eq!(report.rt.counters.model_errors, 0);
     assert!(
