@@ -148,6 +148,14 @@ enum BenchCmd {
         #[arg(long, default_value_t = 50)]
         n: usize,
     },
+    /// Planned vs measured joint angle (the paper's Section IV-E metric) on a labelled dataset,
+    /// leave-one-subject-out: the fleet template from the other subjects, the wearer's refit
+    /// from the first 75 % of their level-walking strides, both scored on the last 25 %.
+    Trajectory {
+        /// Labelled dataset folder (e.g. the imported gt-hipexo).
+        #[arg(long)]
+        data: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -303,6 +311,9 @@ fn main() -> Result<()> {
             cmd: BenchCmd::Refit { n },
         } => bench_refit(n),
         Cmd::Bench {
+            cmd: BenchCmd::Trajectory { data },
+        } => bench_trajectory(&data),
+        Cmd::Bench {
             cmd:
                 BenchCmd::Ingest {
                     devices,
@@ -422,6 +433,107 @@ fn bench_refit(n: usize) -> Result<()> {
             "harmonics": cfg.harmonics, "grid": cfg.grid, "constraints": 4 * cfg.grid,
             "per_template_ms": {"p50": pct(&mut total, 50.0), "p99": pct(&mut total, 99.0), "max": pct(&mut total, 100.0)},
             "clarabel_solve_ms": {"p50": pct(&mut solver, 50.0), "p99": pct(&mut solver, 99.0)},
+        }))?
+    );
+    Ok(())
+}
+
+fn bench_trajectory(data: &std::path::Path) -> Result<()> {
+    use exo_cloud::refit::{solve, RefitConfig, RefitProblem};
+    use exo_schemas::Terrain;
+    let recs = exo_cloud::labels::read_dataset(data, &[])?;
+    let l = exo_schemas::layout(recs[0].layout)?;
+    let ch = l
+        .index_of("hip_l_pos_rad")
+        .or_else(|| l.index_of("thigh_l_pitch"))
+        .context("no left hip or thigh angle")?;
+    let joint = if l.id == "hipexo10" {
+        "hip_l"
+    } else {
+        "thigh_l"
+    };
+    let mut subjects: Vec<String> = recs.iter().map(|r| r.subject.clone()).collect();
+    subjects.sort();
+    subjects.dedup();
+    // Stable level-walking samples of a recording: (phase, angle°).
+    let lw = |r: &exo_sim::sim::Recording| -> Vec<(f64, f64)> {
+        let lab = &r.labels;
+        (0..r.len())
+            .filter(|&i| {
+                lab.terrain[i] == Terrain::LW
+                    && !lab.transition[i]
+                    && lab.phase_rate[i] > 0.0
+                    && lab.phase[i].is_finite()
+                    && r.channels[ch][i].is_finite()
+            })
+            .map(|i| (lab.phase[i] as f64, (r.channels[ch][i] as f64).to_degrees()))
+            .collect()
+    };
+    let score = |t: &exo_schemas::TrajectoryTemplate, s: &[(f64, f64)]| -> (f64, f64) {
+        let p: Vec<f64> = s.iter().map(|(ph, _)| t.angle_at(*ph)).collect();
+        let m: Vec<f64> = s.iter().map(|x| x.1).collect();
+        let se: f64 = p.iter().zip(&m).map(|(a, b)| (a - b).powi(2)).sum();
+        (
+            (se / m.len().max(1) as f64).sqrt(),
+            exo_sim::metrics::pearson(&p, &m),
+        )
+    };
+    let mut rows = Vec::new();
+    for subj in &subjects {
+        let others: Vec<_> = recs
+            .iter()
+            .filter(|r| &r.subject != subj)
+            .cloned()
+            .collect();
+        let Some(prior) =
+            exo_sim::templates::templates_from_recordings(&others, ch, false, joint, "fleet")
+                .remove(&Terrain::LW)
+        else {
+            continue;
+        };
+        let mine: Vec<(f64, f64)> = recs
+            .iter()
+            .filter(|r| &r.subject == subj)
+            .flat_map(lw)
+            .collect();
+        if mine.len() < 1000 {
+            continue;
+        }
+        let cut = mine.len() * 3 / 4;
+        let (fit, test) = mine.split_at(cut);
+        let wraps = fit.windows(2).filter(|w| w[1].0 < w[0].0 - 0.5).count();
+        let (lo, hi) = fit
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(a, b), x| (a.min(x.1), b.max(x.1)));
+        let p = RefitProblem {
+            phase: fit.iter().map(|x| x.0).collect(),
+            angle_deg: fit.iter().map(|x| x.1).collect(),
+            strides: wraps,
+            prior: prior.clone(),
+            bounds: exo_schemas::messages::TemplateBounds {
+                min_deg: (lo - 15.0).max(-60.0),
+                max_deg: (hi + 15.0).min(110.0),
+                max_vel_deg_s: 400.0,
+                nominal_stride_s: prior.bounds.nominal_stride_s,
+            },
+        };
+        let sol = solve(&p, &RefitConfig::default())?;
+        let refit = exo_cloud::refit::template(&p, &sol, subj, 2, &RefitConfig::default());
+        let (fr, fp) = score(&prior, test);
+        let (rr, rp) = score(&refit, test);
+        rows.push(
+            serde_json::json!({"subject": subj, "fit_strides": wraps, "test_samples": test.len(),
+            "fleet_rmse_deg": fr, "fleet_r": fp, "refit_rmse_deg": rr, "refit_r": rp}),
+        );
+    }
+    let mean =
+        |k: &str| rows.iter().filter_map(|r| r[k].as_f64()).sum::<f64>() / rows.len().max(1) as f64;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&serde_json::json!({
+            "data": data.display().to_string(), "joint": joint, "terrain": "LW",
+            "mean_fleet_rmse_deg": mean("fleet_rmse_deg"), "mean_refit_rmse_deg": mean("refit_rmse_deg"),
+            "mean_fleet_r": mean("fleet_r"), "mean_refit_r": mean("refit_r"), "subjects": rows,
         }))?
     );
     Ok(())
