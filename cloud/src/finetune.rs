@@ -11,8 +11,6 @@ use crate::store::{now_ms, Store};
 #[cfg(feature = "trainer")]
 use crate::trainer::{FineTuneRequest, Trainer};
 #[cfg(feature = "trainer")]
-use crate::wearer::wearer_data;
-#[cfg(feature = "trainer")]
 use crate::CloudError;
 #[cfg(feature = "trainer")]
 use ed25519_dalek::SigningKey;
@@ -129,9 +127,11 @@ pub fn decide(
     (true, format!("phase RMSE {b:.2} → {a:.2} % ({gain:+.1} %)"))
 }
 
-/// One round of the policy for one wearer: decides whether to fine-tune, fine-tunes, records
-/// the attempt, and pushes the model when it is deployed (`session`: the Zenoh session to push
-/// on; none: record only). Returns the record, or `None` when there were too few new strides.
+/// One round of the policy for one wearer (`data`: their labelled samples, from
+/// [`wearer_data`](crate::wearer::wearer_data)): decides whether to fine-tune, fine-tunes,
+/// records the attempt, and pushes the model when it is deployed (`session`: the Zenoh session
+/// to push on; none: record only). Returns the record, or `None` when there were too few new
+/// strides.
 #[cfg(feature = "trainer")]
 #[allow(clippy::too_many_arguments)]
 pub fn run_policy(
@@ -141,11 +141,11 @@ pub fn run_policy(
     session: Option<&zenoh::Session>,
     fleet: &str,
     device: &str,
+    data: &crate::wearer::WearerData,
     base: &BaseModel,
     policy: &Policy,
 ) -> Result<Option<ModelRecord>, CloudError> {
     let reg = Registry::of(store);
-    let data = wearer_data(store, fleet, device)?;
     let used: u64 = reg
         .models()?
         .iter()
@@ -161,8 +161,8 @@ pub fn run_policy(
     let version = reg.last_version(fleet, device)?.max(base.version) + 1;
     let req = FineTuneRequest {
         base_checkpoint: base.checkpoint.clone(),
-        samples: data.batch,
-        layout: data.layout,
+        samples: data.batch.clone(),
+        layout: data.layout.clone(),
         rate_hz: data.rate_hz,
         seconds: policy.seconds,
         holdout: policy.holdout,
@@ -204,6 +204,8 @@ pub fn run_policy(
             }
         }
     }
+    // The record's time is when it was decided (and pushed), not when training began.
+    record.t_ms = now_ms();
     reg.record(&record)?;
     Ok(Some(record))
 }

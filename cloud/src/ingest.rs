@@ -261,20 +261,17 @@ impl Ingestor {
                 bump(&counters.torn_bytes, read.torn_bytes);
             }
             for r in &read.records {
-                if r.kind == RecordKind::Imu {
-                    if let Ok(b) = ImuBatch::decode(&r.payload) {
-                        let key = (b.fleet.clone(), b.device.clone(), b.session.clone());
-                        let m = sessions
-                            .entry(key.clone())
-                            .or_insert_with(|| SessionMeta::new(&key, r.received_ms, "live"));
-                        if !m.seqs.contains(b.seq) {
-                            m.add_batch(&b, r.received_ms);
-                        }
+                let Ok(d) = crate::store::Decoded::of(r) else {
+                    continue;
+                };
+                let key = d.session();
+                let m = sessions
+                    .entry(key.clone())
+                    .or_insert_with(|| SessionMeta::new(&key, r.received_ms, "live"));
+                if let crate::store::Decoded::Imu(b) = &d {
+                    if !m.seqs.contains(b.seq) {
+                        m.add_batch(b, r.received_ms);
                     }
-                } else if let Ok(key) = crate::store::session_of(r) {
-                    sessions
-                        .entry(key.clone())
-                        .or_insert_with(|| SessionMeta::new(&key, r.received_ms, "live"));
                 }
             }
             replay.push(id);
@@ -545,11 +542,8 @@ fn ack_of(key: &SessionKey, seq: u64) -> Ack {
 }
 
 fn skip_stale_gap(m: &mut SessionMeta, now: u64, timeout_ms: u64, counters: &Counters) {
-    let mut all = m.seqs.clone();
-    for &(lo, hi) in &m.skipped.0 {
-        all.insert_range(lo, hi);
-    }
-    match all.first_gap() {
+    let gap = m.covered().first_gap();
+    match gap {
         None => m.gap_since_ms = None,
         Some((lo, hi)) => match m.gap_since_ms {
             None => m.gap_since_ms = Some(now),

@@ -378,7 +378,7 @@ pub fn wearer_samples(
 /// The fleet-average templates of a joint per terrain from every wearer's labelled walking
 /// (the phase-binned mean, Fourier smoothed, as the edge's own builder).
 pub fn fleet_templates(
-    wearers: &[crate::wearer::WearerData],
+    wearers: &[&crate::wearer::WearerData],
     channel: &str,
     other_leg: bool,
     joint: &str,

@@ -329,6 +329,33 @@ pub fn template_record(fleet: &str, device: &str, t: &TrajectoryTemplate) -> Tem
     }
 }
 
+/// A JSON-lines file read again only when its modification time changes (the reconciler
+/// looks at the registry on every heartbeat).
+struct Cached<T> {
+    stamp: Option<std::time::SystemTime>,
+    rows: Vec<T>,
+}
+
+impl<T> Default for Cached<T> {
+    fn default() -> Self {
+        Cached {
+            stamp: None,
+            rows: Vec::new(),
+        }
+    }
+}
+
+impl<T: for<'de> Deserialize<'de>> Cached<T> {
+    fn get(&mut self, path: &Path) -> Result<&[T], CloudError> {
+        let stamp = std::fs::metadata(path).and_then(|m| m.modified()).ok();
+        if stamp.is_none() || stamp != self.stamp {
+            self.rows = read_jsonl(path)?;
+            self.stamp = stamp;
+        }
+        Ok(&self.rows)
+    }
+}
+
 /// Keeps devices on the model the registry deployed to them: given each device's reported
 /// model version (from its heartbeat), re-pushes the deployed model when the device runs an
 /// older one (it was offline at the push, or rolled back), at most once per `min_interval`.
@@ -337,7 +364,8 @@ pub struct Reconciler {
     key: SigningKey,
     min_interval: std::time::Duration,
     last_push: std::collections::HashMap<(String, String), std::time::Instant>,
-    cache: Option<(std::time::SystemTime, Vec<ModelRecord>)>,
+    models: Cached<ModelRecord>,
+    templates: Cached<TemplateRecord>,
     /// Pushes made.
     pub pushes: u64,
 }
@@ -350,25 +378,21 @@ impl Reconciler {
             key,
             min_interval,
             last_push: Default::default(),
-            cache: None,
+            models: Cached::default(),
+            templates: Cached::default(),
             pushes: 0,
         }
     }
 
     fn deployed(&mut self, fleet: &str, device: &str) -> Result<Option<ModelRecord>, CloudError> {
         let p = self.registry.root.join("state").join("registry.jsonl");
-        let mtime = std::fs::metadata(&p).and_then(|m| m.modified()).ok();
-        let fresh = matches!((&self.cache, mtime), (Some((t, _)), Some(m)) if *t == m);
-        if !fresh {
-            let all = self.registry.models()?;
-            self.cache = mtime.map(|m| (m, all));
-        }
-        Ok(self.cache.as_ref().and_then(|(_, all)| {
-            all.iter()
-                .rev()
-                .find(|r| r.fleet == fleet && r.device == device && r.decision == "deployed")
-                .cloned()
-        }))
+        Ok(self
+            .models
+            .get(&p)?
+            .iter()
+            .rev()
+            .find(|r| r.fleet == fleet && r.device == device && r.decision == "deployed")
+            .cloned())
     }
 
     /// Re-pushes the newest kept template of each (terrain, joint) the device runs an older
@@ -390,11 +414,15 @@ impl Reconciler {
         }
         let mut newest: std::collections::BTreeMap<(String, String), &TemplateRecord> =
             Default::default();
-        let all = self.registry.templates()?;
-        for r in all
+        let p = self.registry.root.join("state").join("templates.jsonl");
+        let all: Vec<TemplateRecord> = self
+            .templates
+            .get(&p)?
             .iter()
             .filter(|r| r.fleet == fleet && r.device == device)
-        {
+            .cloned()
+            .collect();
+        for r in all.iter() {
             let e = newest
                 .entry((r.terrain.clone(), r.joint.clone()))
                 .or_insert(r);
@@ -404,9 +432,11 @@ impl Reconciler {
         }
         let mut n = 0;
         for ((terrain, joint), r) in newest {
-            if running
-                .get(&format!("{terrain}/{joint}"))
-                .is_some_and(|v| *v >= r.version)
+            let young = now_ms().saturating_sub(r.t_ms) < self.min_interval.as_millis() as u64;
+            if young
+                || running
+                    .get(&format!("{terrain}/{joint}"))
+                    .is_some_and(|v| *v >= r.version)
             {
                 continue;
             }
@@ -439,7 +469,10 @@ impl Reconciler {
         let Some(rec) = self.deployed(fleet, device)? else {
             return Ok(false);
         };
-        if running_version >= rec.version {
+        // A heartbeat sent before the device took a fresh push is not a reason to push again:
+        // the record's own push counts as the last one.
+        let young = now_ms().saturating_sub(rec.t_ms) < self.min_interval.as_millis() as u64;
+        if running_version >= rec.version || young {
             return Ok(false);
         }
         let k = (fleet.to_string(), device.to_string());

@@ -410,16 +410,14 @@ fn refit_and_push(
     key: &ed25519_dalek::SigningKey,
     fleet: &str,
     device: &str,
+    data: &crate::wearer::WearerData,
     priors: &std::collections::BTreeMap<
         String,
         std::collections::BTreeMap<exo_schemas::Terrain, exo_schemas::TrajectoryTemplate>,
     >,
 ) {
     let reg = crate::rollout::Registry::of(store);
-    let (Ok(data), Ok(done)) = (
-        crate::wearer::wearer_data(store, fleet, device),
-        reg.templates(),
-    ) else {
+    let Ok(done) = reg.templates() else {
         return;
     };
     let mine: Vec<_> = done
@@ -440,7 +438,7 @@ fn refit_and_push(
             .and_then(|r| r.provenance.get("strides").and_then(|v| v.as_u64()))
     };
     let cfg = crate::refit::RefitConfig::default();
-    match crate::refit::refit_wearer(&data, device, priors, &cfg, last_version, last_strides) {
+    match crate::refit::refit_wearer(data, device, priors, &cfg, last_version, last_strides) {
         Ok(ts) => {
             for mut t in ts {
                 match crate::rollout::push_template(session, key, fleet, device, &mut t) {
@@ -511,27 +509,33 @@ fn finetune_worker(store: Store, session: zenoh::Session, stop: Arc<AtomicBool>,
         wearers.sort();
         wearers.dedup();
         let reg = crate::rollout::Registry::of(&store);
-        // The fleet templates of this round, from every labelled wearer.
-        let datas: Vec<crate::wearer::WearerData> = wearers
-            .iter()
-            .filter_map(|(f, d)| crate::wearer::wearer_data(&store, f, d).ok())
+        // Each wearer's labelled samples, read once per round: the fleet templates come from
+        // all of them, the refit and the fine-tune from each.
+        let datas: Vec<((String, String), crate::wearer::WearerData)> = wearers
+            .into_iter()
+            .filter_map(|(f, d)| {
+                let data = crate::wearer::wearer_data(&store, &f, &d).ok()?;
+                Some(((f, d), data))
+            })
             .collect();
+        let all: Vec<&crate::wearer::WearerData> = datas.iter().map(|x| &x.1).collect();
         let mut priors: std::collections::BTreeMap<String, _> = Default::default();
-        if let Some(first) = datas.first() {
+        if let Some(first) = all.first() {
             for (channel, joint, other) in crate::refit::joints_of(&first.layout) {
-                if let Ok(t) = crate::refit::fleet_templates(&datas, channel, other, joint) {
+                if let Ok(t) = crate::refit::fleet_templates(&all, channel, other, joint) {
                     priors.insert(joint.to_string(), t);
                 }
             }
         }
-        for (fleet, device) in wearers {
-            refit_and_push(&store, &session, &key, &fleet, &device, &priors);
+        for ((fleet, device), data) in &datas {
+            let (fleet, device) = (fleet.as_str(), device.as_str());
+            refit_and_push(&store, &session, &key, fleet, device, data, &priors);
             if stop.load(Ordering::SeqCst) {
                 break;
             }
-            let base = match reg.deployed(&fleet, &device) {
+            let base = match reg.deployed(fleet, device) {
                 Ok(Some(r)) => std::fs::read(
-                    reg.model_dir(&fleet, &device, r.version)
+                    reg.model_dir(fleet, device, r.version)
                         .join("checkpoint.pt"),
                 )
                 .ok()
@@ -562,8 +566,9 @@ fn finetune_worker(store: Store, session: zenoh::Session, stop: Arc<AtomicBool>,
                 t,
                 &key,
                 Some(&session),
-                &fleet,
-                &device,
+                fleet,
+                device,
+                data,
                 &base,
                 &w.policy,
             ) {

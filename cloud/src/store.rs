@@ -165,16 +165,21 @@ impl SessionMeta {
         }
     }
 
-    /// The highest seq that may be acknowledged (stored or given up on, with all below).
-    pub fn ack_watermark(&self) -> Option<u64> {
+    /// The seqs stored or given up on (a copy only when some were given up on).
+    pub fn covered(&self) -> std::borrow::Cow<'_, SeqSet> {
         if self.skipped.is_empty() {
-            return self.seqs.watermark();
+            return std::borrow::Cow::Borrowed(&self.seqs);
         }
         let mut all = self.seqs.clone();
         for &(lo, hi) in &self.skipped.0 {
             all.insert_range(lo, hi);
         }
-        all.watermark()
+        std::borrow::Cow::Owned(all)
+    }
+
+    /// The highest seq that may be acknowledged (stored or given up on, with all below).
+    pub fn ack_watermark(&self) -> Option<u64> {
+        self.covered().watermark()
     }
 
     /// Records a stored batch.
@@ -419,29 +424,43 @@ impl Store {
             torn_bytes: read.torn_bytes,
             ..Default::default()
         };
-        let mut groups: BTreeMap<(SessionKey, RecordKind), Vec<&Record>> = BTreeMap::new();
+        // Each record decoded once, grouped by session and kind.
+        let mut groups: BTreeMap<(SessionKey, RecordKind), (u64, Vec<Decoded>)> = BTreeMap::new();
         for r in &read.records {
-            match session_of(r) {
-                Ok(k) => groups.entry((k, r.kind)).or_default().push(r),
+            match Decoded::of(r) {
+                Ok(d) => {
+                    let e = groups
+                        .entry((d.session(), r.kind))
+                        .or_insert_with(|| (r.received_ms, Vec::new()));
+                    e.1.push(d);
+                }
                 Err(_) => report.undecodable += 1,
             }
         }
         let part = format!("part-{id:010}.parquet");
-        for ((key, kind), records) in groups {
+        for ((key, kind), (first_ms, records)) in groups {
             let fallback;
             let meta = match metas.get(&key) {
                 Some(m) => *m,
                 None => {
-                    fallback = SessionMeta::new(&key, records[0].received_ms, "live");
+                    fallback = SessionMeta::new(&key, first_ms, "live");
                     &fallback
                 }
             };
+            macro_rules! pick {
+                ($variant:path) => {
+                    records
+                        .into_iter()
+                        .filter_map(|d| match d {
+                            $variant(m) => Some(m),
+                            _ => None,
+                        })
+                        .collect::<Vec<_>>()
+                };
+            }
             let (table, batch) = match kind {
                 RecordKind::Imu => {
-                    let batches: Vec<ImuBatch> = records
-                        .iter()
-                        .filter_map(|r| ImuBatch::decode(&r.payload).ok())
-                        .collect();
+                    let batches = pick!(Decoded::Imu);
                     let Some(first) = batches.first() else {
                         continue;
                     };
@@ -452,28 +471,21 @@ impl Store {
                     )
                 }
                 RecordKind::Phase => {
-                    let v: Vec<PhaseEstimate> = records
-                        .iter()
-                        .filter_map(|r| PhaseEstimate::decode(&r.payload).ok())
-                        .collect();
+                    let v = pick!(Decoded::Phase);
                     report.estimates += v.len() as u64;
                     ("estimates".to_string(), estimates_batch(&v)?)
                 }
                 RecordKind::Event => {
-                    let v: Vec<GaitEvent> = records
-                        .iter()
-                        .filter_map(|r| GaitEvent::decode(&r.payload).ok())
-                        .collect();
+                    let v = pick!(Decoded::Event);
                     report.events += v.len() as u64;
                     ("events".to_string(), events_batch(&v)?)
                 }
                 RecordKind::Status => {
                     let v: Vec<(u64, DeviceStatus)> = records
-                        .iter()
-                        .filter_map(|r| {
-                            DeviceStatus::decode(&r.payload)
-                                .ok()
-                                .map(|s| (r.received_ms, s))
+                        .into_iter()
+                        .filter_map(|d| match d {
+                            Decoded::Status(t, m) => Some((t, m)),
+                            _ => None,
                         })
                         .collect();
                     report.statuses += v.len() as u64;
@@ -517,27 +529,40 @@ pub struct CompactReport {
     pub torn_bytes: u64,
 }
 
-/// The session of a WAL record.
-pub fn session_of(r: &Record) -> Result<SessionKey, CloudError> {
-    let k = |f: &str, d: &str, s: &str| (f.to_string(), d.to_string(), s.to_string());
-    Ok(match r.kind {
-        RecordKind::Imu => {
-            let b = ImuBatch::decode(&r.payload)?;
-            k(&b.fleet, &b.device, &b.session)
-        }
-        RecordKind::Phase => {
-            let m = PhaseEstimate::decode(&r.payload)?;
-            k(&m.fleet, &m.device, &m.session)
-        }
-        RecordKind::Event => {
-            let m = GaitEvent::decode(&r.payload)?;
-            k(&m.fleet, &m.device, &m.session)
-        }
-        RecordKind::Status => {
-            let m = DeviceStatus::decode(&r.payload)?;
-            k(&m.fleet, &m.device, &m.session)
-        }
-    })
+/// A WAL record decoded (every record was validated when it was accepted).
+#[derive(Debug, Clone)]
+pub enum Decoded {
+    /// A sample batch.
+    Imu(ImuBatch),
+    /// A phase estimate.
+    Phase(PhaseEstimate),
+    /// A gait event.
+    Event(GaitEvent),
+    /// A heartbeat, with its reception time (Unix ms).
+    Status(u64, DeviceStatus),
+}
+
+impl Decoded {
+    /// Decodes a record's payload by its kind.
+    pub fn of(r: &Record) -> Result<Decoded, CloudError> {
+        Ok(match r.kind {
+            RecordKind::Imu => Decoded::Imu(ImuBatch::decode(&r.payload)?),
+            RecordKind::Phase => Decoded::Phase(PhaseEstimate::decode(&r.payload)?),
+            RecordKind::Event => Decoded::Event(GaitEvent::decode(&r.payload)?),
+            RecordKind::Status => Decoded::Status(r.received_ms, DeviceStatus::decode(&r.payload)?),
+        })
+    }
+
+    /// The (fleet, device, session) it belongs to.
+    pub fn session(&self) -> SessionKey {
+        let (f, d, s) = match self {
+            Decoded::Imu(m) => (&m.fleet, &m.device, &m.session),
+            Decoded::Phase(m) => (&m.fleet, &m.device, &m.session),
+            Decoded::Event(m) => (&m.fleet, &m.device, &m.session),
+            Decoded::Status(_, m) => (&m.fleet, &m.device, &m.session),
+        };
+        (f.clone(), d.clone(), s.clone())
+    }
 }
 
 /// The Arrow schema of `samples_<layout>`: `seq` (null for imported data), `t_s`, the

@@ -240,6 +240,8 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
         let mut cfg = CloudConfig {
             store: store.clone(),
             signing_key: Some(dir.path().join("keys/fleet.key")),
+            // A push the reconnecting device missed is sent again after this long.
+            repush_interval_s: 15.0,
             ..Default::default()
         };
         cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
