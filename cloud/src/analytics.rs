@@ -531,6 +531,8 @@ pub enum Format {
     Json,
     /// CSV with a header row.
     Csv,
+    /// A Markdown (GitHub) table, numbers to 4 significant digits.
+    Markdown,
 }
 
 fn any_to_json(v: AnyValue) -> serde_json::Value {
@@ -608,7 +610,47 @@ pub fn render(df: &DataFrame, format: Format) -> String {
         Format::Table => format!("{df}"),
         Format::Json => serde_json::to_string_pretty(&to_json(df)).unwrap_or_default(),
         Format::Csv => to_csv(df),
+        Format::Markdown => to_markdown(df),
     }
+}
+
+/// A frame as a Markdown table (floats to 4 significant digits, `|` escaped).
+pub fn to_markdown(df: &DataFrame) -> String {
+    let cols = df.columns();
+    let cell = |v: AnyValue| -> String {
+        let s = match v {
+            AnyValue::Null => String::new(),
+            AnyValue::String(s) => s.to_string(),
+            AnyValue::Float64(x) => sig4(x),
+            AnyValue::Float32(x) => sig4(x as f64),
+            v => v.to_string(),
+        };
+        s.replace('|', "\\|")
+    };
+    let mut out = format!(
+        "| {} |\n|{}\n",
+        cols.iter()
+            .map(|c| c.name().to_string())
+            .collect::<Vec<_>>()
+            .join(" | "),
+        "---|".repeat(cols.len())
+    );
+    for i in 0..df.height() {
+        let row: Vec<String> = cols
+            .iter()
+            .map(|c| c.get(i).map(cell).unwrap_or_default())
+            .collect();
+        out += &format!("| {} |\n", row.join(" | "));
+    }
+    out
+}
+
+fn sig4(x: f64) -> String {
+    if !x.is_finite() || x == 0.0 {
+        return format!("{x}");
+    }
+    let digits = (3 - x.abs().log10().floor() as i32).clamp(0, 12) as usize;
+    format!("{x:.digits$}")
 }
 
 /// A frame as one Arrow record batch (numeric, boolean and string columns keep their types;

@@ -27,8 +27,10 @@ pub struct Policy {
     pub min_new_strides: u64,
     /// Deploy only if the held-out phase RMSE falls by at least this much, %.
     pub min_improvement_pct: f64,
-    /// ... and no terrain's RMSE rises by more than this, % (relative).
+    /// ... and no terrain's RMSE rises by more than this, % (relative) ...
     pub max_terrain_worse_pct: f64,
+    /// ... among the terrains with at least this many held-out samples (fewer say too little).
+    pub min_terrain_samples: u64,
     /// Training budget, s.
     pub seconds: f64,
     /// Most recent fraction of each session held out for the decision.
@@ -43,6 +45,7 @@ impl Default for Policy {
             min_new_strides: 200,
             min_improvement_pct: 5.0,
             max_terrain_worse_pct: 10.0,
+            min_terrain_samples: 500,
             seconds: 60.0,
             holdout: 0.25,
             threads: 1,
@@ -110,6 +113,10 @@ pub fn decide(
         );
     }
     for t in Terrain::ALL {
+        let n = get(before, &format!("{}_samples", t.code())).unwrap_or(f64::INFINITY);
+        if n < policy.min_terrain_samples as f64 {
+            continue;
+        }
         let k = format!("{}_phase_rmse_pct", t.code());
         if let (Some(tb), Some(ta)) = (get(before, &k), get(after, &k)) {
             if ta > tb * (1.0 + policy.max_terrain_worse_pct / 100.0) {
@@ -208,4 +215,35 @@ pub fn run_policy(
     record.t_ms = now_ms();
     reg.record(&record)?;
     Ok(Some(record))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn the_rule_needs_the_gain_and_no_well_sampled_terrain_worse() {
+        let p = Policy::default();
+        let before = json!({"phase_rmse_pct": 4.0, "LW_phase_rmse_pct": 3.0, "LW_samples": 5000,
+                            "SD_phase_rmse_pct": 10.0, "SD_samples": 200});
+        // 10 % better overall; SD 30 % worse but on 2 s of held-out walking: deployed.
+        let after =
+            json!({"phase_rmse_pct": 3.6, "LW_phase_rmse_pct": 2.9, "SD_phase_rmse_pct": 13.0});
+        assert!(
+            decide(&p, &before, &after).0,
+            "{:?}",
+            decide(&p, &before, &after)
+        );
+        // Level walking (well sampled) 20 % worse: rejected, and the reason names it.
+        let after = json!({"phase_rmse_pct": 3.6, "LW_phase_rmse_pct": 3.6});
+        let (ok, why) = decide(&p, &before, &after);
+        assert!(!ok && why.starts_with("LW worse"), "{why}");
+        // Too little gain.
+        let after = json!({"phase_rmse_pct": 3.9});
+        let (ok, why) = decide(&p, &before, &after);
+        assert!(!ok && why.contains("less than the required"), "{why}");
+        // No metrics.
+        assert!(!decide(&p, &json!({}), &json!({})).0);
+    }
 }

@@ -283,6 +283,41 @@ pub fn solve(p: &RefitProblem, cfg: &RefitConfig) -> Result<RefitSolution, Cloud
     })
 }
 
+/// Most recent fraction of a wearer's samples held out to score a refit against the fleet
+/// template it starts from.
+pub const HOLDOUT: f64 = 0.25;
+
+/// RMS, degrees, of the fleet template and of a refit on the first 75 % of `p`'s samples
+/// (in time order), both against the last 25 % ([`HOLDOUT`]): how much closer to this
+/// wearer's walking the refit brings the planned angle. `None` when too few strides remain
+/// on either side.
+pub fn holdout_rms(p: &RefitProblem, cfg: &RefitConfig) -> Result<Option<(f64, f64)>, CloudError> {
+    let n = p.phase.len();
+    let cut = ((1.0 - HOLDOUT) * n as f64) as usize;
+    let fit_strides = (p.strides as f64 * (1.0 - HOLDOUT)).floor() as usize;
+    if fit_strides < MIN_REFIT_STRIDES || n - cut < 100 {
+        return Ok(None);
+    }
+    let fit = RefitProblem {
+        phase: p.phase[..cut].to_vec(),
+        angle_deg: p.angle_deg[..cut].to_vec(),
+        strides: fit_strides,
+        prior: p.prior.clone(),
+        bounds: p.bounds,
+    };
+    let sol = solve(&fit, cfg)?;
+    let refit = template(&fit, &sol, &p.prior.user, 0, cfg);
+    let rms = |t: &TrajectoryTemplate| {
+        let se: f64 = p.phase[cut..]
+            .iter()
+            .zip(&p.angle_deg[cut..])
+            .map(|(phi, y)| (t.angle_at(*phi) - y).powi(2))
+            .sum();
+        (se / (n - cut) as f64).sqrt()
+    };
+    Ok(Some((rms(&p.prior), rms(&refit))))
+}
+
 /// The refit as an unsigned template for `user` (the caller signs it).
 pub fn template(
     p: &RefitProblem,
@@ -465,7 +500,14 @@ pub fn refit_wearer(
                 bounds,
             };
             let sol = solve(&p, cfg)?;
-            out.push(template(&p, &sol, device, last_version(&id) + 1, cfg));
+            let mut t = template(&p, &sol, device, last_version(&id) + 1, cfg);
+            if let Some((fleet_rms, refit_rms)) = holdout_rms(&p, cfg)? {
+                t.provenance
+                    .insert("holdout_fleet_rms_deg".into(), fleet_rms.into());
+                t.provenance
+                    .insert("holdout_refit_rms_deg".into(), refit_rms.into());
+            }
+            out.push(t);
         }
     }
     Ok(out)

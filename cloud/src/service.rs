@@ -671,6 +671,7 @@ fn query_loop(rx: Receiver<zenoh::query::Query>, root: PathBuf, counters: Arc<Co
             None | Some("json") | Some("arrow") => Format::Json,
             Some("csv") => Format::Csv,
             Some("table") => Format::Table,
+            Some("markdown") => Format::Markdown,
             Some(other) => {
                 let _ = q
                     .reply_err(format!(

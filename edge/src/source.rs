@@ -110,11 +110,13 @@ impl RecordingSource {
         subject: usize,
         minutes: f64,
         looping: bool,
+        walk: usize,
     ) -> Result<Self, SourceError> {
-        let recs =
-            exo_sim::simulate_sessions(layout, rate_hz, seed, subject..subject + 1, minutes)?;
+        let recs = vec![exo_sim::simulate_walk(
+            layout, rate_hz, seed, subject, minutes, walk,
+        )?];
         let what = format!(
-            "simulator ({layout}, {rate_hz} Hz, seed {seed}, {}, {minutes} min)",
+            "simulator ({layout}, {rate_hz} Hz, seed {seed}, {} walk {walk}, {minutes} min)",
             exo_sim::subject_id(subject)
         );
         RecordingSource::new(recs, looping, what)
@@ -226,6 +228,11 @@ pub enum SourceConfig {
         /// Start again at the end.
         #[serde(default = "yes")]
         looping: bool,
+        /// Which walk of this subject (0-based): the same person on another terrain course
+        /// and noise, e.g. a second walking bout that a model fine-tuned on the first has not
+        /// seen.
+        #[serde(default)]
+        walk: usize,
     },
     /// Replay of a dataset folder.
     Dataset {
@@ -272,6 +279,7 @@ impl Default for SourceConfig {
             subject: 0,
             minutes: default_minutes(),
             looping: true,
+            walk: 0,
         }
     }
 }
@@ -287,7 +295,10 @@ impl SourceConfig {
                 subject,
                 minutes,
                 looping,
-            } => RecordingSource::simulated(layout, *rate_hz, *seed, *subject, *minutes, *looping),
+                walk,
+            } => RecordingSource::simulated(
+                layout, *rate_hz, *seed, *subject, *minutes, *looping, *walk,
+            ),
             SourceConfig::Dataset {
                 path,
                 subject,

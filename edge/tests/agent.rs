@@ -50,6 +50,7 @@ fn base_config(spool: &Path, connect: Option<u16>) -> AgentConfig {
             subject: 0,
             minutes: 2.0,
             looping: true,
+            walk: 0,
         },
         fleet_public_key: Some(hex::encode(key().verifying_key().as_bytes())),
         speed: 4.0,

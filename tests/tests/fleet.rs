@@ -40,6 +40,7 @@ fn agent(device: &str, subject: usize, port: u16, spool: &Path, seconds: f64) ->
             subject,
             minutes: 2.0,
             looping: true,
+            walk: 0,
         },
         speed: 5.0,
         duration_s: Some(seconds),

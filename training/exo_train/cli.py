@@ -90,6 +90,9 @@ def main(argv=None) -> int:
     e.add_argument("--out", required=True, help="output folder")
     e.add_argument("--id", help="model id (default base-<layout>)")
     e.add_argument("--version", type=int, default=1)
+    e.add_argument("--with-checkpoint", action="store_true",
+                   help="also copy the run's ckpt/best.pt as checkpoint.pt (the torch weights the cloud "
+                        "fine-tunes each wearer's model from)")
 
     ev = sub.add_parser("evaluate", help="metrics of a fit run on dataset folder(s)")
     ev.add_argument("--run", required=True)
@@ -116,6 +119,13 @@ def main(argv=None) -> int:
             from .export import export_run
 
             man = export_run(Path(a.run), Path(a.out), a.id, a.version)
+            if a.with_checkpoint:
+                import hashlib
+                import shutil
+
+                dst = Path(a.out) / "checkpoint.pt"
+                shutil.copyfile(Path(a.run) / "ckpt" / "best.pt", dst)
+                print(f"wrote {dst} (sha256 {hashlib.sha256(dst.read_bytes()).hexdigest()[:16]}…)")
             par = man["training_data"]["export_parity"]
             print(f"wrote {a.out}/model.onnx (sha256 {man['onnx_sha256'][:16]}…) and manifest.json; "
                   f"parity on {par['windows']} windows: onnxruntime {par['onnxruntime_max_abs_err']:.1e}, "

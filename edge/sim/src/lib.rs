@@ -135,21 +135,70 @@ pub fn simulate_subject(
     let mut s = 0;
     while left > 1e-9 {
         let dur = left.min(cfg.session_minutes * 60.0);
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ ((k as u64) << 32) ^ (s as u64 + 1));
-        let rec = sim::generate(
-            &subj,
-            &format!("S{:02}", s + 1),
-            layout,
-            rate,
-            dur,
-            &cfg.faults,
-            &mut rng,
-        );
-        each(rec)?;
+        each(walk(&subj, cfg, k, s, layout, rate, dur))?;
         left -= dur;
         s += 1;
     }
     Ok(())
+}
+
+/// Walk `s` (0-based: the session index) of subject `k`: its own terrain course and noise.
+fn walk(
+    subj: &subject::Subject,
+    cfg: &SimConfig,
+    k: usize,
+    s: usize,
+    layout: &'static exo_schemas::SensorLayout,
+    rate: f64,
+    dur: f64,
+) -> sim::Recording {
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ ((k as u64) << 32) ^ (s as u64 + 1));
+    sim::generate(
+        subj,
+        &format!("S{:02}", s + 1),
+        layout,
+        rate,
+        dur,
+        &cfg.faults,
+        &mut rng,
+    )
+}
+
+/// Walk number `walk` (0-based) of subject `k`, one `minutes`-long session in memory, no
+/// faults: the same person as every other walk of `(seed, k)`, on another terrain course.
+/// Walk 0 is the first session [`simulate_sessions`] returns.
+pub fn simulate_walk(
+    layout: &str,
+    rate_hz: f64,
+    seed: u64,
+    k: usize,
+    minutes: f64,
+    walk_index: usize,
+) -> Result<sim::Recording, SimError> {
+    let cfg = SimConfig {
+        layout: layout.into(),
+        subjects: k + 1,
+        minutes,
+        seed,
+        rate_hz: Some(rate_hz),
+        session_minutes: minutes,
+        ..Default::default()
+    };
+    let lay = exo_schemas::layout(layout)?;
+    if !((10.0..=2000.0).contains(&rate_hz) && minutes > 0.0 && minutes <= 24.0 * 60.0) {
+        return Err(SimError::Invalid(format!(
+            "rate {rate_hz} Hz or minutes {minutes} out of range"
+        )));
+    }
+    Ok(walk(
+        &subject_for(seed, k),
+        &cfg,
+        k,
+        walk_index,
+        lay,
+        rate_hz,
+        minutes * 60.0,
+    ))
 }
 
 /// Every session of subjects `subjects` (0-based) of one `minutes`-long session each, in

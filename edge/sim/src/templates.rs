@@ -121,7 +121,9 @@ pub fn templates_from_recordings(
     out
 }
 
-/// A template from angles on the phase grid (smoothed to [`HARMONICS`] harmonics).
+/// A template from angles on the phase grid (smoothed to [`HARMONICS`] harmonics), unsigned
+/// and of version 0: a built-in or fleet-average template that any signed template (version ≥ 1)
+/// for the same terrain and joint replaces.
 pub fn template_from_grid(
     means: &[f64],
     terrain: Terrain,
@@ -144,7 +146,7 @@ pub fn template_from_grid(
     provenance.insert("samples".into(), serde_json::json!(samples));
     TrajectoryTemplate {
         id: format!("{user}-{}-{joint}", terrain.code().to_lowercase()),
-        version: 1,
+        version: 0,
         user: user.into(),
         terrain,
         joint: joint.into(),

@@ -1,0 +1,146 @@
+//! `exo-fleet`: fleet operations — the Zenoh router of a site or the cloud, the one-command
+//! demo, the access-control rules of a fleet, and the load benchmark.
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use exo_fleet::{acl, demo, router};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(
+    name = "exo-fleet",
+    version,
+    about = "Fleet operations: Zenoh router, demo, access control, load benchmark"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run a Zenoh router (a site router devices connect to, or a cloud router) from a
+    /// zenohd-format config file (deploy/zenoh/*.json5); flags override it.
+    Router {
+        /// zenohd-format JSON5 config (TLS, mTLS, access control, …).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Endpoint to listen on (repeatable), e.g. tls/0.0.0.0:7447.
+        #[arg(long)]
+        listen: Vec<String>,
+        /// Router to connect to (repeatable): the mesh between site and cloud routers.
+        #[arg(long)]
+        connect: Vec<String>,
+    },
+    /// The whole fleet on this machine: a router, the cloud and simulated wearers; writes
+    /// out/demo/report.md, summary.json and plots.
+    Demo {
+        /// Output folder (emptied first).
+        #[arg(long, default_value = "out/demo")]
+        out: PathBuf,
+        /// Simulated wearers (each its own exo-edge process and gait).
+        #[arg(long, default_value_t = 4)]
+        wearers: usize,
+        /// Clock acceleration of the wearers.
+        #[arg(long, default_value_t = 1.5)]
+        speed: f64,
+        /// Seconds of walking of the first walk (what the cloud learns from).
+        #[arg(long, default_value_t = 150.0)]
+        first_walk: f64,
+        /// Seconds of walking after a wearer's updates are installed.
+        #[arg(long, default_value_t = 60.0)]
+        after: f64,
+        /// Training budget per wearer, s.
+        #[arg(long, default_value_t = 25.0)]
+        finetune_seconds: f64,
+        /// Stop waiting for updates after this many seconds of wall time in all.
+        #[arg(long, default_value_t = 540.0)]
+        max_seconds: f64,
+        /// The fleet base model folder (model.onnx, manifest.json, checkpoint.pt).
+        #[arg(long)]
+        base_model: Option<PathBuf>,
+        /// The training venv (default: $EXO_VENV, else .venv).
+        #[arg(long)]
+        venv: Option<PathBuf>,
+        /// Simulator seed: the wearers are its subjects 1..=N.
+        #[arg(long, default_value_t = 2026)]
+        seed: u64,
+    },
+    /// Access-control rules of a fleet for the router devices connect to: each device may put
+    /// only on its own streams and subscribe only to its own model, template and ack keys;
+    /// only the cloud identity may put models, templates and acks.
+    Acl {
+        /// Fleet inventory (JSON5: fleet, cloud_cert_cn, devices: [{id, cert_cn}]).
+        #[arg(long)]
+        devices: PathBuf,
+        /// A zenohd config to insert the rules into (its `access_control` is replaced).
+        #[arg(long)]
+        base: Option<PathBuf>,
+        /// Output file (default: stdout).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().cmd {
+        Cmd::Router {
+            config,
+            listen,
+            connect,
+        } => router::run(router::config(config.as_deref(), &listen, &connect)?),
+        Cmd::Demo {
+            out,
+            wearers,
+            speed,
+            first_walk,
+            after,
+            finetune_seconds,
+            max_seconds,
+            base_model,
+            venv,
+            seed,
+        } => {
+            let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+            let venv = venv
+                .or_else(|| std::env::var_os("EXO_VENV").map(PathBuf::from))
+                .unwrap_or_else(|| repo.join(".venv"));
+            let o = demo::DemoOpts {
+                out,
+                wearers: wearers.clamp(1, 32),
+                speed,
+                first_walk_s: first_walk,
+                after_s: after,
+                finetune_s: finetune_seconds,
+                max_s: max_seconds,
+                base_model: base_model.unwrap_or_else(|| repo.join("edge/models/base-hipexo10")),
+                venv,
+                seed,
+            };
+            let t0 = std::time::Instant::now();
+            let s = demo::run(&o, &|m| {
+                eprintln!("[demo {:>5.0} s] {m}", t0.elapsed().as_secs_f64())
+            })?;
+            println!(
+                "{}",
+                std::fs::read_to_string(o.out.join("report.md")).unwrap_or_default()
+            );
+            eprintln!(
+                "[demo] samples sent {} stored {}; report {}/report.md, summary {}/summary.json",
+                s.samples_sent,
+                s.samples_stored,
+                o.out.display(),
+                o.out.display()
+            );
+            Ok(())
+        }
+        Cmd::Acl { devices, base, out } => acl::run(&devices, base.as_deref(), out.as_deref()),
+    }
+}

@@ -1,0 +1,447 @@
+//! The demo's figures, all read back from what the fleet stored: the Parquet tables (samples,
+//! estimates, labels, heartbeats), the model and template registry, and each agent's final
+//! report.
+
+use crate::demo::{DemoOpts, Wearer, FLEET};
+use anyhow::{Context, Result};
+use exo_cloud::analytics::{to_markdown, QueryParams, Tables};
+use polars::prelude::*;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// One wearer's figures.
+#[derive(Debug, Clone, Serialize)]
+pub struct WearerSummary {
+    /// Device id.
+    pub device: String,
+    /// Simulated subject id.
+    pub subject: String,
+    /// The subject's preferred level-walking stride, s (their gait profile).
+    pub stride_lw_s: f64,
+    /// Right/left amplitude ratio of the subject's hip curves.
+    pub right_gain: f64,
+    /// Samples the agent produced (ticks), over both walks.
+    pub samples_sent: u64,
+    /// Samples stored (distinct sample times), over both walks.
+    pub samples_stored: u64,
+    /// Phase RMSE, % of the cycle, of the base model's (v1) estimates on this wearer against
+    /// the retrospective labels.
+    pub phase_rmse_before_pct: Option<f64>,
+    /// The same for the estimates of the personal model after the hot swap.
+    pub phase_rmse_after_pct: Option<f64>,
+    /// Samples behind each.
+    pub phase_samples_before: u64,
+    /// Samples behind the after figure.
+    pub phase_samples_after: u64,
+    /// The policy's held-out figures (the same held-out walking, base vs candidate).
+    pub holdout_rmse_base_pct: Option<f64>,
+    /// Candidate on the held-out walking.
+    pub holdout_rmse_personal_pct: Option<f64>,
+    /// The policy's decision and reason.
+    pub decision: String,
+    /// Why.
+    pub reason: String,
+    /// The model version the device ran at the end.
+    pub model_version: u64,
+    /// Mean over the refit templates of the fleet template's RMS error on the wearer's held-out
+    /// strides, degrees.
+    pub trajectory_rmse_fleet_deg: Option<f64>,
+    /// The same for the refit templates.
+    pub trajectory_rmse_refit_deg: Option<f64>,
+    /// Templates refit and installed.
+    pub templates: Vec<String>,
+    /// Edge tick p50, µs (last heartbeat of walk 2).
+    pub tick_p50_us: f64,
+    /// Edge tick p99, µs.
+    pub tick_p99_us: f64,
+    /// Ticks over the 10 ms deadline, both walks.
+    pub deadline_misses: u64,
+    /// Time into walk 2 at which everything was installed, s.
+    pub updated_at_s: Option<f64>,
+}
+
+/// The demo's figures (`summary.json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct DemoSummary {
+    /// Fleet id.
+    pub fleet: String,
+    /// Samples the agents produced.
+    pub samples_sent: u64,
+    /// Samples stored, each once.
+    pub samples_stored: u64,
+    /// Stored rows beyond the distinct samples (duplicates; 0 when stored exactly once).
+    pub duplicates: u64,
+    /// Wall time of the run, s (set at the end).
+    pub wall_s: f64,
+    /// Clock acceleration.
+    pub speed: f64,
+    /// Per wearer.
+    pub wearers: Vec<WearerSummary>,
+}
+
+fn col_u64(df: &DataFrame, c: &str) -> Result<Vec<u64>> {
+    let s = df.column(c)?.cast(&DataType::UInt64)?;
+    let a = s.u64()?;
+    Ok((0..a.len()).map(|i| a.get(i).unwrap_or(0)).collect())
+}
+
+fn col_f64(df: &DataFrame, c: &str) -> Result<Vec<f64>> {
+    let s = df.column(c)?.cast(&DataType::Float64)?;
+    let a = s.f64()?;
+    Ok((0..a.len()).map(|i| a.get(i).unwrap_or(f64::NAN)).collect())
+}
+
+fn col_str(df: &DataFrame, c: &str) -> Result<Vec<String>> {
+    let a = df.column(c)?.str()?;
+    Ok((0..a.len())
+        .map(|i| a.get(i).unwrap_or_default().to_string())
+        .collect())
+}
+
+/// Phase RMSE per model version of one device, pooled over terrains (sample-weighted).
+fn rmse_by_version(t: &Tables, device: &str) -> Result<BTreeMap<u64, (f64, u64)>> {
+    let q = QueryParams {
+        fleet: Some(FLEET.into()),
+        device: Some(device.into()),
+        session: None,
+    };
+    let df = t.builtin("estimator-quality", &q)?;
+    let (v, n, r) = (
+        col_u64(&df, "model_version")?,
+        col_u64(&df, "samples")?,
+        col_f64(&df, "phase_rmse_pct")?,
+    );
+    let mut acc: BTreeMap<u64, (f64, u64)> = BTreeMap::new();
+    for i in 0..df.height() {
+        let e = acc.entry(v[i]).or_default();
+        e.0 += r[i] * r[i] * n[i] as f64;
+        e.1 += n[i];
+    }
+    Ok(acc
+        .into_iter()
+        .map(|(k, (se, n))| (k, ((se / n.max(1) as f64).sqrt(), n)))
+        .collect())
+}
+
+fn agent_report(dir: &Path, device: &str, walk: usize) -> Result<serde_json::Value> {
+    let p = dir.join(format!("{device}-walk{walk}.json"));
+    let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
+}
+
+/// Collects every figure of the run.
+pub fn build(
+    o: &DemoOpts,
+    wearers: &[Wearer],
+    store: &Path,
+    reports: &Path,
+    updated_at: &BTreeMap<String, f64>,
+) -> Result<DemoSummary> {
+    let t = Tables::open(store)?;
+    let counts = t.sql(&format!(
+        "SELECT device, session, COUNT(*) AS n, COUNT(DISTINCT t_s) AS d FROM samples \
+         WHERE fleet = '{FLEET}' GROUP BY device, session"
+    ))?;
+    let (dev, n, d) = (
+        col_str(&counts, "device")?,
+        col_u64(&counts, "n")?,
+        col_u64(&counts, "d")?,
+    );
+    let mut stored: BTreeMap<String, (u64, u64)> = BTreeMap::new();
+    for i in 0..counts.height() {
+        let e = stored.entry(dev[i].clone()).or_default();
+        e.0 += n[i];
+        e.1 += d[i];
+    }
+    let st = exo_cloud::store::Store::open_existing(store)?;
+    let reg = exo_cloud::rollout::Registry::of(&st);
+    let models = reg.models()?;
+    let templates = reg.templates()?;
+    let mut out = Vec::new();
+    for w in wearers {
+        let subj = exo_sim::subject_for(o.seed, w.subject);
+        let reps = [
+            agent_report(reports, &w.device, 0)?,
+            agent_report(reports, &w.device, 1)?,
+        ];
+        let sent: u64 = reps
+            .iter()
+            .map(|r| r["rt"]["ticks"].as_u64().unwrap_or(0))
+            .sum();
+        let misses: u64 = reps
+            .iter()
+            .map(|r| r["rt"]["deadline_misses"].as_u64().unwrap_or(0))
+            .sum();
+        let last = &reps[1]["status"];
+        let by_v = rmse_by_version(&t, &w.device)?;
+        let before = by_v.get(&1).copied();
+        let after = by_v.range(2..).next_back().map(|(_, x)| *x);
+        let rec = models
+            .iter()
+            .rev()
+            .find(|m| m.fleet == FLEET && m.device == w.device);
+        let hold = |k: &str| {
+            rec.and_then(|r| r.details.get(k))
+                .and_then(|m| m.get("phase_rmse_pct"))
+                .and_then(|v| v.as_f64())
+        };
+        // The newest version of each of the wearer's templates.
+        let mut newest: BTreeMap<&str, &exo_cloud::rollout::TemplateRecord> = BTreeMap::new();
+        for r in templates
+            .iter()
+            .filter(|r| r.fleet == FLEET && r.device == w.device)
+        {
+            if newest
+                .get(r.id.as_str())
+                .is_none_or(|x| x.version <= r.version)
+            {
+                newest.insert(&r.id, r);
+            }
+        }
+        let mean_of = |k: &str| {
+            let v: Vec<f64> = newest
+                .values()
+                .filter_map(|r| r.provenance.get(k).and_then(|v| v.as_f64()))
+                .collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
+        let (n_rows, n_distinct) = stored.get(&w.device).copied().unwrap_or_default();
+        let _ = n_rows;
+        out.push(WearerSummary {
+            device: w.device.clone(),
+            subject: subj.id.clone(),
+            stride_lw_s: subj.stride_lw_s,
+            right_gain: subj.right_gain,
+            samples_sent: sent,
+            samples_stored: n_distinct,
+            phase_rmse_before_pct: before.map(|x| x.0),
+            phase_rmse_after_pct: after.map(|x| x.0),
+            phase_samples_before: before.map(|x| x.1).unwrap_or(0),
+            phase_samples_after: after.map(|x| x.1).unwrap_or(0),
+            holdout_rmse_base_pct: hold("before"),
+            holdout_rmse_personal_pct: hold("after"),
+            decision: rec
+                .map(|r| r.decision.clone())
+                .unwrap_or_else(|| "none".into()),
+            reason: rec
+                .map(|r| r.reason.clone())
+                .unwrap_or_else(|| "no fine-tuning attempt was recorded".into()),
+            model_version: last["model_version"].as_u64().unwrap_or(0),
+            trajectory_rmse_fleet_deg: mean_of("holdout_fleet_rms_deg"),
+            trajectory_rmse_refit_deg: mean_of("holdout_refit_rms_deg"),
+            templates: newest.keys().map(|s| s.to_string()).collect(),
+            tick_p50_us: last["tick_p50_us"].as_f64().unwrap_or(f64::NAN),
+            tick_p99_us: last["tick_p99_us"].as_f64().unwrap_or(f64::NAN),
+            deadline_misses: misses,
+            updated_at_s: updated_at.get(&w.device).copied(),
+        });
+    }
+    let rows: u64 = stored.values().map(|x| x.0).sum();
+    let distinct: u64 = stored.values().map(|x| x.1).sum();
+    Ok(DemoSummary {
+        fleet: FLEET.into(),
+        samples_sent: out.iter().map(|w| w.samples_sent).sum(),
+        samples_stored: distinct,
+        duplicates: rows - distinct,
+        wall_s: 0.0,
+        speed: o.speed,
+        wearers: out,
+    })
+}
+
+/// A few seconds of one wearer's estimates next to the labels, before and after the swap.
+fn traces(t: &Tables, device: &str, at: f64, after_s: f64) -> Result<serde_json::Value> {
+    let q = |a: f64, b: f64| -> Result<serde_json::Value> {
+        let e = t.sql(&format!(
+            "SELECT session, t_s, phase, model_version FROM estimates WHERE fleet = '{FLEET}' \
+             AND device = '{device}' AND t_s >= {a} AND t_s < {b} ORDER BY session, t_s"
+        ))?;
+        let l = t.sql(&format!(
+            "SELECT session, t_s, phase FROM samples WHERE fleet = '{FLEET}' AND \
+             device = '{device}' AND t_s >= {a} AND t_s < {b} AND phase IS NOT NULL"
+        ))?;
+        let key = |s: &str, t: f64| (s.to_string(), (t * 1000.0).round() as i64);
+        let labels: BTreeMap<(String, i64), f64> = col_str(&l, "session")?
+            .into_iter()
+            .zip(col_f64(&l, "t_s")?)
+            .zip(col_f64(&l, "phase")?)
+            .map(|((s, t), p)| (key(&s, t), p))
+            .collect();
+        let (ss, ts, ps, vs) = (
+            col_str(&e, "session")?,
+            col_f64(&e, "t_s")?,
+            col_f64(&e, "phase")?,
+            col_u64(&e, "model_version")?,
+        );
+        // Only the second walk's session (the newest one with samples in the range).
+        let last = ss.iter().max().cloned().unwrap_or_default();
+        let mut rows = (vec![], vec![], vec![], vec![]);
+        for i in 0..e.height() {
+            if ss[i] != last {
+                continue;
+            }
+            if let Some(lab) = labels.get(&key(&ss[i], ts[i])) {
+                rows.0.push(ts[i]);
+                rows.1.push(ps[i]);
+                rows.2.push(*lab);
+                rows.3.push(vs[i]);
+            }
+        }
+        Ok(
+            serde_json::json!({"t_s": rows.0, "estimate": rows.1, "label": rows.2, "model_version": rows.3}),
+        )
+    };
+    Ok(serde_json::json!({
+        "before": q((at - 8.0).max(0.0), at - 2.0)?,
+        "after": q(at + after_s - 8.0, at + after_s - 2.0)?,
+    }))
+}
+
+/// Writes `plots/data.json` and draws the PNGs with the venv's matplotlib.
+pub fn plots(
+    o: &DemoOpts,
+    store: &Path,
+    s: &DemoSummary,
+    root: &Path,
+    wearers: &[Wearer],
+) -> Result<Vec<PathBuf>> {
+    let t = Tables::open(store)?;
+    let dir = root.join("plots");
+    std::fs::create_dir_all(&dir)?;
+    let mut tr = serde_json::Map::new();
+    for (w, ws) in wearers.iter().zip(&s.wearers) {
+        if let Some(at) = ws.updated_at_s {
+            tr.insert(w.device.clone(), traces(&t, &w.device, at, o.after_s)?);
+        }
+    }
+    let data = serde_json::json!({"summary": s, "traces": tr});
+    std::fs::write(dir.join("data.json"), serde_json::to_string(&data)?)?;
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("plots.py");
+    let out = std::process::Command::new(o.venv.join("bin/python"))
+        .arg(&script)
+        .arg(dir.join("data.json"))
+        .arg(&dir)
+        .output()
+        .with_context(|| format!("running {}", script.display()))?;
+    if !out.status.success() {
+        anyhow::bail!(
+            "{} failed: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "png"))
+        .collect();
+    files.sort();
+    Ok(files)
+}
+
+fn f(v: Option<f64>, digits: usize) -> String {
+    v.filter(|x| x.is_finite())
+        .map(|x| format!("{x:.digits$}"))
+        .unwrap_or_else(|| "—".into())
+}
+
+/// The Markdown report.
+pub fn markdown(
+    o: &DemoOpts,
+    s: &DemoSummary,
+    store: &Path,
+    plots: &[PathBuf],
+    wall_s: f64,
+) -> Result<String> {
+    let t = Tables::open(store)?;
+    let mut md = String::new();
+    md += "# exo fleet demo\n\n";
+    md += &format!(
+        "{} simulated wearers (`hipexo10`, 100 Hz, clock ×{}) on a local Zenoh router, the \
+         cloud service and its fine-tuning worker; {:.0} s of wall time. Walk 1 ({:.0} s of \
+         walking) is what the cloud learns each wearer from; walk 2 is another course of the \
+         same wearer, during which the personal model and refit templates arrive and are \
+         hot-swapped; it goes on {:.0} s after that.\n\n",
+        s.wearers.len(),
+        o.speed,
+        wall_s,
+        o.first_walk_s,
+        o.after_s
+    );
+    md += &format!(
+        "**Samples sent {} · stored {} · stored twice {}** ({}).\n\n",
+        s.samples_sent,
+        s.samples_stored,
+        s.duplicates,
+        if s.samples_sent == s.samples_stored && s.duplicates == 0 {
+            "every sample stored exactly once"
+        } else {
+            "NOT every sample stored exactly once"
+        }
+    );
+    md += "## Per wearer\n\n";
+    md += "| wearer | subject (LW stride s) | phase RMSE v1 → personal, % (live) | held-out base → personal, % | decision | trajectory RMSE fleet → refit, ° | tick p50 / p99, µs | deadline misses | updated at, s |\n";
+    md += "|---|---|---|---|---|---|---|---|---|\n";
+    for w in &s.wearers {
+        md += &format!(
+            "| {} | {} ({:.2}) | {} → {} | {} → {} | {} v{} | {} → {} | {:.0} / {:.0} | {} | {} |\n",
+            w.device,
+            w.subject,
+            w.stride_lw_s,
+            f(w.phase_rmse_before_pct, 2),
+            f(w.phase_rmse_after_pct, 2),
+            f(w.holdout_rmse_base_pct, 2),
+            f(w.holdout_rmse_personal_pct, 2),
+            w.decision,
+            w.model_version,
+            f(w.trajectory_rmse_fleet_deg, 2),
+            f(w.trajectory_rmse_refit_deg, 2),
+            w.tick_p50_us,
+            w.tick_p99_us,
+            w.deadline_misses,
+            f(w.updated_at_s, 0),
+        );
+    }
+    md += "\nLive phase RMSE: each model's estimates on the device against the retrospective \
+           labels of the stored walking (`exo-cloud query estimator-quality`); v1 over walk 1 and \
+           walk 2 before the swap, the personal model over walk 2 after it. Held-out: the \
+           policy's own comparison on the most recent 25 % of walk 1. Trajectory: the planned \
+           hip angle θ(φ) against the measured one on the last 25 % of the wearer's level-walking \
+           strides, for the fleet template and for a refit on the first 75 %.\n\n";
+    for w in &s.wearers {
+        md += &format!("- {}: {}\n", w.device, w.reason);
+    }
+    if !plots.is_empty() {
+        md += "\n## Plots\n\n";
+        for p in plots {
+            let name = p.file_name().unwrap_or_default().to_string_lossy();
+            md += &format!("![{name}](plots/{name})\n\n");
+        }
+    }
+    md += "\n## Analytics on the stored sessions\n\n";
+    let fleet = QueryParams {
+        fleet: Some(FLEET.into()),
+        ..Default::default()
+    };
+    for (name, what) in [
+        ("fleet-overview", "per device"),
+        ("session-summary", "per session"),
+        ("estimator-quality", "per model version and terrain"),
+    ] {
+        match t.builtin(name, &fleet) {
+            Ok(df) => {
+                md += &format!("### `exo-cloud query {name}` ({what})\n\n");
+                md += &to_markdown(&df);
+                md += "\n";
+            }
+            Err(e) => md += &format!("### `{name}`: failed: {e}\n\n"),
+        }
+    }
+    md += &format!(
+        "\nEverything above is read back from `{}`; run more queries with \
+         `target/debug/exo-cloud query --store {} NAME` or `--sql`.\n",
+        store.display(),
+        store.display()
+    );
+    Ok(md)
+}

@@ -1,0 +1,63 @@
+//! `exo-fleet router`: a Zenoh router (the same runtime and config format as `zenohd`) for a
+//! site or the cloud, with the TLS, mTLS and access-control sections of its config file.
+
+use anyhow::{Context, Result};
+use std::path::Path;
+use zenoh::Wait;
+
+/// Builds the router's Zenoh config: the file (a `zenohd` config) first, then the flags.
+pub fn config(file: Option<&Path>, listen: &[String], connect: &[String]) -> Result<zenoh::Config> {
+    let mut c = match file {
+        Some(p) => zenoh::Config::from_file(p)
+            .map_err(|e| anyhow::anyhow!("{e}"))
+            .with_context(|| format!("router config {}", p.display()))?,
+        None => {
+            let mut c = zenoh::Config::default();
+            set(&mut c, "scouting/multicast/enabled", "false")?;
+            c
+        }
+    };
+    set(&mut c, "mode", "\"router\"")?;
+    if !listen.is_empty() {
+        set(&mut c, "listen/endpoints", &serde_json::to_string(listen)?)?;
+    }
+    if !connect.is_empty() {
+        set(
+            &mut c,
+            "connect/endpoints",
+            &serde_json::to_string(connect)?,
+        )?;
+    }
+    Ok(c)
+}
+
+fn set(c: &mut zenoh::Config, key: &str, json5: &str) -> Result<()> {
+    c.insert_json5(key, json5)
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .with_context(|| format!("router config {key} = {json5}"))
+}
+
+/// Runs the router until SIGINT or SIGTERM.
+pub fn run(c: zenoh::Config) -> Result<()> {
+    let listen = c
+        .get_json("listen/endpoints")
+        .unwrap_or_else(|_| "the default endpoints".into());
+    let session = zenoh::open(c)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .context("opening the Zenoh router")?;
+    eprintln!("exo-fleet router {} listening on {listen}", session.zid());
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async {
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        tokio::select! {
+            r = tokio::signal::ctrl_c() => r,
+            _ = term.recv() => Ok(()),
+        }
+    })?;
+    eprintln!("exo-fleet router stopping");
+    session.close().wait().map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(())
+}
