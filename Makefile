@@ -36,12 +36,12 @@ edge-bin:
 	cargo test --workspace --all-targets --locked --no-run
 
 test-python: venv edge-bin
-	EXO_EDGE=$(CARGO_TARGET_DIR)/debug/exo-edge $(VENV)/bin/python -m pytest -q training/tests
+	EXO_EDGE=$(CARGO_TARGET_DIR)/debug/exo-edge $(VENV)/bin/python -m pytest -q training/tests deploy/fleet/tests
 
 test: venv lint test-rust test-python
 
 demo: venv edge-bin
-	$(CARGO_TARGET_DIR)/debug/exo-edge demo --out out/demo
+	$(CARGO_TARGET_DIR)/debug/exo-fleet demo --out out/demo
 
 clean:
 	rm -rf out

@@ -147,6 +147,36 @@ impl Tables {
         })
     }
 
+    /// The tables of several stores as one (ingest shards over disjoint parts of a fleet, each
+    /// with its own store folder): every table is the union of the stores' tables.
+    pub fn open_many(roots: &[PathBuf]) -> Result<Tables, CloudError> {
+        let Some(first) = roots.first() else {
+            return Err(CloudError::query("open", "no store given"));
+        };
+        if roots.len() == 1 {
+            return Tables::open(first);
+        }
+        let mut parts: BTreeMap<String, Vec<LazyFrame>> = BTreeMap::new();
+        for r in roots {
+            for (name, lf) in Tables::open(r)?.frames {
+                parts.entry(name).or_default().push(lf);
+            }
+        }
+        let mut frames = BTreeMap::new();
+        for (name, lfs) in parts {
+            let lf = if lfs.len() == 1 {
+                lfs.into_iter().next().expect("one")
+            } else {
+                concat(lfs, UnionArgs::default()).map_err(pe(&name))?
+            };
+            frames.insert(name, lf);
+        }
+        Ok(Tables {
+            root: first.clone(),
+            frames,
+        })
+    }
+
     /// The registered table names.
     pub fn names(&self) -> Vec<String> {
         self.frames.keys().cloned().collect()

@@ -63,9 +63,9 @@ enum Cmd {
         /// SQL over the tables (samples, estimates, events, status, sessions, …).
         #[arg(long)]
         sql: Option<String>,
-        /// The store folder.
-        #[arg(long = "data", alias = "store")]
-        data: PathBuf,
+        /// The store folder (repeatable: the union of several shards' stores).
+        #[arg(long = "data", alias = "store", required = true)]
+        data: Vec<PathBuf>,
         /// Output format.
         #[arg(long, value_enum, default_value = "table")]
         format: Format,
@@ -286,7 +286,7 @@ fn main() -> Result<()> {
                 }
                 return Ok(());
             }
-            let tables = Tables::open(&data)?;
+            let tables = Tables::open_many(&data)?;
             let df = match (&name, &sql) {
                 (_, Some(q)) => tables.sql(q)?,
                 (Some(n), None) => tables.builtin(

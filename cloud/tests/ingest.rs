@@ -599,6 +599,22 @@ fn imported_datasets_answer_the_built_in_queries_as_sql_does() {
         e.is_err(),
         "no estimates stored: a clear error, not a panic"
     );
+    // A second shard's store (another fleet): the queries over both are the union.
+    let other = Store::open(&dir.path().join("store-b")).unwrap();
+    exo_cloud::import::import_dataset(&other, &data, "clinic-b", None, |_, _, _| {}).unwrap();
+    let both =
+        Tables::open_many(&[store.root().to_path_buf(), other.root().to_path_buf()]).unwrap();
+    let by_fleet = both
+        .sql("SELECT fleet, COUNT(*) AS n FROM samples GROUP BY fleet ORDER BY fleet")
+        .unwrap();
+    let n = f(&by_fleet, "n");
+    assert_eq!(n.len(), 2, "{by_fleet}");
+    assert_eq!(n[0], n[1]);
+    assert_eq!(n[0], f(&sql, "samples").iter().sum::<f64>());
+    let s2 = both
+        .builtin("session-summary", &QueryParams::default())
+        .unwrap();
+    assert_eq!(s2.height(), 4);
 }
 
 #[test]

@@ -55,12 +55,21 @@ def _split_recent(sessions: list[D.Session], holdout: float):
 
 
 def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: float, seconds: float = 60.0,
-              holdout: float = 0.25, threads: int = 1, lr: float = 2e-4, seed: int = 0,
-              progress=None) -> dict:
+              holdout: float = 0.25, threads: int = 1, lr: float = 1e-4, seed: int = 0,
+              progress=None, l2sp: float = 1e-3, select: bool = True, inner_val: float = 0.15,
+              eval_every_s: float = 5.0) -> dict:
     """Fine-tunes a base model on one user's labelled samples within `seconds`.
 
+    Guards against forgetting what the base model knows (a wearer's few minutes of walking
+    cover some terrains thinly): an L2-SP penalty `l2sp · Σ‖θ − θ_base‖²` keeps the weights near
+    the base (Li et al., "Explicit inductive bias for transfer learning with convolutional
+    networks", ICML 2018), and with `select` the last `inner_val` of the training part is an
+    inner validation set scored every `eval_every_s` seconds: the best weights on it are kept,
+    the base's own included, so the candidate is never worse than the base there. The held-out
+    part (`holdout`, the most recent walking) is only used for the before/after figures.
+
     Returns `{"checkpoint": bytes, "before": metrics, "after": metrics, "windows_train": n,
-    "seconds": s}`; metrics are on the held-out most recent part of the user's data.
+    "seconds": s, "steps": k, "selected": "base" | "step <k>"}`.
     """
     torch.set_num_threads(max(1, threads))
     torch.manual_seed(seed)
@@ -70,23 +79,39 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
         raise D.DataError(f"base model is {ck['layout']} at {ck['rate_hz']} Hz; data are {layout} at {rate_hz} Hz")
     sessions = sessions_from_table(table, layout)
     tr, te = _split_recent(sessions, holdout)
+    iv = []
+    if select:
+        tr, iv = _split_recent(tr, inner_val)
     L = ck["window"]
     wt = D.windows(D.Dataset(layout, rate_hz, tr), L, stride=2)
     we = D.windows(D.Dataset(layout, rate_hz, te), L, stride=1)
     if len(wt.ends) < 64 or len(we.ends) == 0:
         raise D.DataError(f"too little labelled data to fine-tune ({len(wt.ends)} training windows of {L})")
+    wv = D.windows(D.Dataset(layout, rate_hz, iv), L, stride=4) if iv else None
+    if wv is not None and len(wv.ends) < 32:
+        wv = None
     model = model_from_checkpoint(ck)
     before = evaluate_model(model, we)[0]
-    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    base_params = [p.detach().clone() for p in model.parameters()]
+    tw = float(ck.get("model_config", {}).get("terrain_weight", 0.05) or 0.05)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.0)
     mse, ce = nn.MSELoss(), nn.CrossEntropyLoss()
     rng = np.random.default_rng(seed)
+
+    def inner_score() -> float:
+        return evaluate_model(model, wv)[0]["phase_rmse_pct"]
+
+    best = (inner_score(), None, "base") if wv is not None else None
     t0 = time.time()
+    next_eval = t0 + eval_every_s
     steps = 0
     while time.time() - t0 < seconds:
         model.train()
         for x, g, terr, _ in batches(wt, rng.permutation(wt.ends), 128):
             out = model(x)
-            loss = mse(out[0], g) + 0.2 * ce(out[1], terr) if isinstance(out, tuple) else mse(out, g)
+            loss = mse(out[0], g) + tw * ce(out[1], terr) if isinstance(out, tuple) else mse(out, g)
+            if l2sp > 0:
+                loss = loss + l2sp * sum(((p - p0) ** 2).sum() for p, p0 in zip(model.parameters(), base_params))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -94,17 +119,31 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
             steps += 1
             if progress:
                 progress(min(1.0, (time.time() - t0) / seconds))
-            if time.time() - t0 >= seconds:
+            done = time.time() - t0 >= seconds
+            if best is not None and (time.time() >= next_eval or done):
+                v = inner_score()
+                if v < best[0]:
+                    best = (v, {k: t.detach().clone() for k, t in model.state_dict().items()}, f"step {steps}")
+                next_eval = time.time() + eval_every_s
+                model.train()
+            if done:
                 break
+    selected = f"step {steps}"
+    if best is not None:
+        selected = best[2]
+        if best[1] is None:
+            model.load_state_dict(model_from_checkpoint(ck).state_dict())
+        else:
+            model.load_state_dict(best[1])
     after = evaluate_model(model, we)[0]
     state = {**{k: v for k, v in ck.items() if k not in ("optim", "sched", "history", "epoch")},
              "model": model.state_dict(), "mode": "fit",
-             "finetune": {"steps": steps, "seconds": time.time() - t0, "holdout": holdout,
+             "finetune": {"steps": steps, "seconds": time.time() - t0, "holdout": holdout, "selected": selected,
                           "windows_train": int(len(wt.ends))}}
     buf = io.BytesIO()
     torch.save(state, buf)
     return {"checkpoint": buf.getvalue(), "before": before, "after": after, "windows_train": int(len(wt.ends)),
-            "steps": steps, "seconds": time.time() - t0}
+            "steps": steps, "seconds": time.time() - t0, "selected": selected}
 
 
 def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: float) -> dict:

@@ -166,6 +166,10 @@ fn agent_config(
         fleet_public_key: Some(public_key.into()),
         speed: o.speed,
         duration_s: (walk == 0).then_some(o.first_walk_s),
+        // SCHED_FIFO for the loop thread, as on the exoskeleton (deploy/edge/agent.json5):
+        // the cloud's training on the same two cores must not delay a tick. Refused without
+        // CAP_SYS_NICE: then normal priority, logged.
+        rt_priority: Some(80),
         ..Default::default()
     };
     c.zenoh.connect = vec![router.into()];

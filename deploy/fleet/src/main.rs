@@ -41,8 +41,9 @@ enum Cmd {
         /// Simulated wearers (each its own exo-edge process and gait).
         #[arg(long, default_value_t = 4)]
         wearers: usize,
-        /// Clock acceleration of the wearers.
-        #[arg(long, default_value_t = 1.5)]
+        /// Clock acceleration of the wearers (four wearers at 100 Hz plus training fill two
+        /// cores at 1×).
+        #[arg(long, default_value_t = 1.0)]
         speed: f64,
         /// Seconds of walking of the first walk (what the cloud learns from).
         #[arg(long, default_value_t = 150.0)]

@@ -25,15 +25,18 @@ pub struct WearerSummary {
     pub samples_sent: u64,
     /// Samples stored (distinct sample times), over both walks.
     pub samples_stored: u64,
-    /// Phase RMSE, % of the cycle, of the base model's (v1) estimates on this wearer against
-    /// the retrospective labels.
+    /// Phase RMSE, % of the cycle, of the device's estimates (the base model v1) over walk 1,
+    /// against the retrospective labels of the stored walking.
     pub phase_rmse_before_pct: Option<f64>,
-    /// The same for the estimates of the personal model after the hot swap.
+    /// The same over walk 2 after the fine-tuning round's outcome was installed: the personal
+    /// model when the policy deployed it, else the base the device kept.
     pub phase_rmse_after_pct: Option<f64>,
     /// Samples behind each.
     pub phase_samples_before: u64,
     /// Samples behind the after figure.
     pub phase_samples_after: u64,
+    /// Model versions behind the after figure (the personal one when deployed, else the base).
+    pub model_versions_after: Vec<u64>,
     /// The policy's held-out figures (the same held-out walking, base vs candidate).
     pub holdout_rmse_base_pct: Option<f64>,
     /// Candidate on the held-out walking.
@@ -99,29 +102,53 @@ fn col_str(df: &DataFrame, c: &str) -> Result<Vec<String>> {
         .collect())
 }
 
-/// Phase RMSE per model version of one device, pooled over terrains (sample-weighted).
-fn rmse_by_version(t: &Tables, device: &str) -> Result<BTreeMap<u64, (f64, u64)>> {
-    let q = QueryParams {
-        fleet: Some(FLEET.into()),
-        device: Some(device.into()),
-        session: None,
-    };
-    let df = t.builtin("estimator-quality", &q)?;
-    let (v, n, r) = (
-        col_u64(&df, "model_version")?,
-        col_u64(&df, "samples")?,
-        col_f64(&df, "phase_rmse_pct")?,
-    );
-    let mut acc: BTreeMap<u64, (f64, u64)> = BTreeMap::new();
-    for i in 0..df.height() {
-        let e = acc.entry(v[i]).or_default();
-        e.0 += r[i] * r[i] * n[i] as f64;
-        e.1 += n[i];
-    }
-    Ok(acc
+/// Live phase RMSE, % of the cycle (circular), of one device's stored estimates in one session
+/// from `from_t_s` on, against the session's retrospective labels (standing excluded, as in
+/// `estimator-quality`); with the samples and the model versions behind it.
+fn live_rmse(
+    t: &Tables,
+    device: &str,
+    session: &str,
+    from_t_s: f64,
+) -> Result<Option<(f64, u64, Vec<u64>)>> {
+    let e = t.sql(&format!(
+        "SELECT t_s, phase, model_version FROM estimates WHERE fleet = '{FLEET}' AND \
+         device = '{device}' AND session = '{session}' AND t_s >= {from_t_s}"
+    ))?;
+    let l = t.sql(&format!(
+        "SELECT t_s, phase, terrain FROM samples WHERE fleet = '{FLEET}' AND device = '{device}' \
+         AND session = '{session}' AND phase IS NOT NULL AND terrain <> 'ST'"
+    ))?;
+    let key = |t: f64| (t * 1000.0).round() as i64;
+    let labels: BTreeMap<i64, f64> = col_f64(&l, "t_s")?
         .into_iter()
-        .map(|(k, (se, n))| (k, ((se / n.max(1) as f64).sqrt(), n)))
-        .collect())
+        .zip(col_f64(&l, "phase")?)
+        .map(|(t, p)| (key(t), p))
+        .collect();
+    let (ts, ps, vs) = (
+        col_f64(&e, "t_s")?,
+        col_f64(&e, "phase")?,
+        col_u64(&e, "model_version")?,
+    );
+    let (mut se, mut n) = (0.0, 0u64);
+    let mut versions = std::collections::BTreeSet::new();
+    for i in 0..ts.len() {
+        let Some(lab) = labels.get(&key(ts[i])) else {
+            continue;
+        };
+        let d = ps[i] - lab;
+        let d = d - d.round();
+        se += d * d;
+        n += 1;
+        versions.insert(vs[i]);
+    }
+    Ok((n > 0).then(|| {
+        (
+            100.0 * (se / n as f64).sqrt(),
+            n,
+            versions.into_iter().collect(),
+        )
+    }))
 }
 
 fn agent_report(dir: &Path, device: &str, walk: usize) -> Result<serde_json::Value> {
@@ -174,9 +201,14 @@ pub fn build(
             .map(|r| r["rt"]["deadline_misses"].as_u64().unwrap_or(0))
             .sum();
         let last = &reps[1]["status"];
-        let by_v = rmse_by_version(&t, &w.device)?;
-        let before = by_v.get(&1).copied();
-        let after = by_v.range(2..).next_back().map(|(_, x)| *x);
+        let session = |k: usize| reps[k]["session"].as_str().unwrap_or_default().to_string();
+        // Before: the base model over walk 1. After: whatever the device ran on walk 2 once
+        // the cloud's decisions were installed (the personal model, or the base it kept).
+        let before = live_rmse(&t, &w.device, &session(0), 0.0)?;
+        let after = match updated_at.get(&w.device) {
+            Some(at) => live_rmse(&t, &w.device, &session(1), *at)?,
+            None => None,
+        };
         let rec = models
             .iter()
             .rev()
@@ -215,10 +247,11 @@ pub fn build(
             right_gain: subj.right_gain,
             samples_sent: sent,
             samples_stored: n_distinct,
-            phase_rmse_before_pct: before.map(|x| x.0),
-            phase_rmse_after_pct: after.map(|x| x.0),
-            phase_samples_before: before.map(|x| x.1).unwrap_or(0),
-            phase_samples_after: after.map(|x| x.1).unwrap_or(0),
+            phase_rmse_before_pct: before.as_ref().map(|x| x.0),
+            phase_rmse_after_pct: after.as_ref().map(|x| x.0),
+            phase_samples_before: before.as_ref().map(|x| x.1).unwrap_or(0),
+            phase_samples_after: after.as_ref().map(|x| x.1).unwrap_or(0),
+            model_versions_after: after.map(|x| x.2).unwrap_or_default(),
             holdout_rmse_base_pct: hold("before"),
             holdout_rmse_personal_pct: hold("after"),
             decision: rec
@@ -384,7 +417,7 @@ pub fn markdown(
     md += "|---|---|---|---|---|---|---|---|---|\n";
     for w in &s.wearers {
         md += &format!(
-            "| {} | {} ({:.2}) | {} → {} | {} → {} | {} v{} | {} → {} | {:.0} / {:.0} | {} | {} |\n",
+            "| {} | {} ({:.2}) | {} → {} | {} → {} | {} (runs v{}) | {} → {} | {:.0} / {:.0} | {} | {} |\n",
             w.device,
             w.subject,
             w.stride_lw_s,
@@ -402,10 +435,11 @@ pub fn markdown(
             f(w.updated_at_s, 0),
         );
     }
-    md += "\nLive phase RMSE: each model's estimates on the device against the retrospective \
-           labels of the stored walking (`exo-cloud query estimator-quality`); v1 over walk 1 and \
-           walk 2 before the swap, the personal model over walk 2 after it. Held-out: the \
-           policy's own comparison on the most recent 25 % of walk 1. Trajectory: the planned \
+    md += "\nLive phase RMSE: the device's own estimates against the retrospective labels of \
+           the stored walking: the base model v1 over walk 1 (before), and over walk 2 from the \
+           moment the round's outcome was installed (after: the personal model if the policy \
+           deployed it, else the base model it kept). Held-out: the policy's own comparison of \
+           base and candidate on the most recent 25 % of walk 1. Trajectory: the planned \
            hip angle θ(φ) against the measured one on the last 25 % of the wearer's level-walking \
            strides, for the fleet template and for a refit on the first 75 %.\n\n";
     for w in &s.wearers {
