@@ -60,7 +60,11 @@ pub struct IngestBench {
     pub batch_bytes: usize,
 }
 
-fn peer(listen: Option<u16>, connect: Option<u16>) -> Result<zenoh::Session, CloudError> {
+fn peer(
+    listen: Option<u16>,
+    connect: Option<u16>,
+    via: Option<&str>,
+) -> Result<zenoh::Session, CloudError> {
     let mut c = zenoh::Config::default();
     let z = |e: Box<dyn std::error::Error + Send + Sync>| CloudError::Zenoh(e.to_string());
     c.insert_json5("mode", r#""peer""#).map_err(z)?;
@@ -73,6 +77,12 @@ fn peer(listen: Option<u16>, connect: Option<u16>) -> Result<zenoh::Session, Clo
     if let Some(p) = connect {
         c.insert_json5("connect/endpoints", &format!(r#"["tcp/127.0.0.1:{p}"]"#))
             .map_err(z)?;
+    }
+    if let Some(r) = via {
+        c.insert_json5("mode", r#""client""#).map_err(z)?;
+        c.insert_json5("connect/endpoints", &format!(r#"["{r}"]"#))
+            .map_err(z)?;
+        c.insert_json5("listen/endpoints", "[]").map_err(z)?;
     }
     zenoh::open(c)
         .wait()
@@ -116,17 +126,20 @@ fn payloads(devices: usize, ticks: usize, session: &str) -> Result<Vec<Tick>, Cl
     Ok(out)
 }
 
-/// Runs the benchmark: the plain baseline, then one trial per entry of `devices`.
+/// Runs the benchmark: the plain baseline, then one trial per entry of `devices`. With `via`
+/// (a router endpoint, e.g. `tcp/127.0.0.1:7447`), the publisher, the subscriber and the service
+/// are all clients of that router, as a fleet is deployed; otherwise they are direct peers.
 pub fn run(
     devices: &[usize],
     seconds: f64,
     store_root: &std::path::Path,
+    via: Option<&str>,
 ) -> Result<IngestBench, CloudError> {
     // Plain Zenoh: the same kind of payload, as fast as possible, to a counting subscriber.
     let sample = payloads(100, 20, "plain")?;
     let batch_bytes = sample[0][0].1.len();
     let port = free_port();
-    let sub_s = peer(Some(port), None)?;
+    let sub_s = peer(Some(port), None, via)?;
     let count = Arc::new(AtomicU64::new(0));
     let c2 = count.clone();
     let _sub = sub_s
@@ -136,7 +149,7 @@ pub fn run(
         })
         .wait()
         .map_err(|e| CloudError::Zenoh(e.to_string()))?;
-    let pub_s = peer(None, Some(port))?;
+    let pub_s = peer(None, Some(port), via)?;
     std::thread::sleep(Duration::from_millis(800));
     let t0 = Instant::now();
     let mut sent = 0u64;
@@ -170,11 +183,17 @@ pub fn run(
             store: root,
             ..Default::default()
         };
-        cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
+        match via {
+            Some(r) => {
+                cfg.zenoh.mode = "client".into();
+                cfg.zenoh.connect = vec![r.to_string()];
+            }
+            None => cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")],
+        }
         cfg.ingest.phase = false;
         cfg.ingest.events = false;
         let svc = Service::start(cfg)?;
-        let dev = peer(None, Some(port))?;
+        let dev = peer(None, Some(port), via)?;
         let sent_at: Arc<Mutex<HashMap<String, Vec<Instant>>>> = Arc::default();
         let lat: Arc<Mutex<Vec<f64>>> = Arc::default();
         let acked = Arc::new(AtomicU64::new(0));

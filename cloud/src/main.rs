@@ -141,6 +141,10 @@ enum BenchCmd {
         /// Folder for the trial stores (deleted and recreated).
         #[arg(long, default_value = "runs/bench-ingest")]
         store: PathBuf,
+        /// A Zenoh router to go through (e.g. `exo-fleet router` on tcp/127.0.0.1:7447):
+        /// publisher and service are its clients, as deployed. Default: direct peers.
+        #[arg(long)]
+        router: Option<String>,
     },
     /// Template refit: Clarabel solve time per template over simulated wearers.
     Refit {
@@ -319,9 +323,10 @@ fn main() -> Result<()> {
                     devices,
                     seconds,
                     store,
+                    router,
                 },
         } => {
-            let r = exo_cloud::bench::run(&devices, seconds, &store)?;
+            let r = exo_cloud::bench::run(&devices, seconds, &store, router.as_deref())?;
             println!("{}", serde_json::to_string_pretty(&r)?);
             Ok(())
         }

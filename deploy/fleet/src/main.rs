@@ -67,6 +67,20 @@ enum Cmd {
         #[arg(long, default_value_t = 2026)]
         seed: u64,
     },
+    /// Load benchmark: simulated devices at 100 Hz through a Zenoh router process into the
+    /// cloud service; for each device count, whether every batch was stored and acknowledged in
+    /// real time, and the publish-to-durable (fsynced ack) latency p50/p99. Prints JSON.
+    Load {
+        /// Device counts to try, in order.
+        #[arg(long, value_delimiter = ',', default_values_t = [250usize, 500, 1000, 1500])]
+        devices: Vec<usize>,
+        /// Seconds per trial.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// Store folder for the trials (emptied per trial).
+        #[arg(long, default_value = "out/load")]
+        store: PathBuf,
+    },
     /// Access-control rules of a fleet for the router devices connect to: each device may put
     /// only on its own streams and subscribe only to its own model, template and ack keys;
     /// only the cloud identity may put models, templates and acks.
@@ -140,6 +154,27 @@ fn main() -> Result<()> {
                 o.out.display(),
                 o.out.display()
             );
+            Ok(())
+        }
+        Cmd::Load {
+            devices,
+            seconds,
+            store,
+        } => {
+            let port = exo_fleet::procs::free_port()?;
+            let ep = format!("tcp/127.0.0.1:{port}");
+            std::fs::create_dir_all(&store)?;
+            let mut r = exo_fleet::procs::Proc::spawn(
+                "router",
+                &std::env::current_exe()?,
+                &["router".into(), "--listen".into(), ep.clone()],
+                &store.join("router.log"),
+                &[],
+            )?;
+            exo_fleet::procs::wait_listening(port, std::time::Duration::from_secs(20), "router")?;
+            let res = exo_cloud::bench::run(&devices, seconds, &store, Some(&ep));
+            r.stop(std::time::Duration::from_secs(10))?;
+            println!("{}", serde_json::to_string_pretty(&res?)?);
             Ok(())
         }
         Cmd::Acl { devices, base, out } => acl::run(&devices, base.as_deref(), out.as_deref()),
