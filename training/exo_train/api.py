@@ -55,7 +55,7 @@ def _split_recent(sessions: list[D.Session], holdout: float):
 
 
 def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: float, seconds: float = 60.0,
-              holdout: float = 0.25, threads: int = 1, lr: float = 1e-4, seed: int = 0,
+              holdout: float = 0.25, threads: int = 1, lr: float = 5e-5, seed: int = 0,
               progress=None, l2sp: float = 1e-3, select: bool = True, inner_val: float = 0.15,
               eval_every_s: float = 5.0) -> dict:
     """Fine-tunes a base model on one user's labelled samples within `seconds`.
