@@ -31,6 +31,9 @@ pub struct Policy {
     pub max_terrain_worse_pct: f64,
     /// ... among the terrains with at least this many held-out samples (fewer say too little).
     pub min_terrain_samples: u64,
+    /// Fine-tune one wearer at most once per this many seconds (an attempt, deployed or not,
+    /// starts the interval).
+    pub min_interval_s: f64,
     /// Training budget, s.
     pub seconds: f64,
     /// Most recent fraction of each session held out for the decision.
@@ -46,6 +49,7 @@ impl Default for Policy {
             min_improvement_pct: 5.0,
             max_terrain_worse_pct: 10.0,
             min_terrain_samples: 500,
+            min_interval_s: 3600.0,
             seconds: 60.0,
             holdout: 0.25,
             threads: 1,
@@ -153,10 +157,20 @@ pub fn run_policy(
     policy: &Policy,
 ) -> Result<Option<ModelRecord>, CloudError> {
     let reg = Registry::of(store);
-    let used: u64 = reg
+    let mine: Vec<ModelRecord> = reg
         .models()?
-        .iter()
+        .into_iter()
         .filter(|r| r.fleet == fleet && r.device == device)
+        .collect();
+    if let Some(last) = mine.iter().map(|r| r.t_ms).max() {
+        let ago_s = now_ms().saturating_sub(last) as f64 / 1000.0;
+        if ago_s < policy.min_interval_s {
+            tracing::debug!(device, ago_s, "fine-tuned recently");
+            return Ok(None);
+        }
+    }
+    let used: u64 = mine
+        .iter()
         .filter_map(|r| r.details.get("strides").and_then(|v| v.as_u64()))
         .max()
         .unwrap_or(0);

@@ -57,7 +57,7 @@ def _split_recent(sessions: list[D.Session], holdout: float):
 def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: float, seconds: float = 60.0,
               holdout: float = 0.25, threads: int = 1, lr: float = 5e-5, seed: int = 0,
               progress=None, l2sp: float = 1e-3, select: bool = True, inner_val: float = 0.15,
-              eval_every_s: float = 5.0) -> dict:
+              eval_every_s: float = 5.0, eval_stride: int = 2) -> dict:
     """Fine-tunes a base model on one user's labelled samples within `seconds`.
 
     Guards against forgetting what the base model knows (a wearer's few minutes of walking
@@ -66,7 +66,8 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     networks", ICML 2018), and with `select` the last `inner_val` of the training part is an
     inner validation set scored every `eval_every_s` seconds: the best weights on it are kept,
     the base's own included, so the candidate is never worse than the base there. The held-out
-    part (`holdout`, the most recent walking) is only used for the before/after figures.
+    part (`holdout`, the most recent walking) is only used for the before/after figures, scored at
+    every `eval_stride`-th sample.
 
     Returns `{"checkpoint": bytes, "before": metrics, "after": metrics, "windows_train": n,
     "seconds": s, "steps": k, "selected": "base" | "step <k>"}`.
@@ -84,7 +85,7 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
         tr, iv = _split_recent(tr, inner_val)
     L = ck["window"]
     wt = D.windows(D.Dataset(layout, rate_hz, tr), L, stride=2)
-    we = D.windows(D.Dataset(layout, rate_hz, te), L, stride=1)
+    we = D.windows(D.Dataset(layout, rate_hz, te), L, stride=max(1, eval_stride))
     if len(wt.ends) < 64 or len(we.ends) == 0:
         raise D.DataError(f"too little labelled data to fine-tune ({len(wt.ends)} training windows of {L})")
     wv = D.windows(D.Dataset(layout, rate_hz, iv), L, stride=4) if iv else None

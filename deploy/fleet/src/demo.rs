@@ -133,6 +133,8 @@ fn cloud_config(o: &DemoOpts, p: &Paths, router: &str) -> CloudConfig {
             // Most of walk 1 (about one stride per simulated second).
             min_new_strides: ((o.first_walk_s * 0.6) as u64).clamp(20, 200),
             min_improvement_pct: 2.0,
+            // One round per wearer in the demo: walk 2 is what the outcome is measured on.
+            min_interval_s: 3600.0,
             seconds: o.finetune_s,
             ..Default::default()
         },

@@ -46,13 +46,13 @@ enum Cmd {
         #[arg(long, default_value_t = 1.0)]
         speed: f64,
         /// Seconds of walking of the first walk (what the cloud learns from).
-        #[arg(long, default_value_t = 150.0)]
+        #[arg(long, default_value_t = 120.0)]
         first_walk: f64,
         /// Seconds of walking after a wearer's updates are installed.
-        #[arg(long, default_value_t = 60.0)]
+        #[arg(long, default_value_t = 45.0)]
         after: f64,
         /// Training budget per wearer, s.
-        #[arg(long, default_value_t = 25.0)]
+        #[arg(long, default_value_t = 15.0)]
         finetune_seconds: f64,
         /// Stop waiting for updates after this many seconds of wall time in all.
         #[arg(long, default_value_t = 540.0)]

@@ -111,9 +111,11 @@ fn live_rmse(
     session: &str,
     from_t_s: f64,
 ) -> Result<Option<(f64, u64, Vec<u64>)>> {
+    // Version 0 is the time-based estimate of the first second, before the model's window is
+    // full: not a model's output.
     let e = t.sql(&format!(
         "SELECT t_s, phase, model_version FROM estimates WHERE fleet = '{FLEET}' AND \
-         device = '{device}' AND session = '{session}' AND t_s >= {from_t_s}"
+         device = '{device}' AND session = '{session}' AND t_s >= {from_t_s} AND model_version > 0"
     ))?;
     let l = t.sql(&format!(
         "SELECT t_s, phase, terrain FROM samples WHERE fleet = '{FLEET}' AND device = '{device}' \
@@ -209,10 +211,11 @@ pub fn build(
             Some(at) => live_rmse(&t, &w.device, &session(1), *at)?,
             None => None,
         };
-        let rec = models
-            .iter()
-            .rev()
-            .find(|m| m.fleet == FLEET && m.device == w.device);
+        // The attempt that decided what the device runs: the deployed one, else the latest.
+        let mine = || models.iter().rev().filter(|m| m.fleet == FLEET && m.device == w.device);
+        let rec = mine()
+            .find(|m| m.decision == "deployed")
+            .or_else(|| mine().next());
         let hold = |k: &str| {
             rec.and_then(|r| r.details.get(k))
                 .and_then(|m| m.get("phase_rmse_pct"))

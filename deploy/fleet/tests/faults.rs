@@ -1,8 +1,8 @@
-//! Network faults end to end on loopback, with a real `exo-fleet router` process between the
-//! edge agents and the cloud service: a 60 s partition (the router frozen with SIGSTOP, so
-//! packets go unanswered and Zenoh's leases expire, as when a site loses its uplink) and then a
-//! router crash (SIGKILL) and restart. After healing, every sample of every device is stored
-//! exactly once.
+//! Faults end to end on loopback, with a real `exo-fleet router` process between the edge
+//! agents and the cloud service: a 60 s partition (the router frozen with SIGSTOP, so packets go
+//! unanswered and Zenoh's leases expire, as when a site loses its uplink) and then a router crash
+//! (SIGKILL) and restart; and the `exo-cloud serve` process killed with SIGKILL mid-stream and
+//! started again. After healing, every sample of every device is stored exactly once.
 
 use exo_cloud::analytics::Tables;
 use exo_cloud::service::{CloudConfig, Service};
@@ -106,23 +106,18 @@ fn a_partition_and_a_router_restart_lose_nothing() {
         ticks.insert(d, (session, rep.rt.ticks));
     }
     eprintln!("walks done after {:?}", t0.elapsed());
-    // Whatever was still unacknowledged when the walks ended is re-sent by a short second run
-    // on the same spools; then every spool is empty.
     let t1 = Instant::now();
-    for (d, k) in devices {
-        let rep = Agent::start(agent(d, k, port, &dir.path().join(d), 5.0))
-            .unwrap()
-            .wait()
-            .unwrap();
-        let st = rep.status.unwrap();
-        assert_eq!(st.counters["spool_dropped_batches"], 0, "{d}");
-        assert!(st.spool_depth <= 5, "{d}: spool depth {}", st.spool_depth);
-    }
+    flush(&devices, port, dir.path());
     eprintln!("flush runs took {:?}", t1.elapsed());
     std::thread::sleep(Duration::from_secs(2));
     svc.stop().unwrap();
-    let t = Tables::open(&store).unwrap();
-    for (d, (session, n)) in &ticks {
+    exactly_once(&store, &ticks);
+}
+
+/// Every sample of each (device → (session, ticks)) stored once, every seq present.
+fn exactly_once(store: &Path, ticks: &std::collections::BTreeMap<&str, (String, u64)>) {
+    let t = Tables::open(store).unwrap();
+    for (d, (session, n)) in ticks {
         let df = t
             .sql(&format!(
                 "SELECT COUNT(*) AS samples, COUNT(DISTINCT t_s) AS times, COUNT(DISTINCT seq) AS seqs, \
@@ -143,4 +138,71 @@ fn a_partition_and_a_router_restart_lose_nothing() {
         assert_eq!(g("samples"), g("times"), "{d}: no sample stored twice");
         assert_eq!(g("samples"), *n, "{d}: every sample of the walk stored");
     }
+}
+
+/// Re-sends what was still unacknowledged when the walks ended (a short second run on the same
+/// spools); then every spool is empty.
+fn flush(devices: &[(&str, usize)], port: u16, dir: &Path) {
+    for (d, k) in devices {
+        let rep = Agent::start(agent(d, *k, port, &dir.join(d), 5.0))
+            .unwrap()
+            .wait()
+            .unwrap();
+        let st = rep.status.unwrap();
+        assert_eq!(st.counters["spool_dropped_batches"], 0, "{d}");
+        assert!(st.spool_depth <= 5, "{d}: spool depth {}", st.spool_depth);
+    }
+}
+
+fn cloud_process(port: u16, store: &Path, dir: &Path, log: &str) -> Proc {
+    let exe = std::env::current_exe().unwrap();
+    let bin = exe.parent().unwrap().parent().unwrap().join("exo-cloud");
+    assert!(bin.exists(), "{} is not built", bin.display());
+    let cfg = dir.join("cloud.json5");
+    let mut c = CloudConfig {
+        store: store.to_path_buf(),
+        ..Default::default()
+    };
+    c.zenoh.mode = "client".into();
+    c.zenoh.connect = vec![format!("tcp/127.0.0.1:{port}")];
+    c.ingest.roll_s = 1.0;
+    std::fs::write(&cfg, serde_json::to_string(&c).unwrap()).unwrap();
+    Proc::spawn(
+        "cloud",
+        &bin,
+        &["serve".into(), "--config".into(), cfg.display().to_string()],
+        &dir.join(log),
+        &[("RUST_LOG", "info".into())],
+    )
+    .unwrap()
+}
+
+#[test]
+fn the_cloud_process_killed_mid_stream_loses_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port().unwrap();
+    let _r = router(port, &dir.path().join("router.log"));
+    let store = dir.path().join("store");
+    let mut cloud = cloud_process(port, &store, dir.path(), "cloud1.log");
+    let devices = [("exo-c", 2usize), ("exo-d", 3usize)];
+    let agents: Vec<Agent> = devices
+        .iter()
+        .map(|(d, k)| Agent::start(agent(d, *k, port, &dir.path().join(d), 30.0)).unwrap())
+        .collect();
+    std::thread::sleep(Duration::from_secs(8));
+    signal(&cloud, libc::SIGKILL);
+    let _ = cloud.wait_for(Duration::from_secs(5));
+    std::thread::sleep(Duration::from_secs(3));
+    let mut cloud = cloud_process(port, &store, dir.path(), "cloud2.log");
+    let mut ticks = std::collections::BTreeMap::new();
+    for (a, (d, _)) in agents.into_iter().zip(devices) {
+        let session = a.session().to_string();
+        let rep = a.wait().unwrap();
+        assert!(rep.spool.resent > 0, "{d}: the unacknowledged batches were re-sent");
+        ticks.insert(d, (session, rep.rt.ticks));
+    }
+    flush(&devices, port, dir.path());
+    std::thread::sleep(Duration::from_secs(2));
+    cloud.stop(Duration::from_secs(60)).unwrap();
+    exactly_once(&store, &ticks);
 }

@@ -3,7 +3,8 @@
 //! script, the ACL generated from an inventory; the real cloud service and a real edge agent.
 //! A device may stream only as itself: its own data are stored, what it publishes on another
 //! device's keys is denied by the router and nothing of it is stored; it cannot push models;
-//! a peer without a fleet certificate cannot connect at all.
+//! a model pushed on the right key by the cloud identity but signed with a key the device does
+//! not pin is rejected by the edge; a peer without a fleet certificate cannot connect at all.
 
 use exo_cloud::analytics::Tables;
 use exo_cloud::service::{CloudConfig, Service};
@@ -180,6 +181,8 @@ fn under_mtls_and_acl_a_device_streams_only_as_itself() {
     };
     ac.zenoh.mode = "client".into();
     ac.zenoh.config_file = Some(dev_cfg.clone());
+    let fleet_key = ed25519_dalek::SigningKey::from_bytes(&[5u8; 32]);
+    ac.fleet_public_key = Some(hex::encode(fleet_key.verifying_key().as_bytes()));
     ac.spool.dir = dir.path().join("spool");
     ac.spool.resend_after_s = 1.0;
     let agent = Agent::start(ac).unwrap();
@@ -215,6 +218,28 @@ fn under_mtls_and_acl_a_device_streams_only_as_itself() {
         .wait()
         .unwrap();
     std::thread::sleep(Duration::from_secs(1));
+    // The cloud identity may push models; one signed with another key is refused by the edge.
+    {
+        use exo_schemas::messages::JsonMessage;
+        let fixture = repo().join("edge/tests/fixtures/tiny-hipexo10");
+        let mut man = exo_schemas::ModelManifest::decode(
+            &std::fs::read(fixture.join("manifest.json")).unwrap(),
+        )
+        .unwrap();
+        man.version = 7;
+        let rogue_key = ed25519_dalek::SigningKey::from_bytes(&[6u8; 32]);
+        exo_schemas::signing::sign_manifest(&rogue_key, &mut man).unwrap();
+        let frame = exo_schemas::ModelUpdate {
+            manifest: man,
+            onnx: std::fs::read(fixture.join("model.onnx")).unwrap(),
+        }
+        .encode()
+        .unwrap();
+        watcher
+            .put(device_key(FLEET, "exo-01", Stream::Model).unwrap(), frame)
+            .wait()
+            .unwrap();
+    }
     // Control: the same session's puts on its own key do reach the cloud.
     let own_key = device_key(FLEET, "exo-01", Stream::Imu).unwrap();
     for seq in 0..5 {
@@ -248,6 +273,14 @@ fn under_mtls_and_acl_a_device_streams_only_as_itself() {
 
     let rep = agent.wait().unwrap();
     assert!(rep.rt.ticks >= 1900, "{} ticks", rep.rt.ticks);
+    let st = rep.status.clone().unwrap();
+    assert_eq!(
+        st.counters.get("update_rejected_signature").copied(),
+        Some(1),
+        "the forged model was refused by the edge: {:?}",
+        st.counters
+    );
+    assert_eq!(st.model_version, 0, "no model was installed");
     std::thread::sleep(Duration::from_secs(2));
     let received = svc.counters().snapshot();
     svc.stop().unwrap();
