@@ -31,7 +31,7 @@ def main(data_path: str, out_dir: str) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
     bars(ax, names, [w["phase_rmse_before_pct"] for w in ws], [w["phase_rmse_after_pct"] for w in ws],
          "base model v1", "personal model", "phase RMSE, % of the cycle",
-         "Live phase estimates vs retrospective labels")
+         "Walk 2 (unseen by both models) vs retrospective labels")
     fig.tight_layout()
     fig.savefig(out / "phase_rmse.png", dpi=110)
     plt.close(fig)
@@ -56,7 +56,7 @@ def main(data_path: str, out_dir: str) -> None:
                 ax.plot(d["t_s"], d["estimate"], color="#d9534f" if part == "before" else "#2b7bba", lw=1.0,
                         label="estimate")
                 v = sorted(set(d["model_version"]))
-                ax.set_title(f"{dev}: {part} the swap (model v{', v'.join(map(str, v))})", fontsize=9)
+                ax.set_title(f"{dev}: {part} the update (model v{', v'.join(map(str, v))})", fontsize=9)
                 ax.set_ylim(-0.05, 1.05)
                 if col == 0:
                     ax.set_ylabel("phase")

@@ -100,6 +100,18 @@ def main(argv=None) -> int:
     ev.add_argument("--subjects", nargs="+", help="only these subjects")
     ev.add_argument("--json", action="store_true", help="print JSON")
 
+    bm = sub.add_parser("benchmark", help="the paper's protocol: every method on the same subject-wise folds, "
+                                           "tables, t-tests and figures (resumable)")
+    bm.add_argument("--data", nargs="+", required=True, help="dataset folder(s)")
+    bm.add_argument("--out", required=True, help="benchmark folder (results/, runs/, report.md)")
+    bm.add_argument("--budget", default="cpu", choices=["ci", "cpu", "paper"])
+    bm.add_argument("--methods", nargs="+", help="default: tctst-pre tctst bilstm tcn patchtst tbe tbe-oracle ao; "
+                                                 "also tctst-rnn tctst-mlp tctst-patch (Table I)")
+    bm.add_argument("--windows", nargs="+", type=int, default=[100], help="look-back windows in samples")
+    bm.add_argument("--folds", type=int, help="number of folds (default: 5 for 10 subjects, 4 for 8)")
+    bm.add_argument("--threads", type=int, default=1)
+    bm.add_argument("--seed", type=int, default=0)
+
     ft = sub.add_parser("finetune", help="per-user fine-tuning of a model on one user's labelled data")
     ft.add_argument("--init", required=True, help="checkpoint (a run's ckpt/best.pt) to start from")
     ft.add_argument("--data", nargs="+", required=True, help="the user's dataset folder(s)")
@@ -130,6 +142,11 @@ def main(argv=None) -> int:
             print(f"wrote {a.out}/model.onnx (sha256 {man['onnx_sha256'][:16]}…) and manifest.json; "
                   f"parity on {par['windows']} windows: onnxruntime {par['onnxruntime_max_abs_err']:.1e}, "
                   f"tract {par['tract_max_abs_err']:.1e}")
+        elif a.cmd == "benchmark":
+            from .benchmark import run_benchmark
+
+            run_benchmark(a.data, Path(a.out), a.budget, a.methods, a.windows, a.threads, a.seed, a.folds)
+            print(f"report: {a.out}/report.md (numbers in summary.json, per fold in results/)")
         elif a.cmd == "evaluate":
             from .api import evaluate_run
 

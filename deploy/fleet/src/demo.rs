@@ -46,6 +46,8 @@ pub struct DemoOpts {
     pub venv: PathBuf,
     /// Simulator seed (the wearers are its subjects 0..N).
     pub seed: u64,
+    /// Only rebuild the report of an earlier run in `out` (its store and updates.json).
+    pub report_only: bool,
 }
 
 /// One wearer of the demo.
@@ -246,9 +248,56 @@ fn updated(st: &DeviceStatus, decided: Option<&str>) -> bool {
     templates && model
 }
 
+/// The report of a finished run: summary.json, plots, report.md.
+fn finish(
+    o: &DemoOpts,
+    p: &Paths,
+    wearers: &[Wearer],
+    done_at: &BTreeMap<String, f64>,
+    wall_s: f64,
+    say: &dyn Fn(&str),
+) -> Result<DemoSummary> {
+    say("report: querying the store and replaying walk 2 through the base and personal models");
+    let mut summary = report::build(o, wearers, &p.store, &p.reports, done_at)?;
+    summary.wall_s = wall_s;
+    write_json(&p.root.join("summary.json"), &summary)?;
+    let plots = match report::plots(o, &p.store, &summary, &p.root, wearers) {
+        Ok(files) => files,
+        Err(e) => {
+            say(&format!("plots not drawn: {e:#}"));
+            vec![]
+        }
+    };
+    let md = report::markdown(o, &summary, &p.store, &plots, summary.wall_s)?;
+    std::fs::write(p.root.join("report.md"), &md)?;
+    Ok(summary)
+}
+
+fn wearers_of(o: &DemoOpts) -> Vec<Wearer> {
+    (0..o.wearers)
+        .map(|k| Wearer {
+            device: format!("exo-{:02}", k + 1),
+            subject: k,
+        })
+        .collect()
+}
+
 /// Runs the demo and writes `out/report.md`, `out/summary.json` and the plots.
 pub fn run(o: &DemoOpts, say: &dyn Fn(&str)) -> Result<DemoSummary> {
     let t_start = Instant::now();
+    if o.report_only {
+        let p = Paths::new(&o.out);
+        let u = p.root.join("updates.json");
+        let text = std::fs::read_to_string(&u)
+            .with_context(|| format!("{}: not a finished demo folder", u.display()))?;
+        let done_at: BTreeMap<String, f64> = serde_json::from_str(&text)?;
+        let wall: f64 = std::fs::read_to_string(p.root.join("summary.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| v["wall_s"].as_f64())
+            .unwrap_or(0.0);
+        return finish(o, &p, &wearers_of(o), &done_at, wall, say);
+    }
     let ckpt = o.base_model.join("checkpoint.pt");
     if !ckpt.exists() {
         bail!(
@@ -316,12 +365,7 @@ pub fn run(o: &DemoOpts, say: &dyn Fn(&str)) -> Result<DemoSummary> {
         cloud.log.display()
     ));
 
-    let wearers: Vec<Wearer> = (0..o.wearers)
-        .map(|k| Wearer {
-            device: format!("exo-{:02}", k + 1),
-            subject: k,
-        })
-        .collect();
+    let wearers = wearers_of(o);
     let start_walk = |w: &Wearer, walk: usize| -> Result<Proc> {
         let cfg = agent_config(o, &p, w, walk, &base, &public, &router);
         let file = p.config.join(format!("{}-walk{walk}.json5", w.device));
@@ -495,18 +539,13 @@ pub fn run(o: &DemoOpts, say: &dyn Fn(&str)) -> Result<DemoSummary> {
         );
     }
     router_proc.stop(Duration::from_secs(10))?;
-    say("report: querying the store");
-    let mut summary = report::build(o, &wearers, &p.store, &p.reports, &done_at)?;
-    summary.wall_s = t_start.elapsed().as_secs_f64();
-    write_json(&p.root.join("summary.json"), &summary)?;
-    let plots = match report::plots(o, &p.store, &summary, &p.root, &wearers) {
-        Ok(files) => files,
-        Err(e) => {
-            say(&format!("plots not drawn: {e:#}"));
-            vec![]
-        }
-    };
-    let md = report::markdown(o, &summary, &p.store, &plots, summary.wall_s)?;
-    std::fs::write(p.root.join("report.md"), &md)?;
-    Ok(summary)
+    write_json(&p.root.join("updates.json"), &done_at)?;
+    finish(
+        o,
+        &p,
+        &wearers,
+        &done_at,
+        t_start.elapsed().as_secs_f64(),
+        say,
+    )
 }

@@ -66,6 +66,9 @@ enum Cmd {
         /// Simulator seed: the wearers are its subjects 1..=N.
         #[arg(long, default_value_t = 2026)]
         seed: u64,
+        /// Only rebuild the report of a finished run in --out (same --wearers and --seed).
+        #[arg(long)]
+        report_only: bool,
     },
     /// Load benchmark: simulated devices at 100 Hz through a Zenoh router process into the
     /// cloud service; for each device count, whether every batch was stored and acknowledged in
@@ -122,6 +125,7 @@ fn main() -> Result<()> {
             base_model,
             venv,
             seed,
+            report_only,
         } => {
             let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
             let venv = venv
@@ -138,6 +142,7 @@ fn main() -> Result<()> {
                 base_model: base_model.unwrap_or_else(|| repo.join("edge/models/base-hipexo10")),
                 venv,
                 seed,
+                report_only,
             };
             let t0 = std::time::Instant::now();
             let s = demo::run(&o, &|m| {

@@ -25,17 +25,25 @@ pub struct WearerSummary {
     pub samples_sent: u64,
     /// Samples stored (distinct sample times), over both walks.
     pub samples_stored: u64,
-    /// Phase RMSE, % of the cycle, of the device's estimates (the base model v1) over walk 1,
-    /// against the retrospective labels of the stored walking.
+    /// Phase RMSE, % of the cycle, of the base model (v1) on the wearer's whole walk 2 (which
+    /// no model was trained on) against its retrospective labels: the stored samples replayed
+    /// through the exported model (onnxruntime), the same windows as the after figure.
     pub phase_rmse_before_pct: Option<f64>,
-    /// The same over walk 2 after the fine-tuning round's outcome was installed: the personal
-    /// model when the policy deployed it, else the base the device kept.
+    /// The same for the personal model fine-tuned on walk 1 (whether the policy deployed it or
+    /// not; see `decision`).
     pub phase_rmse_after_pct: Option<f64>,
-    /// Samples behind each.
-    pub phase_samples_before: u64,
-    /// Samples behind the after figure.
-    pub phase_samples_after: u64,
-    /// Model versions behind the after figure (the personal one when deployed, else the base).
+    /// Windows behind both.
+    pub phase_windows: u64,
+    /// Stair descent (the hardest terrain) part of the before figure, %.
+    pub sd_phase_rmse_before_pct: Option<f64>,
+    /// ... and of the after figure, %.
+    pub sd_phase_rmse_after_pct: Option<f64>,
+    /// Live, on the device: its own estimates (base model v1) over walk 1 against the labels.
+    pub live_phase_rmse_walk1_pct: Option<f64>,
+    /// Live, on the device: its estimates over walk 2 once the round's outcome was installed
+    /// (the personal model if deployed, else the base it kept).
+    pub live_phase_rmse_after_update_pct: Option<f64>,
+    /// Model versions behind the live after figure.
     pub model_versions_after: Vec<u64>,
     /// The policy's held-out figures (the same held-out walking, base vs candidate).
     pub holdout_rmse_base_pct: Option<f64>,
@@ -159,6 +167,32 @@ fn agent_report(dir: &Path, device: &str, walk: usize) -> Result<serde_json::Val
     serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
 }
 
+/// `replay_eval.py` (the venv's onnxruntime) on one stored session for several model folders.
+fn replay_eval(
+    o: &DemoOpts,
+    store: &Path,
+    device: &str,
+    session: &str,
+    dirs: &[PathBuf],
+) -> Result<serde_json::Value> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("replay_eval.py");
+    let out = std::process::Command::new(o.venv.join("bin/python"))
+        .arg(&script)
+        .arg(store)
+        .args([FLEET, device, session])
+        .args(dirs)
+        .output()
+        .with_context(|| format!("running {}", script.display()))?;
+    if !out.status.success() {
+        anyhow::bail!(
+            "{} failed for {device}: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    serde_json::from_slice(&out.stdout).context("replay_eval output")
+}
+
 /// Collects every figure of the run.
 pub fn build(
     o: &DemoOpts,
@@ -212,7 +246,12 @@ pub fn build(
             None => None,
         };
         // The attempt that decided what the device runs: the deployed one, else the latest.
-        let mine = || models.iter().rev().filter(|m| m.fleet == FLEET && m.device == w.device);
+        let mine = || {
+            models
+                .iter()
+                .rev()
+                .filter(|m| m.fleet == FLEET && m.device == w.device)
+        };
         let rec = mine()
             .find(|m| m.decision == "deployed")
             .or_else(|| mine().next());
@@ -241,8 +280,16 @@ pub fn build(
                 .collect();
             (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
         };
-        let (n_rows, n_distinct) = stored.get(&w.device).copied().unwrap_or_default();
-        let _ = n_rows;
+        let (_, n_distinct) = stored.get(&w.device).copied().unwrap_or_default();
+        // Same-data comparison: walk 2 replayed through the base and the candidate.
+        let candidate = rec
+            .filter(|r| r.decision != "failed")
+            .map(|r| reg.model_dir(FLEET, &w.device, r.version))
+            .filter(|d| d.join("model.onnx").exists());
+        let mut dirs = vec![o.out.join("models/base-v1")];
+        dirs.extend(candidate.clone());
+        let replay = replay_eval(o, store, &w.device, &session(1), &dirs)?;
+        let score = |d: &Path, k: &str| replay["models"][d.display().to_string()][k].as_f64();
         out.push(WearerSummary {
             device: w.device.clone(),
             subject: subj.id.clone(),
@@ -250,10 +297,17 @@ pub fn build(
             right_gain: subj.right_gain,
             samples_sent: sent,
             samples_stored: n_distinct,
-            phase_rmse_before_pct: before.as_ref().map(|x| x.0),
-            phase_rmse_after_pct: after.as_ref().map(|x| x.0),
-            phase_samples_before: before.as_ref().map(|x| x.1).unwrap_or(0),
-            phase_samples_after: after.as_ref().map(|x| x.1).unwrap_or(0),
+            phase_rmse_before_pct: score(&dirs[0], "phase_rmse_pct"),
+            phase_rmse_after_pct: candidate
+                .as_deref()
+                .and_then(|d| score(d, "phase_rmse_pct")),
+            phase_windows: replay["samples"].as_u64().unwrap_or(0),
+            sd_phase_rmse_before_pct: score(&dirs[0], "SD_phase_rmse_pct"),
+            sd_phase_rmse_after_pct: candidate
+                .as_deref()
+                .and_then(|d| score(d, "SD_phase_rmse_pct")),
+            live_phase_rmse_walk1_pct: before.as_ref().map(|x| x.0),
+            live_phase_rmse_after_update_pct: after.as_ref().map(|x| x.0),
             model_versions_after: after.map(|x| x.2).unwrap_or_default(),
             holdout_rmse_base_pct: hold("before"),
             holdout_rmse_personal_pct: hold("after"),
@@ -416,20 +470,24 @@ pub fn markdown(
         }
     );
     md += "## Per wearer\n\n";
-    md += "| wearer | subject (LW stride s) | phase RMSE v1 → personal, % (live) | held-out base → personal, % | decision | trajectory RMSE fleet → refit, ° | tick p50 / p99, µs | deadline misses | updated at, s |\n";
-    md += "|---|---|---|---|---|---|---|---|---|\n";
+    md += "| wearer | subject (LW stride s) | walk 2 phase RMSE, base → personal, % (SD) | policy on walk 1's held-out, base → personal, % | decision (runs) | live on device: walk 1 → after update, % | trajectory RMSE fleet → refit, ° | tick p50 / p99, µs | deadline misses | updated at, s |\n";
+    md += "|---|---|---|---|---|---|---|---|---|---|\n";
     for w in &s.wearers {
         md += &format!(
-            "| {} | {} ({:.2}) | {} → {} | {} → {} | {} (runs v{}) | {} → {} | {:.0} / {:.0} | {} | {} |\n",
+            "| {} | {} ({:.2}) | {} → {} ({} → {}) | {} → {} | {} (v{}) | {} → {} | {} → {} | {:.0} / {:.0} | {} | {} |\n",
             w.device,
             w.subject,
             w.stride_lw_s,
             f(w.phase_rmse_before_pct, 2),
             f(w.phase_rmse_after_pct, 2),
+            f(w.sd_phase_rmse_before_pct, 1),
+            f(w.sd_phase_rmse_after_pct, 1),
             f(w.holdout_rmse_base_pct, 2),
             f(w.holdout_rmse_personal_pct, 2),
             w.decision,
             w.model_version,
+            f(w.live_phase_rmse_walk1_pct, 2),
+            f(w.live_phase_rmse_after_update_pct, 2),
             f(w.trajectory_rmse_fleet_deg, 2),
             f(w.trajectory_rmse_refit_deg, 2),
             w.tick_p50_us,
@@ -438,13 +496,17 @@ pub fn markdown(
             f(w.updated_at_s, 0),
         );
     }
-    md += "\nLive phase RMSE: the device's own estimates against the retrospective labels of \
-           the stored walking: the base model v1 over walk 1 (before), and over walk 2 from the \
-           moment the round's outcome was installed (after: the personal model if the policy \
-           deployed it, else the base model it kept). Held-out: the policy's own comparison of \
-           base and candidate on the most recent 25 % of walk 1. Trajectory: the planned \
-           hip angle θ(φ) against the measured one on the last 25 % of the wearer's level-walking \
-           strides, for the fleet template and for a refit on the first 75 %.\n\n";
+    md += "\nWalk 2 phase RMSE: the stored samples of the wearer's second walk (no model was \
+           trained on it) replayed through the exported base model and through the personal \
+           model fine-tuned on walk 1, against the walk's retrospective labels, on the same \
+           windows (`deploy/fleet/replay_eval.py`, onnxruntime); in brackets stair descent, the \
+           hardest terrain. Policy: the cloud's own comparison on the most recent 25 % of walk 1, \
+           on which it deployed or rejected the personal model. Live: the device's own estimates \
+           against the labels, over walk 1 (base model) and over walk 2 once the round's outcome \
+           was installed (different stretches of walking, so not a paired comparison). \
+           Trajectory: the planned hip angle θ(φ) against the measured one on the last 25 % of \
+           the wearer's level-walking strides, for the fleet template and for a refit on the \
+           first 75 %.\n\n";
     for w in &s.wearers {
         md += &format!("- {}: {}\n", w.device, w.reason);
     }

@@ -198,7 +198,10 @@ fn the_cloud_process_killed_mid_stream_loses_nothing() {
     for (a, (d, _)) in agents.into_iter().zip(devices) {
         let session = a.session().to_string();
         let rep = a.wait().unwrap();
-        assert!(rep.spool.resent > 0, "{d}: the unacknowledged batches were re-sent");
+        assert!(
+            rep.spool.resent > 0,
+            "{d}: the unacknowledged batches were re-sent"
+        );
         ticks.insert(d, (session, rep.rt.ticks));
     }
     flush(&devices, port, dir.path());

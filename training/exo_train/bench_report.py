@@ -1,0 +1,227 @@
+"""The benchmark's report: the paper's Tables I–IV filled by a run, its Fig. 7 (RMSE and MAE
+versus look-back) and Fig. 8 (per subject × terrain heatmap), and an estimated-vs-true phase plot
+of a transition bout; every number also in `summary.json`."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from . import data as D
+from .models import TERRAINS
+
+WALK_TERRAINS = [t for t in TERRAINS if t != "ST"]
+
+
+def mean_std(values) -> tuple[float, float, int]:
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
+    if v.size == 0:
+        return float("nan"), float("nan"), 0
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0, int(v.size)
+
+
+def paired_t(a: list[float], b: list[float]) -> tuple[float, float]:
+    """Two-sided paired t-test on subject-wise values: (t, p)."""
+    from scipy import stats
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.size < 2 or np.allclose(a, b):
+        return float("nan"), float("nan")
+    r = stats.ttest_rel(a, b)
+    return float(r.statistic), float(r.pvalue)
+
+
+def marks(p: float) -> str:
+    """The paper's significance marks."""
+    if not np.isfinite(p):
+        return ""
+    return "***" if p < 0.001 else "**" if p < 0.01 else "*" if p < 0.05 else "n.s."
+
+
+def _fmt(ms: tuple[float, float, int], digits: int = 2) -> str:
+    m, s, n = ms
+    return "—" if n == 0 else f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
+def summary(results: dict, proposed: str = "tctst-pre") -> dict:
+    """Aggregates: method → window → metric → (mean, std, n); t-tests against `proposed`."""
+    keys = ["phase_rmse_pct", "rate_mae_pct", "stable_phase_rmse_pct", "transition_phase_rmse_pct",
+            "stable_rate_mae_pct", "transition_rate_mae_pct"] + [f"{t}_phase_rmse_pct" for t in WALK_TERRAINS]
+    agg: dict = {}
+    for m, by_w in results.items():
+        for w, subj in by_w.items():
+            agg.setdefault(m, {})[str(w)] = {k: mean_std([subj[s].get(k) for s in subj]) for k in keys}
+    tests: dict = {}
+    for w in {w for by_w in results.values() for w in by_w}:
+        ref = results.get(proposed, {}).get(w)
+        if not ref:
+            continue
+        for m, by_w in results.items():
+            if m == proposed or w not in by_w:
+                continue
+            common = sorted(set(ref) & set(by_w[w]))
+            for k in ("phase_rmse_pct", "rate_mae_pct"):
+                t, p = paired_t([ref[s][k] for s in common], [by_w[w][s][k] for s in common])
+                tests.setdefault(str(w), {}).setdefault(m, {})[k] = {"t": t, "p": p, "n": len(common),
+                                                                     "mark": marks(p)}
+    return {"aggregate": agg, "t_tests": tests}
+
+
+def _plots(out: Path, results: dict, methods: list[str], windows: list[int], proposed: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    if len(windows) > 1:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+        for m in methods:
+            if m not in results:
+                continue
+            ws = sorted(w for w in results[m])
+            for ax, k in zip(axes, ("phase_rmse_pct", "rate_mae_pct")):
+                ax.errorbar([w for w in ws], [mean_std([results[m][w][s][k] for s in results[m][w]])[0] for w in ws],
+                            yerr=[mean_std([results[m][w][s][k] for s in results[m][w]])[1] for w in ws],
+                            marker="o", capsize=3, label=m)
+        axes[0].set_ylabel("phase RMSE, % of cycle")
+        axes[1].set_ylabel("phase-rate MAE, % per sample")
+        for ax in axes:
+            ax.set_xlabel("look-back window, samples")
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "fig7_lookback.png", dpi=110)
+        plt.close(fig)
+        files.append("fig7_lookback.png")
+    w0 = windows[0]
+    if proposed in results and w0 in results[proposed]:
+        subj = sorted(results[proposed][w0])
+        mat = np.array([[results[proposed][w0][s].get(f"{t}_phase_rmse_pct", np.nan) for t in WALK_TERRAINS]
+                        for s in subj], dtype=np.float64)
+        fig, ax = plt.subplots(figsize=(6, 0.45 * len(subj) + 1.5))
+        im = ax.imshow(mat, cmap="viridis", aspect="auto")
+        ax.set_xticks(range(len(WALK_TERRAINS)), WALK_TERRAINS)
+        ax.set_yticks(range(len(subj)), subj)
+        for i in range(mat.shape[0]):
+            for j in range(mat.shape[1]):
+                if np.isfinite(mat[i, j]):
+                    ax.text(j, i, f"{mat[i, j]:.1f}", ha="center", va="center", color="w", fontsize=8)
+        fig.colorbar(im, ax=ax, label="phase RMSE, %")
+        ax.set_title(f"{proposed}, window {w0}: per subject and terrain")
+        fig.tight_layout()
+        fig.savefig(out / "fig8_heatmap.png", dpi=110)
+        plt.close(fig)
+        files.append("fig8_heatmap.png")
+    return files
+
+
+def _transition_plot(out: Path, ds: D.Dataset, proposed: str, window: int) -> str | None:
+    """The proposed method's estimate against the true phase around a terrain transition of a
+    test subject of fold 0."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .train import evaluate_model, load_checkpoint, model_from_checkpoint
+
+    run = out / "runs" / f"{proposed}-w{window}" / "fold0"
+    folds = json.loads((out / "folds.json").read_text())
+    if not (run / "ckpt" / "best.pt").exists():
+        return None
+    ck = load_checkpoint(run / "ckpt" / "best.pt")
+    sub = ds.select([folds[0]["test"][0]])
+    s = next((x for x in sub.sessions if x.transition.any()), None)
+    if s is None:
+        return None
+    one = D.Dataset(sub.layout, sub.rate_hz, [s])
+    w = D.windows(one, ck["window"], 1)
+    _, g, _ = evaluate_model(model_from_checkpoint(ck), w)
+    phi = (np.arctan2(g[:, 1], g[:, 0]) / (2 * np.pi)) % 1.0
+    ends = w.ends
+    i0 = int(np.flatnonzero(s.transition)[0])
+    sel = (ends >= i0 - int(3 * ds.rate_hz)) & (ends < i0 + int(5 * ds.rate_hz))
+    t = ends[sel] / ds.rate_hz
+    fig, ax = plt.subplots(figsize=(9, 3))
+    ax.plot(t, s.phase[ends[sel]], color="black", lw=1.2, label="true")
+    ax.plot(t, phi[sel], color="#2b7bba", lw=1.0, label="estimated")
+    tr = s.transition[ends[sel]]
+    ax.fill_between(t, 0, 1, where=tr, color="orange", alpha=0.2, label="transition")
+    ax.set_xlabel("time, s")
+    ax.set_ylabel("phase")
+    ax.set_title(f"{proposed} on {folds[0]['test'][0]} ({s.session}): a terrain transition")
+    ax.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(out / "fig_transition.png", dpi=110)
+    plt.close(fig)
+    return "fig_transition.png"
+
+
+def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], windows: list[int], budget: str,
+                 seconds: float, proposed: str = "tctst-pre") -> None:
+    from .benchmark import LABELS
+
+    out = Path(out)
+    sm = summary(results, proposed)
+    (out / "summary.json").write_text(json.dumps({"results": results, **sm}, indent=1, default=float))
+    files = _plots(out, results, methods, windows, proposed)
+    try:
+        tp = _transition_plot(out, ds, proposed, windows[0])
+        if tp:
+            files.append(tp)
+    except Exception as e:  # a plot must not lose the report
+        print(f"transition plot not drawn: {e}")
+    folds = json.loads((out / "folds.json").read_text())
+    lines = [f"# Benchmark: {ds.layout} at {ds.rate_hz:g} Hz, {len(ds.subjects)} subjects", "",
+             f"Budget `{budget}`; {len(folds)} subject-wise folds (train / validation / test = "
+             f"{len(folds[0]['train'])} / {len(folds[0]['val'])} / {len(folds[0]['test'])}), each subject tested "
+             f"once; mean ± std over test subjects. This invocation ran {seconds / 60:.1f} min (results found on "
+             f"disk are reused). Phase RMSE in % of the gait cycle (circular error), phase-rate MAE in % of the "
+             f"cycle per sample, over walking samples from the first full window on.", ""]
+    agg = sm["aggregate"]
+    for w in windows:
+        ws = str(w)
+        lines += [f"## Look-back {w} samples ({w / ds.rate_hz:.2f} s)", "",
+                  "### Methods (Tables II–III)", "",
+                  "| method | phase RMSE % | stable | transition | rate MAE %/sample | n |",
+                  "|---|---|---|---|---|---|"]
+        for m in methods:
+            a = agg.get(m, {}).get(ws)
+            if not a:
+                continue
+            lines.append(f"| {LABELS.get(m, m)} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['stable_phase_rmse_pct'])} | "
+                         f"{_fmt(a['transition_phase_rmse_pct'])} | {_fmt(a['rate_mae_pct'], 3)} | "
+                         f"{a['phase_rmse_pct'][2]} |")
+        lines += ["", "### Per terrain, phase RMSE %", "",
+                  "| method | " + " | ".join(WALK_TERRAINS) + " |", "|---|" + "---|" * len(WALK_TERRAINS)]
+        for m in methods:
+            a = agg.get(m, {}).get(ws)
+            if a:
+                lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(_fmt(a[f"{t}_phase_rmse_pct"]) for t in WALK_TERRAINS)
+                             + " |")
+        emb = [m for m in ("tctst", "tctst-rnn", "tctst-mlp", "tctst-patch") if agg.get(m, {}).get(ws)]
+        if len(emb) > 1:
+            lines += ["", "### Embeddings inside TCTST (Table I)", "", "| embedding | phase RMSE % | rate MAE |",
+                      "|---|---|---|"]
+            for m in emb:
+                a = agg[m][ws]
+                lines.append(f"| {LABELS[m]} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['rate_mae_pct'], 3)} |")
+        tt = sm["t_tests"].get(ws, {})
+        if tt:
+            lines += ["", f"### Paired t-tests, {LABELS.get(proposed, proposed)} vs each (Table IV)", "",
+                      "| method | phase RMSE: t, p | rate MAE: t, p |", "|---|---|---|"]
+            for m, r in tt.items():
+                a, b = r["phase_rmse_pct"], r["rate_mae_pct"]
+                lines.append(f"| {LABELS.get(m, m)} | {a['t']:.2f}, {a['p']:.3g} {a['mark']} | "
+                             f"{b['t']:.2f}, {b['p']:.3g} {b['mark']} |")
+            lines += ["", "Marks: * p < 0.05, ** p < 0.01, *** p < 0.001, n.s. not significant (two-sided, paired "
+                          "over test subjects)."]
+        lines.append("")
+    if files:
+        lines += ["## Figures", ""] + [f"![{f}]({f})" for f in files] + [""]
+    lines += ["## Folds", "", "| fold | train | validation | test |", "|---|---|---|---|"]
+    for k, f in enumerate(folds):
+        lines.append(f"| {k} | {' '.join(f['train'])} | {' '.join(f['val'])} | {' '.join(f['test'])} |")
+    (out / "report.md").write_text("\n".join(lines) + "\n")

@@ -1,0 +1,171 @@
+"""`exo-train benchmark`: the paper's Section III as a reproducible, resumable benchmark.
+
+Subject-wise cross-validation (`data.cv_folds`: 10 subjects → 5 folds of 7/1/2, 8 → 4 folds of
+5/1/2, each subject tested exactly once), every method on the same folds, per test subject
+metrics (phase RMSE in % of the cycle, circular; phase-rate MAE in % per sample; overall,
+stable, transition, per terrain), mean ± std over subjects, paired t-tests of the proposed
+method against each other (Table IV), look-back windows, and a Markdown report with the tables
+and figures. Every (method, window, fold) result is a JSON file under `OUT/results/`; a run
+that finds it skips the work, so a benchmark spans sessions.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from . import baselines as B
+from . import data as D
+from .metrics import summarise
+from .models import TERRAINS
+
+PROPOSED = "tctst-pre"
+
+# name → (kind, RunConfig overrides)
+METHODS: dict[str, tuple[str, dict]] = {
+    "tctst-pre": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True}),
+    "tctst": ("learned", {"arch": "tctst", "embedding": "tcn"}),
+    "tctst-rnn": ("learned", {"arch": "tctst", "embedding": "rnn"}),
+    "tctst-mlp": ("learned", {"arch": "tctst", "embedding": "mlp"}),
+    "tctst-patch": ("learned", {"arch": "tctst", "embedding": "patch"}),
+    "bilstm": ("learned", {"arch": "bilstm"}),
+    "tcn": ("learned", {"arch": "tcn"}),
+    "patchtst": ("learned", {"arch": "patchtst"}),
+    "tbe": ("tbe", {}),
+    "tbe-oracle": ("tbe-oracle", {}),
+    "ao": ("ao", {}),
+}
+DEFAULT_METHODS = ["tctst-pre", "tctst", "bilstm", "tcn", "patchtst", "tbe", "tbe-oracle", "ao"]
+LABELS = {
+    "tctst-pre": "TCTST + pre-training (proposed)", "tctst": "TCTST, no pre-training",
+    "tctst-rnn": "TCTST, RNN embedding", "tctst-mlp": "TCTST, MLP embedding",
+    "tctst-patch": "TCTST, Patch embedding", "bilstm": "biLSTM", "tcn": "TCN", "patchtst": "PatchTST",
+    "tbe": "time-based (real-time detector)", "tbe-oracle": "time-based (oracle heel strikes)",
+    "ao": "adaptive oscillator",
+}
+
+
+def n_folds_for(n_subjects: int) -> int:
+    return {10: 5, 8: 4}.get(n_subjects, max(2, n_subjects // 2))
+
+
+def _metrics_on(s_list: list[D.Session], phi: list[np.ndarray], rate: list[np.ndarray], window: int) -> dict:
+    """The learned models' metric over the same samples: every labelled walking sample from the
+    window's end on (the first `window − 1` samples of a session have no window)."""
+    pg, tg, te, tr, wk = [], [], [], [], []
+    for s, p, r in zip(s_list, phi, rate):
+        idx = np.arange(window - 1, len(s))
+        ok = np.isfinite(s.phase[idx]) & np.isfinite(s.rate[idx])
+        idx = idx[ok]
+        est_ok = np.isfinite(p[idx]) & np.isfinite(r[idx])
+        # No estimate yet (before two strides): counted as a 0.5-cycle error, as a device
+        # would have to act on something.
+        pp = np.where(est_ok, p[idx], (s.phase[idx] + 0.5) % 1.0)
+        rr = np.where(est_ok, r[idx], 0.0)
+        pg.append(D.phase_state(pp, rr).T)
+        tg.append(D.phase_state(s.phase[idx], s.rate[idx]).T)
+        te.append(s.terrain[idx])
+        tr.append(s.transition[idx])
+        wk.append((s.rate[idx] > 0) & (s.terrain[idx] != TERRAINS.index("ST")))
+    return summarise(np.concatenate(pg), np.concatenate(tg), np.concatenate(te), np.concatenate(tr),
+                     np.concatenate(wk))
+
+
+def _non_learned(kind: str, ds: D.Dataset, train: list[str], test: list[str], window: int) -> dict:
+    out = {}
+    tr_sessions = ds.select(train).sessions
+    if kind == "tbe":
+        ev_phase = B.calibrate_event_phase(tr_sessions, ds.layout, ds.rate_hz)
+    if kind == "ao":
+        offs = []
+        for s in tr_sessions[:2]:  # the oscillator is slow in Python: two training sessions
+            p, _ = B.ao_raw(s, ds.layout, ds.rate_hz)
+            offs.append(B.circular_offset(p, s.phase))
+        a = 2 * np.pi * np.asarray(offs)
+        ao_off = float((np.arctan2(np.sin(a).mean(), np.cos(a).mean()) / (2 * np.pi)) % 1.0)
+    for subj in test:
+        ss = ds.select([subj]).sessions
+        phis, rates = [], []
+        for s in ss:
+            if kind == "tbe-oracle":
+                p, r = B.tbe(len(s), B.true_events(s))
+            elif kind == "tbe":
+                p, r = B.tbe(len(s), B.peak_events(B.angle_of(s, ds.layout), ds.rate_hz), ev_phase)
+            else:
+                p, r = B.ao_raw(s, ds.layout, ds.rate_hz)
+                p = (p + ao_off) % 1.0
+            phis.append(p)
+            rates.append(r)
+        out[subj] = _metrics_on(ss, phis, rates, window)
+    return out
+
+
+def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple, k: int, window: int,
+             budget: str, root: Path, threads: int, seed: int) -> dict:
+    from .api import evaluate_run
+    from .train import RunConfig, run
+
+    train, val, test = fold
+    base = RunConfig(data=data, out="", budget=budget, window=window, train_subjects=train, val_subjects=val,
+                     test_subjects=test, threads=threads, seed=seed, progress=False)
+    pre_dir = None
+    if over.get("pretrain"):
+        pre_dir = root / "runs" / f"pretrain-{over.get('embedding', 'tcn')}-w{window}" / f"fold{k}"
+        if not (pre_dir / "metrics.json").exists():
+            run(replace(base, out=str(pre_dir), mode="pretrain", arch="tctst", embedding=over.get("embedding", "tcn")),
+                ds)
+    run_dir = root / "runs" / f"{name}-w{window}" / f"fold{k}"
+    if not (run_dir / "metrics.json").exists():
+        kw = {k_: v for k_, v in over.items() if k_ != "pretrain"}
+        run(replace(base, out=str(run_dir), pretrain=str(pre_dir) if pre_dir else None, **kw), ds)
+    return {s: evaluate_run(run_dir, data, [s]) for s in test}
+
+
+def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list[str] | None = None,
+                  windows: list[int] | None = None, threads: int = 1, seed: int = 0, folds: int | None = None,
+                  log=print) -> dict:
+    """Runs (or resumes) every method × window × fold; writes the results and the report."""
+    out = Path(out)
+    (out / "results").mkdir(parents=True, exist_ok=True)
+    methods = methods or DEFAULT_METHODS
+    windows = windows or [100]
+    for m in methods:
+        if m not in METHODS:
+            raise ValueError(f"unknown method {m!r}; choose from {sorted(METHODS)}")
+    ds = D.load(data)
+    subjects = ds.subjects
+    cv = D.cv_folds(subjects, folds or n_folds_for(len(subjects)), seed=seed)
+    (out / "folds.json").write_text(json.dumps([{"train": a, "val": b, "test": c} for a, b, c in cv], indent=2))
+    t0 = time.time()
+    for w in windows:
+        for m in methods:
+            kind, over = METHODS[m]
+            for k, fold in enumerate(cv):
+                p = out / "results" / f"{m}-w{w}-fold{k}.json"
+                if p.exists():
+                    continue
+                t1 = time.time()
+                log(f"[benchmark] {m} window {w} fold {k + 1}/{len(cv)} (test {', '.join(fold[2])})")
+                if kind == "learned":
+                    res = _learned(m, over, data, ds, fold, k, w, budget, out, threads, seed)
+                else:
+                    res = _non_learned(kind, ds, fold[0], fold[2], w)
+                p.write_text(json.dumps({"method": m, "window": w, "fold": k, "seconds": time.time() - t1,
+                                         "subjects": res}, default=float, indent=1))
+    results = collect(out)
+    from .bench_report import write_report
+
+    write_report(out, results, ds, methods, windows, budget, time.time() - t0)
+    return results
+
+
+def collect(out: Path) -> dict:
+    """method → window → subject → metrics, from every result file."""
+    res: dict = {}
+    for p in sorted((Path(out) / "results").glob("*.json")):
+        r = json.loads(p.read_text())
+        res.setdefault(r["method"], {}).setdefault(int(r["window"]), {}).update(r["subjects"])
+    return res

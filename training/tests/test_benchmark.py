@@ -1,0 +1,91 @@
+"""The benchmark protocol: metric and t-test functions on hand-made numbers, parameter counts
+from the configurations, the non-learned baselines on clean signals, and a `ci`-budget benchmark
+of every method end to end on a tiny simulated dataset."""
+import json
+
+import numpy as np
+import pytest
+
+from exo_train import baselines as B
+from exo_train import data as D
+from exo_train.bench_report import marks, mean_std, paired_t, summary
+from exo_train.benchmark import METHODS, run_benchmark
+from exo_train.models import build, preset
+
+
+def test_paired_t_and_marks_on_hand_made_numbers():
+    a = [1.0, 2.0, 3.0, 4.0]
+    b = [1.5, 2.4, 3.6, 4.3]
+    # differences -0.5 -0.4 -0.6 -0.3: mean -0.45, sd 0.1291, t = -0.45 / (0.1291 / 2) = -6.971
+    t, p = paired_t(a, b)
+    assert t == pytest.approx(-6.9714, rel=1e-3)
+    assert p == pytest.approx(0.00606, rel=2e-2)
+    assert marks(p) == "**" and marks(0.0004) == "***" and marks(0.03) == "*" and marks(0.2) == "n.s."
+    assert mean_std([1.0, 2.0, 3.0]) == (2.0, 1.0, 3)
+    assert np.isnan(paired_t([1.0], [2.0])[1])
+
+
+def test_summary_aggregates_over_subjects_and_tests_against_the_proposed():
+    res = {
+        "tctst-pre": {100: {"A": {"phase_rmse_pct": 2.0, "rate_mae_pct": 0.1},
+                            "B": {"phase_rmse_pct": 3.0, "rate_mae_pct": 0.2},
+                            "C": {"phase_rmse_pct": 2.5, "rate_mae_pct": 0.1}}},
+        "tbe": {100: {"A": {"phase_rmse_pct": 6.0, "rate_mae_pct": 0.3},
+                      "B": {"phase_rmse_pct": 7.5, "rate_mae_pct": 0.4},
+                      "C": {"phase_rmse_pct": 6.4, "rate_mae_pct": 0.35}}},
+    }
+    s = summary(res)
+    m, sd, n = s["aggregate"]["tctst-pre"]["100"]["phase_rmse_pct"]
+    assert (m, n) == (2.5, 3) and sd == pytest.approx(0.5)
+    tt = s["t_tests"]["100"]["tbe"]["phase_rmse_pct"]
+    assert tt["n"] == 3 and tt["t"] < 0 and tt["p"] < 0.05
+
+
+def test_parameter_counts_match_the_configurations():
+    c = preset("paper", arch="bilstm", n_channels=21, window=100)
+    H, C = c.lstm_hidden, 21
+    lstm = 2 * (4 * H * (C + H) + 8 * H) + (c.lstm_layers - 1) * 2 * (4 * H * (2 * H + H) + 8 * H)
+    ffn = (2 * H * 128 + 128) + (128 * 3 + 3)
+    assert sum(p.numel() for p in build(c).parameters()) == lstm + ffn
+    t = preset("paper", arch="tcn", n_channels=21, window=100)
+    conv = (21 * 32 * 3 + 32) + (32 * 64 * 3 + 64) + (64 * 25 * 384 + 384)
+    assert sum(p.numel() for p in build(t).parameters()) == conv + (384 * 128 + 128) + (128 * 3 + 3)
+
+
+def test_time_based_estimation_is_exact_on_a_steady_rhythm():
+    ev = np.arange(0, 1000, 100)
+    phi, rate = B.tbe(1000, ev)
+    assert np.isnan(phi[:100]).all()
+    i = np.arange(150, 900)
+    assert np.allclose(phi[i], (i % 100) / 100) and np.allclose(rate[i], 0.01)
+    # The causal detector finds the peaks of a sinusoidal hip angle, each reported 3 samples late.
+    x = np.sin(2 * np.pi * np.arange(2000) / 110.0)
+    found = B.peak_events(x, 100.0)
+    peaks = np.arange(27, 2000, 110)  # sin peaks at 110/4 = 27.5
+    assert len(found) >= len(peaks) - 1
+    assert np.all(np.abs(found[: len(peaks) - 1] - peaks[: len(found)][: len(peaks) - 1] - 3) <= 2)
+
+
+def test_ci_benchmark_runs_every_method_and_writes_the_report(tmp_path, sim_hipexo):
+    out = tmp_path / "bench"
+    methods = ["tctst-pre", "tctst", "bilstm", "tcn", "patchtst", "tbe", "tbe-oracle", "ao"]
+    res = run_benchmark([str(sim_hipexo)], out, budget="ci", methods=methods, windows=[50], folds=3,
+                        log=lambda m: None)
+    for m in methods:
+        assert set(res[m][50]) == set(D.load([str(sim_hipexo)]).subjects), m  # every subject tested once
+        for s, r in res[m][50].items():
+            assert 0 <= r["phase_rmse_pct"] <= 50 and np.isfinite(r["rate_mae_pct"]), (m, s, r)
+    # Oracle heel strikes beat the real-time detector; both are real estimates.
+    mean = lambda m: np.mean([r["phase_rmse_pct"] for r in res[m][50].values()])
+    assert mean("tbe-oracle") <= mean("tbe") + 1e-9
+    report = (out / "report.md").read_text()
+    for needle in ("Tables II–III", "Per terrain", "Table IV", "TCTST + pre-training (proposed)", "fig8_heatmap.png"):
+        assert needle in report, needle
+    assert (out / "fig8_heatmap.png").exists()
+    s = json.loads((out / "summary.json").read_text())
+    assert "t_tests" in s and "tbe" in s["t_tests"]["50"]
+    # Resumable: a second call finds every result on disk and does no work.
+    before = {p.name: p.stat().st_mtime for p in (out / "results").glob("*.json")}
+    run_benchmark([str(sim_hipexo)], out, budget="ci", methods=methods, windows=[50], folds=3, log=lambda m: None)
+    assert {p.name: p.stat().st_mtime for p in (out / "results").glob("*.json")} == before
+    assert set(METHODS) >= set(methods)
