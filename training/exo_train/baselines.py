@@ -58,15 +58,23 @@ def peak_events(angle: np.ndarray, rate_hz: float, confirm: int = 3, refractory_
     return np.asarray(out, dtype=np.int64)
 
 
-def tbe(n: int, events: np.ndarray, event_phase: float = 0.0, history: int = 3) -> tuple[np.ndarray, np.ndarray]:
+STRIDE_S = (0.4, 3.0)
+"""Stride durations a time-based estimator averages (a longer interval is a pause or a turn:
+the cloud's analytics use the same range)."""
+
+
+def tbe(n: int, events: np.ndarray, event_phase: float = 0.0, history: int = 3,
+        rate_hz: float = 100.0) -> tuple[np.ndarray, np.ndarray]:
     """Time-based estimation from event indices: φ = event_phase + (i − e_last) / T̄ (capped
-    below 1 stride), φ' = 1/T̄ per sample; NaN before two events."""
+    below 1 stride), T̄ the mean of the last `history` plausible stride durations, φ' = 1/T̄ per
+    sample; NaN before two events."""
     phi = np.full(n, np.nan)
     rate = np.full(n, np.nan)
     ev = np.asarray(events)
+    lo, hi = STRIDE_S[0] * rate_hz, STRIDE_S[1] * rate_hz
     for k in range(1, len(ev)):
-        durs = np.diff(ev[max(0, k - history):k + 1])
-        durs = durs[(durs > 0)]
+        durs = np.diff(ev[:k + 1])
+        durs = durs[(durs >= lo) & (durs <= hi)][-history:]
         if len(durs) == 0:
             continue
         T = float(np.mean(durs))

@@ -56,22 +56,25 @@ def _metrics_on(s_list: list[D.Session], phi: list[np.ndarray], rate: list[np.nd
     """The learned models' metric over the same samples: every labelled walking sample from the
     window's end on (the first `window − 1` samples of a session have no window)."""
     pg, tg, te, tr, wk = [], [], [], [], []
+    n_all = 0
     for s, p, r in zip(s_list, phi, rate):
         idx = np.arange(window - 1, len(s))
         ok = np.isfinite(s.phase[idx]) & np.isfinite(s.rate[idx])
         idx = idx[ok]
+        # Samples with no estimate yet (a time-based estimator needs two strides first) are
+        # left out and the share scored is reported as `coverage`.
         est_ok = np.isfinite(p[idx]) & np.isfinite(r[idx])
-        # No estimate yet (before two strides): counted as a 0.5-cycle error, as a device
-        # would have to act on something.
-        pp = np.where(est_ok, p[idx], (s.phase[idx] + 0.5) % 1.0)
-        rr = np.where(est_ok, r[idx], 0.0)
-        pg.append(D.phase_state(pp, rr).T)
+        n_all += len(idx)
+        idx = idx[est_ok]
+        pg.append(D.phase_state(p[idx], r[idx]).T)
         tg.append(D.phase_state(s.phase[idx], s.rate[idx]).T)
         te.append(s.terrain[idx])
         tr.append(s.transition[idx])
         wk.append((s.rate[idx] > 0) & (s.terrain[idx] != TERRAINS.index("ST")))
-    return summarise(np.concatenate(pg), np.concatenate(tg), np.concatenate(te), np.concatenate(tr),
-                     np.concatenate(wk))
+    m = summarise(np.concatenate(pg), np.concatenate(tg), np.concatenate(te), np.concatenate(tr),
+                  np.concatenate(wk))
+    m["coverage"] = float(sum(len(x) for x in te) / max(n_all, 1))
+    return m
 
 
 def _non_learned(kind: str, ds: D.Dataset, train: list[str], test: list[str], window: int) -> dict:
@@ -91,9 +94,10 @@ def _non_learned(kind: str, ds: D.Dataset, train: list[str], test: list[str], wi
         phis, rates = [], []
         for s in ss:
             if kind == "tbe-oracle":
-                p, r = B.tbe(len(s), B.true_events(s))
+                p, r = B.tbe(len(s), B.true_events(s), rate_hz=ds.rate_hz)
             elif kind == "tbe":
-                p, r = B.tbe(len(s), B.peak_events(B.angle_of(s, ds.layout), ds.rate_hz), ev_phase)
+                p, r = B.tbe(len(s), B.peak_events(B.angle_of(s, ds.layout), ds.rate_hz), ev_phase,
+                             rate_hz=ds.rate_hz)
             else:
                 p, r = B.ao_raw(s, ds.layout, ds.rate_hz)
                 p = (p + ao_off) % 1.0
@@ -104,13 +108,13 @@ def _non_learned(kind: str, ds: D.Dataset, train: list[str], test: list[str], wi
 
 
 def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple, k: int, window: int,
-             budget: str, root: Path, threads: int, seed: int) -> dict:
+             budget: str, root: Path, threads: int, seed: int, epochs: int | None = None) -> dict:
     from .api import evaluate_run
     from .train import RunConfig, run
 
     train, val, test = fold
     base = RunConfig(data=data, out="", budget=budget, window=window, train_subjects=train, val_subjects=val,
-                     test_subjects=test, threads=threads, seed=seed, progress=False)
+                     test_subjects=test, threads=threads, seed=seed, progress=False, epochs=epochs)
     pre_dir = None
     if over.get("pretrain"):
         pre_dir = root / "runs" / f"pretrain-{over.get('embedding', 'tcn')}-w{window}" / f"fold{k}"
@@ -126,7 +130,7 @@ def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple,
 
 def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list[str] | None = None,
                   windows: list[int] | None = None, threads: int = 1, seed: int = 0, folds: int | None = None,
-                  log=print) -> dict:
+                  log=print, epochs: int | None = None) -> dict:
     """Runs (or resumes) every method × window × fold; writes the results and the report."""
     out = Path(out)
     (out / "results").mkdir(parents=True, exist_ok=True)
@@ -150,7 +154,7 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
                 t1 = time.time()
                 log(f"[benchmark] {m} window {w} fold {k + 1}/{len(cv)} (test {', '.join(fold[2])})")
                 if kind == "learned":
-                    res = _learned(m, over, data, ds, fold, k, w, budget, out, threads, seed)
+                    res = _learned(m, over, data, ds, fold, k, w, budget, out, threads, seed, epochs)
                 else:
                     res = _non_learned(kind, ds, fold[0], fold[2], w)
                 p.write_text(json.dumps({"method": m, "window": w, "fold": k, "seconds": time.time() - t1,

@@ -111,6 +111,7 @@ def main(argv=None) -> int:
     bm.add_argument("--folds", type=int, help="number of folds (default: 5 for 10 subjects, 4 for 8)")
     bm.add_argument("--threads", type=int, default=1)
     bm.add_argument("--seed", type=int, default=0)
+    bm.add_argument("--epochs", type=int, help="override the budget's epochs (smoke runs)")
 
     ft = sub.add_parser("finetune", help="per-user fine-tuning of a model on one user's labelled data")
     ft.add_argument("--init", required=True, help="checkpoint (a run's ckpt/best.pt) to start from")
@@ -145,7 +146,8 @@ def main(argv=None) -> int:
         elif a.cmd == "benchmark":
             from .benchmark import run_benchmark
 
-            run_benchmark(a.data, Path(a.out), a.budget, a.methods, a.windows, a.threads, a.seed, a.folds)
+            run_benchmark(a.data, Path(a.out), a.budget, a.methods, a.windows, a.threads, a.seed, a.folds,
+                          epochs=a.epochs)
             print(f"report: {a.out}/report.md (numbers in summary.json, per fold in results/)")
         elif a.cmd == "evaluate":
             from .api import evaluate_run

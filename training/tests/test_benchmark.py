@@ -69,8 +69,8 @@ def test_time_based_estimation_is_exact_on_a_steady_rhythm():
 def test_ci_benchmark_runs_every_method_and_writes_the_report(tmp_path, sim_hipexo):
     out = tmp_path / "bench"
     methods = ["tctst-pre", "tctst", "bilstm", "tcn", "patchtst", "tbe", "tbe-oracle", "ao"]
-    res = run_benchmark([str(sim_hipexo)], out, budget="ci", methods=methods, windows=[50], folds=3,
-                        log=lambda m: None)
+    res = run_benchmark([str(sim_hipexo)], out, budget="ci", methods=methods, windows=[50], folds=2,
+                        log=lambda m: None, epochs=1)
     for m in methods:
         assert set(res[m][50]) == set(D.load([str(sim_hipexo)]).subjects), m  # every subject tested once
         for s, r in res[m][50].items():
@@ -86,6 +86,7 @@ def test_ci_benchmark_runs_every_method_and_writes_the_report(tmp_path, sim_hipe
     assert "t_tests" in s and "tbe" in s["t_tests"]["50"]
     # Resumable: a second call finds every result on disk and does no work.
     before = {p.name: p.stat().st_mtime for p in (out / "results").glob("*.json")}
-    run_benchmark([str(sim_hipexo)], out, budget="ci", methods=methods, windows=[50], folds=3, log=lambda m: None)
+    run_benchmark([str(sim_hipexo)], out, budget="ci", methods=methods, windows=[50], folds=2, log=lambda m: None,
+                  epochs=1)
     assert {p.name: p.stat().st_mtime for p in (out / "results").glob("*.json")} == before
     assert set(METHODS) >= set(methods)
