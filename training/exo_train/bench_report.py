@@ -68,6 +68,53 @@ def summary(results: dict, proposed: str = "tctst-pre") -> dict:
     return {"aggregate": agg, "t_tests": tests}
 
 
+def write_parquet(out: Path, results: dict, folds: list[dict]) -> Path:
+    """Every per-subject number as one long-form Parquet table (`results.parquet`): one row per
+    method × window × test subject, one column per metric, plus the subject's fold."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    fold_of = {s: k for k, f in enumerate(folds) for s in f["test"]}
+    rows = [{"method": m, "window": int(w), "subject": s, "fold": fold_of.get(s, -1), **vals}
+            for m, by_w in sorted(results.items()) for w, subj in sorted(by_w.items())
+            for s, vals in sorted(subj.items())]
+    keys = sorted({k for r in rows for k in r} - {"method", "window", "subject", "fold"})
+    cols = {"method": pa.array([r["method"] for r in rows], pa.string()),
+            "window": pa.array([r["window"] for r in rows], pa.int32()),
+            "subject": pa.array([r["subject"] for r in rows], pa.string()),
+            "fold": pa.array([r["fold"] for r in rows], pa.int32())}
+    for k in keys:
+        cols[k] = pa.array([None if r.get(k) is None else float(r[k]) for r in rows], pa.float64())
+    path = Path(out) / "results.parquet"
+    pq.write_table(pa.table(cols), path)
+    return path
+
+
+def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, reference: str = "tbe-oracle") -> list[str]:
+    """The acceptance bar of the real data: the proposed method against the oracle time-based
+    estimator, every learned baseline and an absolute phase-RMSE figure."""
+    from .benchmark import LABELS, METHODS
+
+    a = agg.get(proposed, {}).get(ws)
+    if not a:
+        return []
+    mine = a["phase_rmse_pct"][0]
+    out = ["", "### The bar", "", "| against | its phase RMSE % | proposed | met |", "|---|---|---|---|"]
+    others = [m for m in agg if m != proposed and ws in agg[m]
+              and (m == reference or METHODS.get(m, ("",))[0] == "learned")]
+    for m in others:
+        theirs = agg[m][ws]["phase_rmse_pct"][0]
+        out.append(f"| {LABELS.get(m, m)} | {theirs:.2f} | {mine:.2f} | {'yes' if mine < theirs else 'no'} |")
+    if bar_pct is not None:
+        out.append(f"| absolute bar | {bar_pct:.2f} | {mine:.2f} | "
+                   f"{'yes' if mine <= bar_pct else f'no (short by {mine - bar_pct:.2f} points)'} |")
+    sd = a.get("SD_phase_rmse_pct")
+    if sd:
+        out += ["", f"Stable {_fmt(a['stable_phase_rmse_pct'])} %, transitions {_fmt(a['transition_phase_rmse_pct'])} %, "
+                    f"stair descent {_fmt(sd)} % (mean ± std over test subjects)."]
+    return out
+
+
 def _plots(out: Path, results: dict, methods: list[str], windows: list[int], proposed: str) -> list[str]:
     import matplotlib
 
@@ -160,7 +207,7 @@ def _transition_plot(out: Path, ds: D.Dataset, proposed: str, window: int) -> st
 
 
 def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], windows: list[int], budget: str,
-                 seconds: float, proposed: str = "tctst-pre") -> None:
+                 seconds: float, proposed: str = "tctst-pre", bar_pct: float | None = None) -> None:
     from .benchmark import LABELS
 
     out = Path(out)
@@ -174,11 +221,13 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
     except Exception as e:  # a plot must not lose the report
         print(f"transition plot not drawn: {e}")
     folds = json.loads((out / "folds.json").read_text())
+    write_parquet(out, results, folds)
     lines = [f"# Benchmark: {ds.layout} at {ds.rate_hz:g} Hz, {len(ds.subjects)} subjects", "",
              f"Budget `{budget}`; {len(folds)} subject-wise folds (train / validation / test = "
              f"{len(folds[0]['train'])} / {len(folds[0]['val'])} / {len(folds[0]['test'])}), each subject tested "
              f"once; mean ± std over test subjects. This invocation ran {seconds / 60:.1f} min (results found on "
-             f"disk are reused). Phase RMSE in % of the gait cycle (circular error), phase-rate MAE in % of the "
+             f"disk are reused). Numbers: `summary.json` (aggregates, t-tests) and `results.parquet` (one row "
+             f"per method × window × test subject). Phase RMSE in % of the gait cycle (circular error), phase-rate MAE in % of the "
              f"cycle per sample, over walking samples from the first full window on.", ""]
     agg = sm["aggregate"]
     for w in windows:
@@ -208,6 +257,7 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
             for m in emb:
                 a = agg[m][ws]
                 lines.append(f"| {LABELS[m]} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['rate_mae_pct'], 3)} |")
+        lines += bar_lines(agg, ws, proposed, bar_pct)
         tt = sm["t_tests"].get(ws, {})
         if tt:
             lines += ["", f"### Paired t-tests, {LABELS.get(proposed, proposed)} vs each (Table IV)", "",

@@ -130,8 +130,12 @@ def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple,
 
 def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list[str] | None = None,
                   windows: list[int] | None = None, threads: int = 1, seed: int = 0, folds: int | None = None,
-                  log=print, epochs: int | None = None) -> dict:
-    """Runs (or resumes) every method × window × fold; writes the results and the report."""
+                  log=print, epochs: int | None = None, bar_pct: float | None = None,
+                  report_only: bool = False) -> dict:
+    """Runs (or resumes) every method × window × fold; writes the results and the report.
+
+    The report covers every result on disk under `out` (so runs of method subsets in parallel
+    processes end in one report); `report_only` skips the runs."""
     out = Path(out)
     (out / "results").mkdir(parents=True, exist_ok=True)
     methods = methods or DEFAULT_METHODS
@@ -144,7 +148,7 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
     cv = D.cv_folds(subjects, folds or n_folds_for(len(subjects)), seed=seed)
     (out / "folds.json").write_text(json.dumps([{"train": a, "val": b, "test": c} for a, b, c in cv], indent=2))
     t0 = time.time()
-    for w in windows:
+    for w in ([] if report_only else windows):
         for m in methods:
             kind, over = METHODS[m]
             for k, fold in enumerate(cv):
@@ -162,7 +166,9 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
     results = collect(out)
     from .bench_report import write_report
 
-    write_report(out, results, ds, methods, windows, budget, time.time() - t0)
+    all_methods = [m for m in METHODS if m in results]
+    all_windows = sorted({w for by_w in results.values() for w in by_w}) or windows
+    write_report(out, results, ds, all_methods, all_windows, budget, time.time() - t0, bar_pct=bar_pct)
     return results
 
 

@@ -112,6 +112,8 @@ def main(argv=None) -> int:
     bm.add_argument("--threads", type=int, default=1)
     bm.add_argument("--seed", type=int, default=0)
     bm.add_argument("--epochs", type=int, help="override the budget's epochs (smoke runs)")
+    bm.add_argument("--bar", type=float, help="absolute phase-RMSE bar (%%) the proposed method is reported against")
+    bm.add_argument("--report-only", action="store_true", help="rebuild the report from the results on disk")
 
     ft = sub.add_parser("finetune", help="per-user fine-tuning of a model on one user's labelled data")
     ft.add_argument("--init", required=True, help="checkpoint (a run's ckpt/best.pt) to start from")
@@ -147,7 +149,7 @@ def main(argv=None) -> int:
             from .benchmark import run_benchmark
 
             run_benchmark(a.data, Path(a.out), a.budget, a.methods, a.windows, a.threads, a.seed, a.folds,
-                          epochs=a.epochs)
+                          epochs=a.epochs, bar_pct=a.bar, report_only=a.report_only)
             print(f"report: {a.out}/report.md (numbers in summary.json, per fold in results/)")
         elif a.cmd == "evaluate":
             from .api import evaluate_run

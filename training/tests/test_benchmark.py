@@ -9,7 +9,7 @@ import pytest
 from exo_train import baselines as B
 from exo_train import data as D
 from exo_train.bench_report import marks, mean_std, paired_t, summary
-from exo_train.benchmark import METHODS, run_benchmark
+from exo_train.benchmark import LABELS, METHODS, run_benchmark
 from exo_train.models import build, preset
 
 
@@ -70,7 +70,7 @@ def test_ci_benchmark_runs_every_method_and_writes_the_report(tmp_path, sim_hipe
     out = tmp_path / "bench"
     methods = ["tctst-pre", "tctst", "bilstm", "tcn", "patchtst", "tbe", "tbe-oracle", "ao"]
     res = run_benchmark([str(sim_hipexo)], out, budget="ci", methods=methods, windows=[50], folds=2,
-                        log=lambda m: None, epochs=1)
+                        log=lambda m: None, epochs=1, bar_pct=4.0)
     for m in methods:
         assert set(res[m][50]) == set(D.load([str(sim_hipexo)]).subjects), m  # every subject tested once
         for s, r in res[m][50].items():
@@ -84,6 +84,17 @@ def test_ci_benchmark_runs_every_method_and_writes_the_report(tmp_path, sim_hipe
     assert (out / "fig8_heatmap.png").exists()
     s = json.loads((out / "summary.json").read_text())
     assert "t_tests" in s and "tbe" in s["t_tests"]["50"]
+    # The bar: against the oracle, every learned baseline and the absolute figure.
+    assert "### The bar" in report and "absolute bar | 4.00" in report
+    for m in ("tbe-oracle", "tctst", "bilstm", "tcn", "patchtst"):
+        assert f"| {LABELS[m]} |" in report.split("### The bar")[1], m
+    # Every per-subject number also as Parquet, equal to the JSON.
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(out / "results.parquet").to_pylist()
+    assert len(t) == len(methods) * len(D.load([str(sim_hipexo)]).subjects)
+    row = next(r for r in t if r["method"] == "tcn")
+    assert row["phase_rmse_pct"] == res["tcn"][50][row["subject"]]["phase_rmse_pct"] and row["fold"] in (0, 1)
     # Resumable: a second call finds every result on disk and does no work.
     before = {p.name: p.stat().st_mtime for p in (out / "results").glob("*.json")}
     run_benchmark([str(sim_hipexo)], out, budget="ci", methods=methods, windows=[50], folds=2, log=lambda m: None,
