@@ -125,6 +125,14 @@ def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple,
     if not (run_dir / "metrics.json").exists():
         kw = {k_: v for k_, v in over.items() if k_ != "pretrain"}
         run(replace(base, out=str(run_dir), pretrain=str(pre_dir) if pre_dir else None, **kw), ds)
+    # The run scored its test subjects on every sample when its budget evaluates at stride 1;
+    # otherwise score them here on every sample, as the non-learned methods are.
+    from .train import BUDGETS
+
+    if BUDGETS[budget].eval_stride == 1:
+        by_subject = json.loads((run_dir / "metrics.json").read_text()).get("test_by_subject", {})
+        if set(by_subject) == set(test):
+            return by_subject
     return {s: evaluate_run(run_dir, data, [s]) for s in test}
 
 

@@ -415,12 +415,19 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         best = model_from_checkpoint(load_checkpoint(out / "ckpt" / "best.pt"))
         metrics["val"] = evaluate_model(best, wv, val_ends)[0]
         if test_s:
-            wte = D.windows(ds.select(test_s), cfg.window, 1)
-            ends = subsample_eval(wte, b.eval_stride, None, cfg.seed)
-            metrics["test"] = evaluate_model(best, wte, ends)[0]
-            metrics["test_by_subject"] = {}
+            # One pass over each test subject; the pooled figure from the same predictions.
+            metrics["test_by_subject"], parts = {}, []
             for s in test_s:
                 ws = D.windows(ds.select([s]), cfg.window, 1)
-                metrics["test_by_subject"][s] = evaluate_model(best, ws, subsample_eval(ws, b.eval_stride, None, 0))[0]
+                e = subsample_eval(ws, b.eval_stride, None, 0)
+                m, g, tp = evaluate_model(best, ws, e)
+                metrics["test_by_subject"][s] = m
+                parts.append((ws, e, g, tp))
+            cat = lambda f: np.concatenate([f(*p) for p in parts])
+            metrics["test"] = summarise(cat(lambda ws, e, g, tp: g), cat(lambda ws, e, g, tp: ws.g[:, e].T),
+                                        cat(lambda ws, e, g, tp: ws.terrain[e]),
+                                        cat(lambda ws, e, g, tp: ws.transition[e]),
+                                        cat(lambda ws, e, g, tp: ws.walking[e]),
+                                        None if parts[0][3] is None else cat(lambda ws, e, g, tp: tp))
     save_json(out / "metrics.json", metrics)
     return metrics

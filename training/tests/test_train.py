@@ -15,8 +15,8 @@ from exo_train.train import RunConfig, load_checkpoint, run
 def fitted(sim_hipexo, tmp_path_factory):
     out = tmp_path_factory.mktemp("fit")
     cfg = RunConfig(data=[str(sim_hipexo)], out=str(out), budget="ci", window=50, terrain_head=True,
-                    train_subjects=["SIM001", "SIM002", "SIM003", "SIM004"], val_subjects=["SIM005"],
-                    test_subjects=["SIM006"], progress=False)
+                    train_subjects=["SIM001", "SIM002", "SIM003"], val_subjects=["SIM004"],
+                    test_subjects=["SIM005", "SIM006"], progress=False)
     return out, run(cfg)
 
 
@@ -27,15 +27,20 @@ def test_ci_fit_validation_loss_falls(fitted):
     assert min(h["val_loss"] for h in hist[1:]) < hist[0]["val_loss"]
     assert metrics["val"]["phase_rmse_pct"] < 28.0  # uniform guessing gives 28.9 %
     assert (out / "curves.png").stat().st_size > 1000
-    assert set(metrics["test_by_subject"]) == {"SIM006"}
+    by = metrics["test_by_subject"]
+    assert set(by) == {"SIM005", "SIM006"}
+    # The pooled test figure comes from the same predictions as the per-subject ones.
+    assert metrics["test"]["samples"] == sum(m["samples"] for m in by.values())
+    pooled = sum(m["phase_rmse_pct"] ** 2 * m["samples"] for m in by.values()) / metrics["test"]["samples"]
+    assert np.isclose(metrics["test"]["phase_rmse_pct"], pooled ** 0.5, rtol=1e-5)
 
 
 def test_normalisation_is_fitted_on_training_subjects_only(fitted, sim_hipexo):
     out, _ = fitted
     ck = load_checkpoint(out / "ckpt" / "best.pt")
-    assert ck["norm"]["fitted_on"] == ["SIM001", "SIM002", "SIM003", "SIM004"]
+    assert ck["norm"]["fitted_on"] == ["SIM001", "SIM002", "SIM003"]
     ds = D.load([sim_hipexo])
-    mean, std = D.norm_stats(ds.select(["SIM001", "SIM002", "SIM003", "SIM004"]))
+    mean, std = D.norm_stats(ds.select(["SIM001", "SIM002", "SIM003"]))
     np.testing.assert_allclose(ck["norm"]["mean"], mean, rtol=1e-6)
     np.testing.assert_allclose(ck["model"]["backbone.norm.std"].numpy(), std, rtol=1e-6)
     all_mean, _ = D.norm_stats(ds)
