@@ -90,6 +90,30 @@ def write_parquet(out: Path, results: dict, folds: list[dict]) -> Path:
     return path
 
 
+def cost_lines(out: Path, methods: list[str], window: int) -> list[str]:
+    """Parameters and training time per fold of each learned method, from its runs' metrics."""
+    rows = []
+    for m in methods:
+        runs = sorted((Path(out) / "runs" / f"{m}-w{window}").glob("fold*/metrics.json"))
+        if not runs:
+            continue
+        ms = [json.loads(r.read_text()) for r in runs]
+        pre = sorted((Path(out) / "runs" / f"pretrain-tcn-w{window}").glob("fold*/metrics.json")) \
+            if m == "tctst-pre" else []
+        pre_s = [json.loads(r.read_text())["train_seconds"] for r in pre]
+        from .benchmark import LABELS
+
+        rows.append(f"| {LABELS.get(m, m)} | {ms[0]['params'] / 1e6:.2f} M | "
+                    f"{np.median([x['train_seconds'] for x in ms]) / 60:.1f} | "
+                    f"{np.median([x['epochs'] for x in ms]):.0f} | "
+                    f"{(f'{np.median(pre_s) / 60:.1f}' if pre_s else '—')} | {len(ms)} |")
+    if not rows:
+        return []
+    return ["", "### Cost (one CPU thread per run)", "",
+            "| method | parameters | training min per fold (median) | epochs | pre-training min per fold | folds |",
+            "|---|---|---|---|---|---|"] + rows
+
+
 def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, reference: str = "tbe-oracle") -> list[str]:
     """The acceptance bar of the real data: the proposed method against the oracle time-based
     estimator, every learned baseline and an absolute phase-RMSE figure."""
@@ -258,6 +282,7 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
                 a = agg[m][ws]
                 lines.append(f"| {LABELS[m]} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['rate_mae_pct'], 3)} |")
         lines += bar_lines(agg, ws, proposed, bar_pct)
+        lines += cost_lines(out, methods, w)
         tt = sm["t_tests"].get(ws, {})
         if tt:
             lines += ["", f"### Paired t-tests, {LABELS.get(proposed, proposed)} vs each (Table IV)", "",

@@ -15,8 +15,9 @@ def _common(p: argparse.ArgumentParser, mode: str):
                    help="dataset folder(s) in the project's format (same layout and rate)")
     p.add_argument("--out", required=True, metavar="RUN", help="run folder (resumed when it exists)")
     p.add_argument("--budget", choices=["ci", "cpu", "paper"], default="ci",
-                   help="ci: minutes with the tiny model; cpu: edge preset, one fold well under an hour "
-                        "on 2 cores; paper: the paper's full schedule (GPU)")
+                   help="ci: minutes with the tiny model; cpu: edge preset, up to 30 epochs (10 of "
+                        "pre-training), one fold in under an hour on one core; paper: the paper's full "
+                        "schedule (GPU)")
     p.add_argument("--preset", choices=sorted(PRESETS), help="model size (default: the budget's)")
     p.add_argument("--window", type=int, default=100, help="look-back window L_B in samples (default 100)")
     p.add_argument("--embedding", choices=sorted(EMBEDDINGS), default="tcn", help="TCTST channel embedding")

@@ -38,13 +38,17 @@ class Budget:
     plateau: int  # epochs without improvement before the lr is halved
     patience: int  # early stopping, supervised
     pre_patience: int  # early stopping, pre-training
+    pre_epochs: int | None = None  # pre-training epochs (None: `epochs`)
 
 
 BUDGETS = {
     # A few minutes on 2 cores with the tiny model (tests, CI).
     "ci": Budget("tiny", 4, 128, 5, 20, 5, 6_000, 3_000, 1, 2, 3, 2),
-    # The edge preset, subsampled windows and fewer epochs: one fold well under an hour on 2 cores.
-    "cpu": Budget("edge", 10, 256, 2, 10, 1, 20_000, 8_000, 2, 3, 4, 3),
+    # The edge preset, subsampled windows (20 k per epoch), up to 30 supervised epochs with early
+    # stopping and 10 of pre-training: one fold of the proposed method in about 50 min on one core.
+    # TCTST still improves after 10 epochs on the real data (fold 0: validation phase RMSE 5.16 %
+    # at 10, 4.70 % at 17) while the baselines stop early.
+    "cpu": Budget("edge", 30, 256, 2, 10, 1, 20_000, 8_000, 2, 3, 4, 3, pre_epochs=10),
     # The paper's schedule (Section III-B): batch 1024, 100 epochs, warm-up 20, plateau 10,
     # patience 20 (10 for pre-training).
     "paper": Budget("paper", 100, 1024, 1, 10, 1, None, None, 20, 10, 20, 10),
@@ -330,7 +334,8 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
     t_start = time.time()
     stopped = sched.since_best >= sched.patience
     epoch = start_epoch - 1
-    for epoch in range(start_epoch, b.epochs):
+    n_epochs = (b.pre_epochs or b.epochs) if pre and not cfg.epochs else b.epochs
+    for epoch in range(start_epoch, n_epochs):
         if stopped:
             break
         if cfg.max_seconds is not None and time.time() - t_start > cfg.max_seconds:
@@ -342,7 +347,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         ends = draw(wt.ends, b.max_train_windows, rng)
         model.train()
         tot, cnt = 0.0, 0
-        bar = tqdm(total=len(ends), desc=f"{cfg.mode} epoch {epoch + 1}/{b.epochs}", unit="win",
+        bar = tqdm(total=len(ends), desc=f"{cfg.mode} epoch {epoch + 1}/{n_epochs}", unit="win",
                    disable=not cfg.progress, leave=False)
         for x, g, terr, gw in batches(wt, ends, b.batch, with_g_window=pre):
             if pre:
