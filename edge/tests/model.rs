@@ -28,15 +28,19 @@ fn fixture_manifest_decodes_with_the_schemas_crate() {
     assert_eq!(man.phase_rate_unit, "pct_per_sample");
 }
 
-#[test]
-fn tract_reproduces_torch_outputs() {
-    let (man, onnx) = load();
+/// Runs the window of every `parity.json` input through tract, sample by sample, and compares
+/// with torch's outputs at the export tolerance.
+fn check_parity(dir: &std::path::Path) {
+    let man = ModelManifest::decode(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+    let onnx = std::fs::read(dir.join("model.onnx")).unwrap();
     let mut m = PhaseModel::load(&man, &onnx).unwrap();
     let parity: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(fixture().join("parity.json")).unwrap()).unwrap();
+        serde_json::from_slice(&std::fs::read(dir.join("parity.json")).unwrap()).unwrap();
     let tol = parity["tolerance"].as_f64().unwrap();
     let (c, l) = (m.channels(), m.window());
-    for (k, x) in parity["inputs"].as_array().unwrap().iter().enumerate() {
+    let inputs = parity["inputs"].as_array().unwrap();
+    assert!(!inputs.is_empty(), "{}: no parity windows", dir.display());
+    for (k, x) in inputs.iter().enumerate() {
         let x: Vec<f32> = x
             .as_array()
             .unwrap()
@@ -58,19 +62,52 @@ fn tract_reproduces_torch_outputs() {
             let g = want[0][j].as_f64().unwrap();
             assert!(
                 (out.g[j] as f64 - g).abs() <= tol,
-                "window {k} g[{j}]: tract {} torch {g}",
+                "{} window {k} g[{j}]: tract {} torch {g}",
+                dir.display(),
                 out.g[j]
             );
         }
-        let probs = want[1].as_array().unwrap();
-        let best = probs
-            .iter()
-            .enumerate()
-            .max_by(|a, b| a.1.as_f64().partial_cmp(&b.1.as_f64()).unwrap())
-            .unwrap();
-        let (terrain, p) = out.terrain.unwrap();
-        assert_eq!(terrain.index(), best.0);
-        assert!((p as f64 - best.1.as_f64().unwrap()).abs() <= tol);
+        match (want.get(1).and_then(|p| p.as_array()), out.terrain) {
+            (Some(probs), Some((terrain, p))) => {
+                let best = probs
+                    .iter()
+                    .enumerate()
+                    .max_by(|a, b| a.1.as_f64().partial_cmp(&b.1.as_f64()).unwrap())
+                    .unwrap();
+                assert_eq!(terrain.index(), best.0);
+                assert!((p as f64 - best.1.as_f64().unwrap()).abs() <= tol);
+            }
+            (None, None) => {}
+            (want, got) => panic!(
+                "{}: terrain output in torch {} / tract {}",
+                dir.display(),
+                want.is_some(),
+                got.is_some()
+            ),
+        }
+    }
+}
+
+#[test]
+fn tract_reproduces_torch_outputs() {
+    check_parity(&fixture());
+}
+
+/// The models a user gets out of the box: the edge's default and the real-data `hipexo10`
+/// model of the benchmark (`models/README.md`).
+#[test]
+fn shipped_models_reproduce_torch_outputs_in_tract() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    for dir in [
+        root.join("models/base-hipexo10"),
+        root.join("../models/hipexo10"),
+    ] {
+        assert!(
+            dir.join("model.onnx").exists(),
+            "{}: shipped model missing",
+            dir.display()
+        );
+        check_parity(&dir);
     }
 }
 

@@ -26,6 +26,31 @@ def evaluate_run(run: Path, data_dirs, subjects=None) -> dict:
     return evaluate_model(model_from_checkpoint(ck), w)[0]
 
 
+def evaluate_exported(model_dir: Path, data_dirs, subjects=None) -> dict:
+    """Metrics of an exported model (`model.onnx` + `manifest.json`) run by onnxruntime on
+    every window of the data, as a device would run it: one window at a time, raw units."""
+    import onnxruntime as ort
+
+    from .metrics import summarise
+
+    model_dir = Path(model_dir)
+    man = json.loads((model_dir / "manifest.json").read_text())
+    ds = D.load(data_dirs, subjects)
+    if (ds.layout, ds.rate_hz) != (man["layout"], float(man["sample_rate_hz"])):
+        raise D.DataError(f"{model_dir}: model is {man['layout']} at {man['sample_rate_hz']} Hz; "
+                          f"data are {ds.layout} at {ds.rate_hz} Hz")
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    sess = ort.InferenceSession(str(model_dir / "model.onnx"), so, providers=["CPUExecutionProvider"])
+    name = sess.get_inputs()[0].name
+    L = int(man["window"])
+    w = D.windows(ds, L, 1)
+    g = np.empty((len(w.ends), 3), np.float32)
+    for i, e in enumerate(w.ends):
+        g[i] = sess.run(None, {name: np.ascontiguousarray(w.x[None, :, e - L + 1:e + 1])})[0][0]
+    return summarise(g, w.g[:, w.ends].T, w.terrain[w.ends], w.transition[w.ends], w.walking[w.ends])
+
+
 def sessions_from_table(table: pa.Table, layout: str) -> list[D.Session]:
     """Splits a table of one user's samples (columns: optional `session`, `t_s`, the layout's
     channels, labels) into sessions in time order."""

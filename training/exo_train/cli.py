@@ -95,8 +95,10 @@ def main(argv=None) -> int:
                    help="also copy the run's ckpt/best.pt as checkpoint.pt (the torch weights the cloud "
                         "fine-tunes each wearer's model from)")
 
-    ev = sub.add_parser("evaluate", help="metrics of a fit run on dataset folder(s)")
-    ev.add_argument("--run", required=True)
+    ev = sub.add_parser("evaluate", help="metrics of a fit run or an exported model on dataset folder(s)")
+    which = ev.add_mutually_exclusive_group(required=True)
+    which.add_argument("--run", help="a fit run folder (torch)")
+    which.add_argument("--model", help="an exported model folder (model.onnx + manifest.json, onnxruntime)")
     ev.add_argument("--data", nargs="+", required=True)
     ev.add_argument("--subjects", nargs="+", help="only these subjects")
     ev.add_argument("--json", action="store_true", help="print JSON")
@@ -153,9 +155,10 @@ def main(argv=None) -> int:
                           epochs=a.epochs, bar_pct=a.bar, report_only=a.report_only)
             print(f"report: {a.out}/report.md (numbers in summary.json, per fold in results/)")
         elif a.cmd == "evaluate":
-            from .api import evaluate_run
+            from .api import evaluate_exported, evaluate_run
 
-            m = evaluate_run(Path(a.run), a.data, a.subjects)
+            m = evaluate_run(Path(a.run), a.data, a.subjects) if a.run else \
+                evaluate_exported(Path(a.model), a.data, a.subjects)
             print(json.dumps(m, indent=2) if a.json else "\n".join(
                 f"{k}: {v:.4f}" for k, v in m.items() if isinstance(v, float)))
         elif a.cmd == "finetune":

@@ -47,7 +47,7 @@ def test_normalisation_is_fitted_on_training_subjects_only(fitted, sim_hipexo):
     assert not np.allclose(all_mean, mean)
 
 
-def test_export_parity_and_manifest(fitted, tmp_path):
+def test_export_parity_and_manifest(fitted, tmp_path, sim_hipexo):
     out, _ = fitted
     man = export_run(out, tmp_path / "model")
     par = man["training_data"]["export_parity"]
@@ -65,6 +65,15 @@ def test_export_parity_and_manifest(fitted, tmp_path):
     m = onnx.load_from_string(onnx_bytes)
     assert m.functions == [] or len(m.functions) == 0
     assert max(o.version for o in m.opset_import if o.domain in ("", "ai.onnx")) == 18
+    # `exo-train evaluate --model`: the exported file in onnxruntime scores as the torch run.
+    from exo_train.api import evaluate_exported, evaluate_run
+
+    a = evaluate_exported(tmp_path / "model", [str(sim_hipexo)], ["SIM006"])
+    b = evaluate_run(out, [str(sim_hipexo)], ["SIM006"])
+    assert a["samples"] == b["samples"] > 0
+    assert abs(a["phase_rmse_pct"] - b["phase_rmse_pct"]) < 1e-3
+    with pytest.raises(D.DataError):  # a subject the data do not hold is a typed error
+        evaluate_exported(tmp_path / "model", [str(sim_hipexo)], ["NOPE"])
 
 
 def test_pretrain_then_finetune_loads_the_backbone(sim_hipexo, tmp_path):
