@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -86,6 +86,10 @@ class RunConfig:
     threads: int = 2
     lr: float = LR
     progress: bool = True
+    # Supervised training only: each window's channels get a random gain 1 + a·N(0, 1) and a
+    # random offset a·σ_c·N(0, 1) (σ_c the channel's training std): sensor placement and
+    # calibration differ between wearers. 0 disables it.
+    augment: float = 0.0
 
     def budget_(self) -> Budget:
         if self.budget not in BUDGETS:
@@ -279,13 +283,17 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
     if cfg_p.exists() and last_p.exists():
         old = json.loads(cfg_p.read_text())
         keep = lambda r: {k: v for k, v in r.items() if k not in ("progress", "out", "threads", "max_seconds")}
-        if keep(old["run"]) != keep(resolved["run"]) or old["model"] != resolved["model"]:
+        # Options added after a run was made hold their defaults in it.
+        defaults = {f.name: f.default for f in fields(RunConfig) if f.default is not MISSING}
+        old_run = {**{k: defaults[k] for k in resolved["run"] if k not in old["run"] and k in defaults}, **old["run"]}
+        if keep(old_run) != keep(resolved["run"]) or old["model"] != resolved["model"]:
             raise ValueError(f"{out} holds a run with another configuration; use a new --out")
     save_json(cfg_p, resolved)
 
     torch.manual_seed(cfg.seed)
     train_ds, val_ds = ds.select(train_s), ds.select(val_s or train_s)
     mean, std = D.norm_stats(train_ds)  # training subjects only
+    std_t = torch.as_tensor(np.asarray(std, dtype=np.float32)).reshape(1, -1, 1)
     pre = cfg.mode == "pretrain"
     stride = b.pre_stride if pre else b.train_stride
     wt = D.windows(train_ds, cfg.window, stride)
@@ -349,7 +357,12 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         tot, cnt = 0.0, 0
         bar = tqdm(total=len(ends), desc=f"{cfg.mode} epoch {epoch + 1}/{n_epochs}", unit="win",
                    disable=not cfg.progress, leave=False)
+        aug_gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
         for x, g, terr, gw in batches(wt, ends, b.batch, with_g_window=pre):
+            if cfg.augment > 0 and not pre:
+                shape = (x.shape[0], x.shape[1], 1)
+                gain = 1.0 + cfg.augment * torch.randn(shape, generator=aug_gen)
+                x = x * gain + cfg.augment * std_t * torch.randn(shape, generator=aug_gen)
             if pre:
                 loss, _ = model(x, gw)
             else:

@@ -105,3 +105,28 @@ def test_resuming_a_finished_run_does_not_retrain(fitted):
 def test_unknown_subject_is_a_clear_error(sim_hipexo, tmp_path):
     with pytest.raises(D.DataError, match="not in the data"):
         run(RunConfig(data=[str(sim_hipexo)], out=str(tmp_path / "x"), train_subjects=["NOPE"], progress=False))
+
+
+def test_a_run_made_before_an_option_existed_resumes(fitted, sim_hipexo):
+    out, metrics = fitted
+    cfg_p = out / "config.json"
+    c = json.loads(cfg_p.read_text())
+    c["run"].pop("augment")  # as written before the option existed
+    cfg_p.write_text(json.dumps(c))
+    again = run(RunConfig(data=[str(sim_hipexo)], out=str(out), budget="ci", window=50, terrain_head=True,
+                          train_subjects=["SIM001", "SIM002", "SIM003"], val_subjects=["SIM004"],
+                          test_subjects=["SIM005", "SIM006"], progress=False))
+    assert again["epochs"] == metrics["epochs"]
+    with pytest.raises(ValueError, match="another configuration"):
+        run(RunConfig(data=[str(sim_hipexo)], out=str(out), budget="ci", window=50, terrain_head=True,
+                      augment=0.1, train_subjects=["SIM001", "SIM002", "SIM003"], val_subjects=["SIM004"],
+                      test_subjects=["SIM005", "SIM006"], progress=False))
+
+
+def test_augmentation_changes_training_but_not_the_data(sim_hipexo, tmp_path):
+    common = dict(data=[str(sim_hipexo)], budget="ci", window=50, epochs=1, progress=False,
+                  train_subjects=["SIM001", "SIM002"], val_subjects=["SIM003"])
+    a = run(RunConfig(out=str(tmp_path / "a"), **common))
+    b = run(RunConfig(out=str(tmp_path / "b"), augment=0.1, **common))
+    assert a["val"]["phase_rmse_pct"] != b["val"]["phase_rmse_pct"]
+    assert a["train_windows"] == b["train_windows"]
