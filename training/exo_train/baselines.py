@@ -5,10 +5,13 @@
   angle's flexion peak, confirmed once the angle has fallen for a few samples, with a refractory
   period; the phase at which that peak occurs is calibrated on the training subjects) or the
   true heel strikes (the oracle; reported as the paper's upper bound of TBE).
-- Adaptive oscillator (AO): the published `adaptive-oscillator` package's `GaitPhaseEstimator`
-  (Ronsse et al.'s adaptive-frequency oscillators with event-based phase correction), fed the
-  hip/thigh angle and its velocity, wrapped and not rewritten; its phase origin (the angle's
-  own rhythm, not heel strike) is offset by the circular mean error on the training subjects.
+- Adaptive oscillator (AO): the published `adaptive-oscillator` package's `AdaptiveOscillator`
+  (Ronsse et al.'s adaptive-frequency oscillators, 3 harmonics), wrapped and not rewritten, fed
+  the inter-limb hip/thigh angle θ_L − θ_R; its phase origin (the angle's own rhythm, not heel
+  strike) is offset by the circular mean error on training subjects, and its learning gain is
+  chosen there among three. The package's `GaitPhaseEstimator` event correction is not used: on
+  these data it pulls the phase off (one AB03 session: 21.5 % phase RMSE with it, 7.0–14.7 %
+  without at the three gains, offsets fitted on that session).
 
 Every estimator returns (φ in [0, 1), φ' in the dataset's unit: 1/L per sample) for every
 sample of a session, NaN where it has no estimate yet (before two strides).
@@ -99,23 +102,60 @@ def calibrate_event_phase(sessions: list[D.Session], layout: str, rate_hz: float
     return float((np.arctan2(np.sin(a).mean(), np.cos(a).mean()) / (2 * np.pi)) % 1.0)
 
 
-def ao_raw(s: D.Session, layout: str, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
-    """The adaptive oscillator's own phase (cycles, arbitrary origin) and rate (1/L per sample)."""
-    from adaptive_oscillator.oscillator import GaitPhaseEstimator
+# The other leg's angle channel: the oscillator tracks the inter-limb angle θ_L − θ_R, the
+# signal the package is designed for (near-sinusoidal at the stride frequency).
+OTHER_ANGLE_CHANNEL = {"hipexo10": "hip_r_pos_rad", "paper21": "thigh_r_pitch"}
+# Oscillator start frequency: 0.9 strides/s, typical of level walking (stride ≈ 1.1 s; Perry &
+# Burnfield, Gait Analysis, 2nd ed., 2010). The package's default (1e-3 rad/s) takes most of a
+# session to lock.
+AO_OMEGA_INIT = 2 * np.pi * 0.9
+# Learning gains tried on the training subjects (the package's default is 10).
+AO_GAINS = (5.0, 10.0, 20.0)
+
+
+def interlimb_angle_of(s: D.Session, layout: str) -> np.ndarray:
+    names = D.LAYOUTS[layout]
+    return (s.x[names.index(ANGLE_CHANNEL[layout])].astype(np.float64)
+            - s.x[names.index(OTHER_ANGLE_CHANNEL[layout])].astype(np.float64))
+
+
+def ao_raw(s: D.Session, layout: str, rate_hz: float, gain: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """The adaptive oscillator's own phase (cycles, arbitrary origin) and rate (1/L per sample),
+    from the package's `AdaptiveOscillator` fed the inter-limb angle sample by sample."""
+    from adaptive_oscillator.definitions import AOParameters
+    from adaptive_oscillator.oscillator import AdaptiveOscillator
     from loguru import logger
 
     logger.remove()  # the package logs every step at debug level
-    est = GaitPhaseEstimator()
-    x = np.nan_to_num(angle_of(s, layout))
-    xd = np.gradient(x) * rate_hz
+    ao = AdaptiveOscillator(AOParameters(omega_init=AO_OMEGA_INIT, nu_phi=gain, nu_omega=gain))
+    x = np.nan_to_num(interlimb_angle_of(s, layout))
     n = len(x)
     phi = np.empty(n)
     rate = np.empty(n)
     for i in range(n):
-        p = est.update(t=(i + 1) / rate_hz, theta_il=float(x[i]), theta_il_dot=float(xd[i]))
-        phi[i] = (p / (2 * np.pi)) % 1.0
-        rate[i] = est.ao.omega / (2 * np.pi) / rate_hz
+        ao.update(t=(i + 1) / rate_hz, theta_il=float(x[i]))
+        phi[i] = (ao.phi[0] / (2 * np.pi)) % 1.0
+        rate[i] = ao.omega / (2 * np.pi) / rate_hz
     return phi, rate
+
+
+def ao_calibrate(sessions: list[D.Session], layout: str, rate_hz: float) -> tuple[float, float]:
+    """(gain, phase offset) of the oscillator chosen on training sessions: the gain of
+    `AO_GAINS` with the lowest circular phase RMSE after the best constant offset."""
+    best = None
+    for gain in AO_GAINS:
+        est, true = [], []
+        for s in sessions:
+            p, _ = ao_raw(s, layout, rate_hz, gain)
+            est.append(p)
+            true.append(s.phase)
+        e, t = np.concatenate(est), np.concatenate(true)
+        off = circular_offset(e, t)
+        d = (e + off - t + 0.5) % 1.0 - 0.5
+        rmse = float(np.sqrt(np.nanmean(d ** 2)))
+        if best is None or rmse < best[0]:
+            best = (rmse, gain, off)
+    return best[1], best[2]
 
 
 def circular_offset(est: np.ndarray, true: np.ndarray) -> float:

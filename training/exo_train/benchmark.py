@@ -83,12 +83,11 @@ def _non_learned(kind: str, ds: D.Dataset, train: list[str], test: list[str], wi
     if kind == "tbe":
         ev_phase = B.calibrate_event_phase(tr_sessions, ds.layout, ds.rate_hz)
     if kind == "ao":
-        offs = []
-        for s in tr_sessions[:2]:  # the oscillator is slow in Python: two training sessions
-            p, _ = B.ao_raw(s, ds.layout, ds.rate_hz)
-            offs.append(B.circular_offset(p, s.phase))
-        a = 2 * np.pi * np.asarray(offs)
-        ao_off = float((np.arctan2(np.sin(a).mean(), np.cos(a).mean()) / (2 * np.pi)) % 1.0)
+        # The oscillator is slow in Python (an ODE solve per sample): calibrated on the two
+        # longest sessions of different training subjects.
+        by_len = sorted(tr_sessions, key=len, reverse=True)
+        calib = [next(s for s in by_len if s.subject == subj) for subj in dict.fromkeys(s.subject for s in by_len)][:2]
+        ao_gain, ao_off = B.ao_calibrate(calib, ds.layout, ds.rate_hz)
     for subj in test:
         ss = ds.select([subj]).sessions
         phis, rates = [], []
@@ -99,7 +98,7 @@ def _non_learned(kind: str, ds: D.Dataset, train: list[str], test: list[str], wi
                 p, r = B.tbe(len(s), B.peak_events(B.angle_of(s, ds.layout), ds.rate_hz), ev_phase,
                              rate_hz=ds.rate_hz)
             else:
-                p, r = B.ao_raw(s, ds.layout, ds.rate_hz)
+                p, r = B.ao_raw(s, ds.layout, ds.rate_hz, ao_gain)
                 p = (p + ao_off) % 1.0
             phis.append(p)
             rates.append(r)
