@@ -5,6 +5,11 @@
 //! `events`, `status`, `sessions`, plus `models` and `templates` once the registry has
 //! entries. Hive partition columns (`fleet`, `device`, `date`, `session`) are strings.
 //!
+//! Opening a store also indexes the samples tables' session folders; the per-session
+//! aggregates of the built-in queries then run per partition (no hashing of the four string
+//! keys over every sample, partitions in parallel), which is what makes them faster than one
+//! plan over the hive scan (docs/benchmarks.md, "analytics against DuckDB").
+//!
 //! Built-in queries ([`BUILTIN`]): `sessions`, `session-summary`, `user-trends`,
 //! `estimator-quality`, `fleet-overview`. Stride figures come from the heel-strike labels of
 //! the samples (imported datasets, or retrospective labels); a stride counts when it lasts
@@ -55,6 +60,62 @@ pub struct QueryParams {
 pub struct Tables {
     root: PathBuf,
     frames: BTreeMap<String, LazyFrame>,
+    /// The samples tables' Parquet files by session partition (`fleet`, `device`, `date`,
+    /// `session`), every layout together; `None` when a folder name needs decoding, so the
+    /// per-partition plans are not used.
+    sample_parts: Option<BTreeMap<[String; 4], Vec<PathBuf>>>,
+}
+
+/// The Parquet files of every `fleet=/device=/date=/session=` folder under `dir`, into `out`;
+/// false when a folder is not of that form or its value is percent-encoded.
+fn index_partitions(dir: &Path, out: &mut BTreeMap<[String; 4], Vec<PathBuf>>) -> bool {
+    const KEYS: [&str; 4] = ["fleet", "device", "date", "session"];
+    fn walk(
+        dir: &Path,
+        depth: usize,
+        vals: &mut Vec<String>,
+        out: &mut BTreeMap<[String; 4], Vec<PathBuf>>,
+    ) -> bool {
+        let Ok(rd) = std::fs::read_dir(dir) else {
+            return false;
+        };
+        for e in rd.flatten() {
+            let path = e.path();
+            let name = e.file_name().to_string_lossy().to_string();
+            if name.starts_with('.') {
+                continue;
+            }
+            if depth == KEYS.len() {
+                if path.is_file() && name.ends_with(".parquet") {
+                    let key = [0, 1, 2, 3].map(|i| vals[i].clone());
+                    out.entry(key).or_default().push(path);
+                } else if path.is_dir() {
+                    return false;
+                }
+                continue;
+            }
+            if !path.is_dir() {
+                if name.ends_with(".parquet") {
+                    return false;
+                }
+                continue;
+            }
+            let Some(v) = name.strip_prefix(&format!("{}=", KEYS[depth])) else {
+                return false;
+            };
+            if v.contains('%') {
+                return false;
+            }
+            vals.push(v.to_string());
+            let ok = walk(&path, depth + 1, vals, out);
+            vals.pop();
+            if !ok {
+                return false;
+            }
+        }
+        true
+    }
+    walk(dir, 0, &mut Vec::new(), out)
 }
 
 fn pe(name: &str) -> impl Fn(PolarsError) -> CloudError + '_ {
@@ -137,6 +198,10 @@ impl Tables {
             .filter(|k| k.starts_with("samples_"))
             .cloned()
             .collect();
+        let mut parts = BTreeMap::new();
+        let indexed = layouts
+            .iter()
+            .all(|l| index_partitions(&tables.join(l), &mut parts));
         if layouts.len() == 1 {
             let lf = frames[&layouts[0]].clone();
             frames.insert("samples".into(), lf);
@@ -144,6 +209,7 @@ impl Tables {
         Ok(Tables {
             root: root.to_path_buf(),
             frames,
+            sample_parts: indexed.then_some(parts),
         })
     }
 
@@ -157,8 +223,18 @@ impl Tables {
             return Tables::open(first);
         }
         let mut parts: BTreeMap<String, Vec<LazyFrame>> = BTreeMap::new();
+        let mut sample_parts: Option<BTreeMap<[String; 4], Vec<PathBuf>>> = Some(BTreeMap::new());
         for r in roots {
-            for (name, lf) in Tables::open(r)?.frames {
+            let t = Tables::open(r)?;
+            match (&mut sample_parts, t.sample_parts) {
+                (Some(all), Some(these)) => {
+                    for (k, mut files) in these {
+                        all.entry(k).or_default().append(&mut files);
+                    }
+                }
+                _ => sample_parts = None,
+            }
+            for (name, lf) in t.frames {
                 parts.entry(name).or_default().push(lf);
             }
         }
@@ -174,7 +250,15 @@ impl Tables {
         Ok(Tables {
             root: first.clone(),
             frames,
+            sample_parts,
         })
+    }
+
+    /// The same tables without the partition index: every built-in query then runs as one
+    /// plan over the hive-partitioned scans (what the per-partition plans are checked against).
+    pub fn without_partition_index(mut self) -> Tables {
+        self.sample_parts = None;
+        self
     }
 
     /// The registered table names.
@@ -256,6 +340,58 @@ impl Tables {
         concat(parts, UnionArgs::default()).map_err(pe("samples"))
     }
 
+    /// `aggs` over each session partition's samples on their own (partitions in parallel, no
+    /// key hashing), with the partition's `fleet`, `device`, `date` and `session` as columns;
+    /// `None` when the store's folders are not indexed or no partition matches `p`.
+    fn per_session(&self, p: &QueryParams, aggs: &[Expr]) -> Result<Option<LazyFrame>, CloudError> {
+        let Some(parts) = &self.sample_parts else {
+            return Ok(None);
+        };
+        let wanted = |k: &[String; 4]| {
+            [(&p.fleet, 0), (&p.device, 1), (&p.session, 3)]
+                .iter()
+                .all(|(f, i)| f.as_ref().is_none_or(|v| *v == k[*i]))
+        };
+        let mut frames = Vec::new();
+        for (k, files) in parts.iter().filter(|(k, _)| wanted(k)) {
+            let mut scans = Vec::with_capacity(files.len());
+            for f in files {
+                // The keys come from the index: no hive parsing of the file's path.
+                let args = ScanArgsParquet {
+                    hive_options: HiveOptions {
+                        enabled: Some(false),
+                        hive_start_idx: 0,
+                        schema: None,
+                        try_parse_dates: false,
+                    },
+                    ..Default::default()
+                };
+                scans.push(
+                    LazyFrame::scan_parquet(PlRefPath::new(f.to_string_lossy().to_string()), args)
+                    .map_err(pe("samples"))?,
+                );
+            }
+            let lf = match scans.len() {
+                1 => scans.pop().ok_or_else(|| CloudError::query("samples", "no file"))?,
+                _ => concat(scans, UnionArgs::default()).map_err(pe("samples"))?,
+            };
+            frames.push(lf.select(aggs).with_columns([
+                lit(k[0].as_str()).alias("fleet"),
+                lit(k[1].as_str()).alias("device"),
+                lit(k[2].as_str()).alias("date"),
+                lit(k[3].as_str()).alias("session"),
+            ]));
+        }
+        if frames.is_empty() {
+            return Ok(None);
+        }
+        let args = UnionArgs {
+            parallel: true,
+            ..Default::default()
+        };
+        concat(frames, args).map(Some).map_err(pe("samples"))
+    }
+
     fn session_summary(&self, p: &QueryParams) -> Result<LazyFrame, CloudError> {
         let keys = [col("fleet"), col("device"), col("date"), col("session")];
         let samples = filtered(self.all_samples()?, p);
@@ -283,7 +419,13 @@ impl Tables {
                     .alias(format!("n_{}", t.code())),
             );
         }
-        let base = samples.clone().group_by(keys.clone()).agg(aggs).join(
+        // Per partition when the store's folders are indexed: the same figures without hashing
+        // four string keys over every sample (the slow part of a group-by on hive columns).
+        let per_session = match self.per_session(p, &aggs)? {
+            Some(lf) => lf,
+            None => samples.clone().group_by(keys.clone()).agg(aggs),
+        };
+        let base = per_session.join(
             rates,
             [col("fleet"), col("device"), col("session")],
             [col("fleet"), col("device"), col("session")],

@@ -570,6 +570,24 @@ fn imported_datasets_answer_the_built_in_queries_as_sql_does() {
     assert_eq!(f(&summary, "samples"), f(&sql, "samples"));
     assert_eq!(f(&summary, "duration_s"), f(&sql, "duration_s"));
     assert_eq!(f(&summary, "time_LW_s"), f(&sql, "time_lw_s"));
+    // The per-partition plan (the default) and the single hive-scan plan agree on every
+    // column, unfiltered and filtered, and so do the trends built on them.
+    let generic = Tables::open(store.root()).unwrap().without_partition_index();
+    let one = QueryParams {
+        device: Some(summary.column("device").unwrap().str().unwrap().get(1).unwrap().to_string()),
+        ..Default::default()
+    };
+    for (q, p) in [
+        ("session-summary", QueryParams::default()),
+        ("session-summary", one.clone()),
+        ("user-trends", QueryParams::default()),
+    ] {
+        let a = t.builtin(q, &p).unwrap();
+        let b = generic.builtin(q, &p).unwrap();
+        assert!(a.height() > 0, "{q}");
+        assert!(a.equals_missing(&b), "{q} {p:?}:\n{a}\n{b}");
+    }
+    assert_eq!(t.builtin("session-summary", &one).unwrap().height(), 1);
     // Strides against the simulator's own strides (left heel strike to left heel strike).
     for (i, r) in recs.iter().enumerate() {
         let hs: Vec<f64> = r
