@@ -368,11 +368,13 @@ impl Tables {
                 };
                 scans.push(
                     LazyFrame::scan_parquet(PlRefPath::new(f.to_string_lossy().to_string()), args)
-                    .map_err(pe("samples"))?,
+                        .map_err(pe("samples"))?,
                 );
             }
             let lf = match scans.len() {
-                1 => scans.pop().ok_or_else(|| CloudError::query("samples", "no file"))?,
+                1 => scans
+                    .pop()
+                    .ok_or_else(|| CloudError::query("samples", "no file"))?,
                 _ => concat(scans, UnionArgs::default()).map_err(pe("samples"))?,
             };
             frames.push(lf.select(aggs).with_columns([

@@ -572,9 +572,20 @@ fn imported_datasets_answer_the_built_in_queries_as_sql_does() {
     assert_eq!(f(&summary, "time_LW_s"), f(&sql, "time_lw_s"));
     // The per-partition plan (the default) and the single hive-scan plan agree on every
     // column, unfiltered and filtered, and so do the trends built on them.
-    let generic = Tables::open(store.root()).unwrap().without_partition_index();
+    let generic = Tables::open(store.root())
+        .unwrap()
+        .without_partition_index();
     let one = QueryParams {
-        device: Some(summary.column("device").unwrap().str().unwrap().get(1).unwrap().to_string()),
+        device: Some(
+            summary
+                .column("device")
+                .unwrap()
+                .str()
+                .unwrap()
+                .get(1)
+                .unwrap()
+                .to_string(),
+        ),
         ..Default::default()
     };
     for (q, p) in [
