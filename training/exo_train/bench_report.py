@@ -92,6 +92,8 @@ def write_parquet(out: Path, results: dict, folds: list[dict]) -> Path:
 
 def cost_lines(out: Path, methods: list[str], window: int) -> list[str]:
     """Parameters and training time per fold of each learned method, from its runs' metrics."""
+    from .benchmark import LABELS
+
     rows = []
     for m in methods:
         runs = sorted((Path(out) / "runs" / f"{m}-w{window}").glob("fold*/metrics.json"))
@@ -101,8 +103,6 @@ def cost_lines(out: Path, methods: list[str], window: int) -> list[str]:
         pre = sorted((Path(out) / "runs" / f"pretrain-tcn-w{window}").glob("fold*/metrics.json")) \
             if m == "tctst-pre" else []
         pre_s = [json.loads(r.read_text())["train_seconds"] for r in pre]
-        from .benchmark import LABELS
-
         rows.append(f"| {LABELS.get(m, m)} | {ms[0]['params'] / 1e6:.2f} M | "
                     f"{np.median([x['train_seconds'] for x in ms]) / 60:.1f} | "
                     f"{np.median([x['epochs'] for x in ms]):.0f} | "

@@ -440,12 +440,10 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
                 e = subsample_eval(ws, b.eval_stride, None, 0)
                 m, g, tp = evaluate_model(best, ws, e)
                 metrics["test_by_subject"][s] = m
-                parts.append((ws, e, g, tp))
-            cat = lambda f: np.concatenate([f(*p) for p in parts])
-            metrics["test"] = summarise(cat(lambda ws, e, g, tp: g), cat(lambda ws, e, g, tp: ws.g[:, e].T),
-                                        cat(lambda ws, e, g, tp: ws.terrain[e]),
-                                        cat(lambda ws, e, g, tp: ws.transition[e]),
-                                        cat(lambda ws, e, g, tp: ws.walking[e]),
-                                        None if parts[0][3] is None else cat(lambda ws, e, g, tp: tp))
+                parts.append((g, ws.g[:, e].T, ws.terrain[e], ws.transition[e], ws.walking[e], tp))
+            cols = list(zip(*parts))
+            pooled = [np.concatenate(c) for c in cols[:5]]
+            tp_all = None if cols[5][0] is None else np.concatenate(cols[5])
+            metrics["test"] = summarise(*pooled, tp_all)
     save_json(out / "metrics.json", metrics)
     return metrics
