@@ -78,6 +78,80 @@ pub struct TerrainClass {
     pub sd: Vec<f64>,
 }
 
+/// How the labelled data open and close a walking bout, chosen at calibration by whether it
+/// misses and adds fewer heel strikes on the fitting data.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct BoutRules {
+    /// The legs alternate by half a stride: a detection that opens or closes a bout within
+    /// [`EDGE_GAP`] strides of the other leg's neighbouring heel strike is the swing out of or
+    /// into standing, not a heel strike, and is dropped.
+    pub drop_edge_phantoms: bool,
+}
+
+/// Largest gap, in strides, between a bout's edge detection and the other leg's neighbouring
+/// heel strike for the edge detection to count as a phantom (alternating legs are half a
+/// stride apart).
+pub const EDGE_GAP: f64 = 0.3;
+
+impl BoutRules {
+    /// Every choice, the one that changes nothing first.
+    const ALL: [BoutRules; 2] = [
+        BoutRules {
+            drop_edge_phantoms: false,
+        },
+        BoutRules {
+            drop_edge_phantoms: true,
+        },
+    ];
+
+    /// Applies the rules to both legs' heel strikes (sorted times, s).
+    fn apply(&self, hs: &mut [Vec<f64>; 2]) {
+        if !self.drop_edge_phantoms {
+            return;
+        }
+        let mut d: Vec<f64> = hs
+            .iter()
+            .flat_map(|v| v.windows(2).map(|w| w[1] - w[0]))
+            .filter(|d| (STRIDE_S.0..=STRIDE_S.1).contains(d))
+            .collect();
+        if d.is_empty() {
+            return;
+        }
+        let stride = median(&mut d);
+        let mut events: Vec<(f64, usize)> = hs
+            .iter()
+            .enumerate()
+            .flat_map(|(leg, v)| v.iter().map(move |t| (*t, leg)))
+            .collect();
+        events.sort_by(|a, b| a.0.total_cmp(&b.0));
+        // Bouts: the legs alternate every half stride; a gap of more than 1.25 strides is a pause.
+        let mut drop: Vec<(f64, usize)> = Vec::new();
+        let mut start = 0;
+        for k in 1..=events.len() {
+            if k < events.len() && events[k].0 - events[k - 1].0 <= 1.25 * stride {
+                continue;
+            }
+            let b = &events[start..k];
+            start = k;
+            if b.len() < 3 {
+                continue;
+            }
+            let phantom = |e: (f64, usize), n: (f64, usize)| {
+                e.1 != n.1 && (e.0 - n.0).abs() < EDGE_GAP * stride
+            };
+            if phantom(b[0], b[1]) {
+                drop.push(b[0]);
+            }
+            if phantom(b[b.len() - 1], b[b.len() - 2]) {
+                drop.push(b[b.len() - 1]);
+            }
+        }
+        for (t, leg) in drop {
+            hs[leg].retain(|x| *x != t);
+        }
+    }
+}
+
 /// A fitted labeller.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Calibration {
@@ -91,6 +165,9 @@ pub struct Calibration {
     pub anchor_offset_frac_by_terrain: Vec<(Terrain, f64)>,
     /// Optional snap to an IMU impact.
     pub snap: Option<Snap>,
+    /// How walking bouts open and close in the data it was fitted on.
+    #[serde(default)]
+    pub bouts: BoutRules,
     /// Feature standardisation: means.
     pub feature_mean: Vec<f64>,
     /// Feature standardisation: SDs.
@@ -372,7 +449,21 @@ fn shifted(a: &[f64], frac: f64) -> Vec<f64> {
         .collect()
 }
 
-fn snapped(s: &Session, estimates: &[f64], snap: &Snap) -> Vec<f64> {
+/// An alternative estimate's impact replaces the own one only when this many times stronger
+/// (2 keeps the classified terrain's timing unless the impact clearly sits elsewhere; measured
+/// on three simulated populations, 1.5–3 all do about as well, 1 is worse).
+const ALT_IMPACT_FACTOR: f64 = 2.0;
+
+/// Snaps each heel-strike estimate to the strongest impact of the snap channel within the
+/// window around it. `candidates[0]` are the estimates; further lists are alternative
+/// estimates of the same strikes (other terrains' offsets), whose windows are searched too,
+/// so that a stride of the wrong terrain class is still timed by its impact: an alternative
+/// wins when its impact is [`ALT_IMPACT_FACTOR`] times the own window's, or the own window
+/// has none.
+fn snapped(s: &Session, candidates: &[&[f64]], snap: &Snap) -> Vec<f64> {
+    let Some(&estimates) = candidates.first() else {
+        return Vec::new();
+    };
     let Some(x) = s.channel(&snap.channel) else {
         return estimates.to_vec();
     };
@@ -382,17 +473,27 @@ fn snapped(s: &Session, estimates: &[f64], snap: &Snap) -> Vec<f64> {
         .iter()
         .map(|(i, _)| (at(s.t_s, *i), snap.sign * xb[i.round() as usize]))
         .collect();
-    // The strongest impact within the window around each estimate.
-    estimates
-        .iter()
-        .map(|&e| {
-            let k = times.partition_point(|t| t.0 < e - snap.window_s);
-            times[k..]
+    let strongest = |e: f64| {
+        let k = times.partition_point(|t| t.0 < e - snap.window_s);
+        times[k..]
+            .iter()
+            .take_while(|t| t.0 <= e + snap.window_s)
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .copied()
+    };
+    (0..estimates.len())
+        .map(|k| {
+            let own = strongest(estimates[k]);
+            let alt = candidates[1..]
                 .iter()
-                .take_while(|t| t.0 <= e + snap.window_s)
-                .max_by(|a, b| a.1.total_cmp(&b.1))
-                .map(|t| t.0 + snap.offset_s)
-                .unwrap_or(e)
+                .filter_map(|c| c.get(k).and_then(|e| strongest(*e)))
+                .max_by(|a, b| a.1.total_cmp(&b.1));
+            let pick = match (own, alt) {
+                (Some(o), Some(a)) if a.1 > ALT_IMPACT_FACTOR * o.1.max(0.0) => Some(a),
+                (Some(o), _) => Some(o),
+                (None, a) => a,
+            };
+            pick.map_or(estimates[k], |t| t.0 + snap.offset_s)
         })
         .collect()
 }
@@ -407,7 +508,19 @@ impl Calibration {
     ) -> Result<Vec<f64>, CloudError> {
         let est = self.estimates(s, leg, terrain)?;
         let hs = match &self.snap {
-            Some(snap) => snapped(s, &est, snap),
+            Some(snap) if terrain.is_some() => {
+                // The other terrains' offsets as alternatives: terrain classes are uncertain.
+                let a = anchors(s, leg, self.anchor_sign)?;
+                let alt: Vec<Vec<f64>> = self
+                    .anchor_offset_frac_by_terrain
+                    .iter()
+                    .map(|(_, f)| shifted(&a, *f))
+                    .collect();
+                let mut c: Vec<&[f64]> = vec![&est];
+                c.extend(alt.iter().map(|v| v.as_slice()));
+                snapped(s, &c, snap)
+            }
+            Some(snap) => snapped(s, &[&est], snap),
             None => est,
         };
         Ok(drop_partial_steps(&hs))
@@ -445,6 +558,37 @@ impl Calibration {
     /// Fits the labeller on labelled recordings (reference heel strikes and terrain).
     #[tracing::instrument(skip(recs))]
     pub fn fit(recs: &[Recording], what: &str) -> Result<Calibration, CloudError> {
+        // Each anchor sign fitted in full; the sign and bout conventions that miss and add
+        // fewest heel strikes on the fitting data win (ties keep the simpler choice).
+        let mut best: Option<(f64, Calibration)> = None;
+        for sign in [1.0, -1.0] {
+            let Some(cal) = Calibration::fit_signed(recs, what, sign)? else {
+                continue;
+            };
+            for rules in BoutRules::ALL {
+                let trial = Calibration {
+                    bouts: rules,
+                    ..cal.clone()
+                };
+                let q = evaluate(&trial, recs, what)?.missed_plus_extra_pct;
+                if best.as_ref().is_none_or(|b| q < b.0 - 1e-9) {
+                    best = Some((q, trial));
+                }
+            }
+        }
+        best.map(|b| b.1).ok_or_else(|| CloudError::Config {
+            field: "calibration data".into(),
+            reason: "no heel strike near any joint-angle extremum".into(),
+        })
+    }
+
+    /// The labeller with anchors of one sign (+1 maxima, −1 minima of the joint angle), or
+    /// `None` when no heel strike lies near an extremum of that sign.
+    fn fit_signed(
+        recs: &[Recording],
+        what: &str,
+        anchor_sign: f64,
+    ) -> Result<Option<Calibration>, CloudError> {
         let first = recs.first().ok_or_else(|| CloudError::Config {
             field: "calibration data".into(),
             reason: "no labelled recordings".into(),
@@ -489,25 +633,11 @@ impl Calibration {
             }
             Ok(d)
         };
-        let mut best: Option<(f64, f64, f64)> = None; // (spread s, sign, fraction)
-        for sign in [1.0, -1.0] {
-            let d = offsets(sign)?;
-            let off = median(&mut d.iter().map(|x| x.0).collect::<Vec<_>>());
-            let spread = median(
-                &mut d
-                    .iter()
-                    .map(|(f, iv, _)| ((f - off) * iv).abs())
-                    .collect::<Vec<_>>(),
-            );
-            if spread.is_finite() && best.is_none_or(|b| spread < b.0) {
-                best = Some((spread, sign, off));
-            }
-        }
-        let (_, anchor_sign, anchor_offset_frac) = best.ok_or_else(|| CloudError::Config {
-            field: "calibration data".into(),
-            reason: "no heel strike near any joint-angle extremum".into(),
-        })?;
         let d = offsets(anchor_sign)?;
+        if d.is_empty() {
+            return Ok(None);
+        }
+        let anchor_offset_frac = median(&mut d.iter().map(|x| x.0).collect::<Vec<_>>());
         let mut by_terrain = Vec::new();
         for t in Terrain::ALL {
             let mut v: Vec<f64> = d.iter().filter(|x| x.2 == t).map(|x| x.0).collect();
@@ -529,6 +659,7 @@ impl Calibration {
             anchor_offset_frac,
             anchor_offset_frac_by_terrain: by_terrain.clone(),
             snap: None,
+            bouts: BoutRules::default(),
             feature_mean: vec![],
             feature_sd: vec![],
             classes: vec![],
@@ -567,7 +698,7 @@ impl Calibration {
                         r.labels.terrain.iter().map(|t| Some(*t)).collect();
                     for leg in 0..2 {
                         let est = cal.estimates(&s, leg, Some(&ter))?;
-                        let sn = snapped(&s, &est, &probe);
+                        let sn = snapped(&s, &[&est], &probe);
                         for t in truth(r, leg) {
                             if let Some(n) = nearest(&sn, t).filter(|n| (n - t).abs() < 0.4) {
                                 d.push(t - n);
@@ -612,7 +743,7 @@ impl Calibration {
             }
         }
         cal.fit_classifier(&feats);
-        Ok(cal)
+        Ok(Some(cal))
     }
 
     fn fit_classifier(&mut self, feats: &[(Terrain, Vec<f64>)]) {
@@ -724,10 +855,11 @@ impl Calibration {
             }
         }
         // Pass 2: each anchor with its terrain's offset.
-        let hs = [
+        let mut hs = [
             self.heel_strikes(s, 0, Some(&ter1))?,
             self.heel_strikes(s, 1, Some(&ter1))?,
         ];
+        self.bouts.apply(&mut hs);
         let idx: Vec<Vec<usize>> = hs
             .iter()
             .map(|v| {
@@ -1043,6 +1175,29 @@ mod tests {
             let got = i / fs;
             assert!((got - (want + k as f64)).abs() < 2e-3, "peak {k} at {got}");
         }
+    }
+
+    #[test]
+    fn phantoms_at_the_edges_of_a_bout_are_dropped_and_nothing_else() {
+        // Stride 1.0 s; the right leg leads at 10.0 and strikes last at 20.0, the left strikes
+        // half a stride later from 10.5 to 19.5. Left phantoms 0.2 s before the bout's first
+        // and after its last heel strike; a second bout from 30 s opens and closes properly.
+        let mut l = vec![9.8];
+        l.extend((0..10).map(|k| 10.5 + k as f64));
+        l.push(20.2);
+        l.extend((0..5).map(|k| 30.0 + k as f64));
+        let mut r: Vec<f64> = (0..=10).map(|k| 10.0 + k as f64).collect();
+        r.extend((0..5).map(|k| 30.5 + k as f64));
+        let mut hs = [l.clone(), r.clone()];
+        BoutRules::default().apply(&mut hs);
+        assert_eq!(hs, [l.clone(), r.clone()], "off: unchanged");
+        BoutRules {
+            drop_edge_phantoms: true,
+        }
+        .apply(&mut hs);
+        let mut want = l.clone();
+        want.retain(|t| *t != 9.8 && *t != 20.2);
+        assert_eq!(hs, [want, r], "only the two phantoms go");
     }
 
     #[test]

@@ -713,11 +713,11 @@ fn retrospective_labels_time_simulated_heel_strikes() {
     use exo_cloud::labels::{evaluate, Calibration};
     // Fitted on one simulated population, measured on another (other seed, other subjects).
     let cal = Calibration::from_simulation("hipexo10", 100.0, 77, 6, 5.0).unwrap();
-    let recs = exo_sim::simulate_sessions("hipexo10", 100.0, 78, 3..6, 4.0).unwrap();
+    let recs = exo_sim::simulate_sessions("hipexo10", 100.0, 78, 3..6, 10.0).unwrap();
     let q = evaluate(&cal, &recs, "sim seed 78").unwrap();
     assert!(q.heel_strikes.truth > 500, "{q:?}");
     assert!(q.heel_strikes.median_abs_ms <= 20.0, "{q:?}");
-    assert!(q.missed_plus_extra_pct <= 5.0, "{q:?}");
+    assert!(q.missed_plus_extra_pct <= 2.0, "{q:?}");
     assert!(q.phase_rmse_pct < 10.0, "{q:?}");
     // The labels follow the paper's definitions on every labelled sample.
     let s = exo_cloud::labels::Session::of(&recs[0]).unwrap();
