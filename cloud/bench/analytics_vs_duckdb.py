@@ -3,7 +3,9 @@ files, in the same run: wall time per query (median of --runs), and the results 
 
     .venv/bin/python cloud/bench/analytics_vs_duckdb.py --store STORE --exo-cloud target/debug/exo-cloud
 
-Prints a JSON object; the DuckDB side runs the same definitions in SQL (strides 0.4–3.0 s,
+Both sides are timed as wall time per query (exo-cloud as a process, so its start is
+included) and exo-cloud also by its own `--timing` figure (opening the store + the query, the
+same span DuckDB's in-process query covers). Prints a JSON object; the DuckDB side runs the same definitions in SQL (strides 0.4–3.0 s,
 cadence = 120 / mean stride, asymmetry = |L − R| / mean(L, R)).
 """
 from __future__ import annotations
@@ -113,14 +115,25 @@ def main():
             "user-trends": trends_sql(summary_sql(samples, sessions)),
             "fleet-overview": overview_sql(sessions)}
     for name, sql in sqls.items():
-        ours = lambda: subprocess.run([a.exo_cloud, "query", name, "--data", str(a.store), "--format", "csv"],
-                                      check=True, capture_output=True).stdout
+        inside = []  # exo-cloud's own figure: opening the store + the query, no process start
+
+        def ours():
+            p = subprocess.run([a.exo_cloud, "query", name, "--data", str(a.store), "--format", "csv", "--timing"],
+                               check=True, capture_output=True)
+            line = [x for x in p.stderr.decode().splitlines() if x.startswith("query_s ")][-1]
+            inside.append(float(line.split()[1]))
+            return p.stdout
+
         t_ours, all_ours, out = timed(ours, a.runs)
         t_duck, all_duck, dd = timed(lambda: pl.from_arrow(con.sql(sql).to_arrow_table()), a.runs)
         po = pl.read_csv(io.BytesIO(out.strip()), infer_schema_length=10000)
+        t_in = statistics.median(inside)
         result["queries"][name] = {"exo_cloud_polars_s": t_ours, "duckdb_s": t_duck,
                                    "ratio_polars_over_duckdb": t_ours / t_duck,
-                                   "runs_s": {"exo_cloud": all_ours, "duckdb": all_duck},
+                                   "exo_cloud_in_process_s": t_in,
+                                   "ratio_in_process_over_duckdb": t_in / t_duck,
+                                   "runs_s": {"exo_cloud": all_ours, "exo_cloud_in_process": inside,
+                                              "duckdb": all_duck},
                                    "agreement": compare(po, dd)}
         print(name, json.dumps(result["queries"][name]), flush=True)
     print(json.dumps(result, indent=2))

@@ -60,10 +60,14 @@ pub struct QueryParams {
 pub struct Tables {
     root: PathBuf,
     frames: BTreeMap<String, LazyFrame>,
+    /// The samples tables' folders (every layout, every store), indexed on first use.
+    sample_dirs: Vec<PathBuf>,
     /// The samples tables' Parquet files by session partition (`fleet`, `device`, `date`,
-    /// `session`), every layout together; `None` when a folder name needs decoding, so the
-    /// per-partition plans are not used.
-    sample_parts: Option<BTreeMap<[String; 4], Vec<PathBuf>>>,
+    /// `session`), every layout together; `None` when a folder name needs decoding (or the
+    /// index is switched off), so the per-partition plans are not used. Built by the first
+    /// query that reads samples: the others (fleet overview, SQL over small tables) do not
+    /// walk the store's folders.
+    sample_parts: std::sync::OnceLock<Option<BTreeMap<[String; 4], Vec<PathBuf>>>>,
 }
 
 /// The Parquet files of every `fleet=/device=/date=/session=` folder under `dir`, into `out`;
@@ -198,10 +202,7 @@ impl Tables {
             .filter(|k| k.starts_with("samples_"))
             .cloned()
             .collect();
-        let mut parts = BTreeMap::new();
-        let indexed = layouts
-            .iter()
-            .all(|l| index_partitions(&tables.join(l), &mut parts));
+        let sample_dirs = layouts.iter().map(|l| tables.join(l)).collect();
         if layouts.len() == 1 {
             let lf = frames[&layouts[0]].clone();
             frames.insert("samples".into(), lf);
@@ -209,7 +210,8 @@ impl Tables {
         Ok(Tables {
             root: root.to_path_buf(),
             frames,
-            sample_parts: indexed.then_some(parts),
+            sample_dirs,
+            sample_parts: Default::default(),
         })
     }
 
@@ -223,17 +225,10 @@ impl Tables {
             return Tables::open(first);
         }
         let mut parts: BTreeMap<String, Vec<LazyFrame>> = BTreeMap::new();
-        let mut sample_parts: Option<BTreeMap<[String; 4], Vec<PathBuf>>> = Some(BTreeMap::new());
+        let mut sample_dirs = Vec::new();
         for r in roots {
             let t = Tables::open(r)?;
-            match (&mut sample_parts, t.sample_parts) {
-                (Some(all), Some(these)) => {
-                    for (k, mut files) in these {
-                        all.entry(k).or_default().append(&mut files);
-                    }
-                }
-                _ => sample_parts = None,
-            }
+            sample_dirs.extend(t.sample_dirs);
             for (name, lf) in t.frames {
                 parts.entry(name).or_default().push(lf);
             }
@@ -250,15 +245,33 @@ impl Tables {
         Ok(Tables {
             root: first.clone(),
             frames,
-            sample_parts,
+            sample_dirs,
+            sample_parts: Default::default(),
         })
     }
 
     /// The same tables without the partition index: every built-in query then runs as one
     /// plan over the hive-partitioned scans (what the per-partition plans are checked against).
-    pub fn without_partition_index(mut self) -> Tables {
-        self.sample_parts = None;
-        self
+    pub fn without_partition_index(self) -> Tables {
+        let off = std::sync::OnceLock::new();
+        let _ = off.set(None);
+        Tables {
+            sample_parts: off,
+            ..self
+        }
+    }
+
+    /// The partition index (see `sample_parts`), built on first use.
+    fn parts(&self) -> Option<&BTreeMap<[String; 4], Vec<PathBuf>>> {
+        self.sample_parts
+            .get_or_init(|| {
+                let mut parts = BTreeMap::new();
+                self.sample_dirs
+                    .iter()
+                    .all(|d| index_partitions(d, &mut parts))
+                    .then_some(parts)
+            })
+            .as_ref()
     }
 
     /// The registered table names.
@@ -344,7 +357,7 @@ impl Tables {
     /// key hashing), with the partition's `fleet`, `device`, `date` and `session` as columns;
     /// `None` when the store's folders are not indexed or no partition matches `p`.
     fn per_session(&self, p: &QueryParams, aggs: &[Expr]) -> Result<Option<LazyFrame>, CloudError> {
-        let Some(parts) = &self.sample_parts else {
+        let Some(parts) = self.parts() else {
             return Ok(None);
         };
         let wanted = |k: &[String; 4]| {

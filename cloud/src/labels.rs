@@ -461,18 +461,29 @@ const ALT_IMPACT_FACTOR: f64 = 2.0;
 /// wins when its impact is [`ALT_IMPACT_FACTOR`] times the own window's, or the own window
 /// has none.
 fn snapped(s: &Session, candidates: &[&[f64]], snap: &Snap) -> Vec<f64> {
+    match impacts(s, &snap.channel, snap.sign) {
+        Some(times) => snap_to(&times, candidates, snap),
+        None => candidates.first().map_or(Vec::new(), |e| e.to_vec()),
+    }
+}
+
+/// (time, strength) of every extremum of the sign of the band-passed channel; `None` when
+/// the session has no such channel.
+fn impacts(s: &Session, channel: &str, sign: f64) -> Option<Vec<(f64, f64)>> {
+    let xb = bandpass(&s.channel(channel)?, s.rate_hz);
+    Some(
+        peaks(&xb, sign, 2, 0.0)
+            .iter()
+            .map(|(i, _)| (at(s.t_s, *i), sign * xb[i.round() as usize]))
+            .collect(),
+    )
+}
+
+/// [`snapped`] on the impacts of [`impacts`].
+fn snap_to(times: &[(f64, f64)], candidates: &[&[f64]], snap: &Snap) -> Vec<f64> {
     let Some(&estimates) = candidates.first() else {
         return Vec::new();
     };
-    let Some(x) = s.channel(&snap.channel) else {
-        return estimates.to_vec();
-    };
-    let xb = bandpass(&x, s.rate_hz);
-    let ext = peaks(&xb, snap.sign, 2, 0.0);
-    let times: Vec<(f64, f64)> = ext
-        .iter()
-        .map(|(i, _)| (at(s.t_s, *i), snap.sign * xb[i.round() as usize]))
-        .collect();
     let strongest = |e: f64| {
         let k = times.partition_point(|t| t.0 < e - snap.window_s);
         times[k..]
@@ -558,21 +569,36 @@ impl Calibration {
     /// Fits the labeller on labelled recordings (reference heel strikes and terrain).
     #[tracing::instrument(skip(recs))]
     pub fn fit(recs: &[Recording], what: &str) -> Result<Calibration, CloudError> {
-        // Each anchor sign fitted in full; the sign and bout conventions that miss and add
-        // fewest heel strikes on the fitting data win (ties keep the simpler choice).
+        // Each anchor sign fitted in full; the sign and bout rule that miss and add fewest heel
+        // strikes on the fitting data win (one labelling pass per sign, each rule applied to
+        // its output; ties keep maxima and no rule).
         let mut best: Option<(f64, Calibration)> = None;
         for sign in [1.0, -1.0] {
             let Some(cal) = Calibration::fit_signed(recs, what, sign)? else {
                 continue;
             };
+            let raw = recs
+                .iter()
+                .map(|r| cal.strikes(&Session::of(r)?))
+                .collect::<Result<Vec<_>, CloudError>>()?;
             for rules in BoutRules::ALL {
-                let trial = Calibration {
-                    bouts: rules,
-                    ..cal.clone()
-                };
-                let q = evaluate(&trial, recs, what)?.missed_plus_extra_pct;
+                let det: Vec<[Vec<f64>; 2]> = raw
+                    .iter()
+                    .map(|hs| {
+                        let mut hs = hs.clone();
+                        rules.apply(&mut hs);
+                        hs
+                    })
+                    .collect();
+                let q = missed_plus_extra(recs, &det);
                 if best.as_ref().is_none_or(|b| q < b.0 - 1e-9) {
-                    best = Some((q, trial));
+                    best = Some((
+                        q,
+                        Calibration {
+                            bouts: rules,
+                            ..cal.clone()
+                        },
+                    ));
                 }
             }
         }
@@ -595,21 +621,9 @@ impl Calibration {
         })?;
         let l = layout(first.layout)?;
         let truth = |r: &Recording, leg: usize| -> Vec<f64> {
-            let hs = if leg == 0 {
-                &r.labels.heel_strike
-            } else {
-                &r.labels.heel_strike_other
-            };
-            r.t_s
-                .iter()
-                .zip(hs)
-                .enumerate()
-                .filter(|(i, (_, h))| **h && r.labels.terrain[*i] != Terrain::ST)
-                .map(|(_, (t, _))| *t)
-                .collect()
+            truth_strikes(r, leg).into_iter().map(|x| x.0).collect()
         };
-        // Offsets to the nearest anchor as fractions of its interval, for both extremum signs;
-        // the sign whose offset times heel strikes best (median |error|, s) wins.
+        // Offsets to the nearest anchor as fractions of its interval.
         let offsets = |sign: f64| -> Result<Vec<(f64, f64, Terrain)>, CloudError> {
             let mut d = Vec::new();
             for r in recs {
@@ -680,44 +694,53 @@ impl Calibration {
             .channels
             .iter()
             .filter(|c| c.name.contains("acc") || c.name.contains("gyro"));
+        // The anchor estimates with the reference terrain, once per recording and leg.
+        let mut est = Vec::with_capacity(recs.len());
+        for r in recs {
+            let s = Session::of(r)?;
+            let ter: Vec<Option<Terrain>> = r.labels.terrain.iter().map(|t| Some(*t)).collect();
+            est.push([
+                cal.estimates(&s, 0, Some(&ter))?,
+                cal.estimates(&s, 1, Some(&ter))?,
+            ]);
+        }
         for ch in imu {
-            for (sign, window_s) in [1.0, -1.0]
-                .into_iter()
-                .flat_map(|s| [0.08, 0.12, 0.16, 0.2].map(|w| (s, w)))
-            {
-                let mut d = Vec::new();
-                let probe = Snap {
-                    channel: ch.name.to_string(),
-                    sign,
-                    window_s,
-                    offset_s: 0.0,
-                };
+            for sign in [1.0, -1.0] {
+                let mut hits = Vec::with_capacity(recs.len());
                 for r in recs {
-                    let s = Session::of(r)?;
-                    let ter: Vec<Option<Terrain>> =
-                        r.labels.terrain.iter().map(|t| Some(*t)).collect();
-                    for leg in 0..2 {
-                        let est = cal.estimates(&s, leg, Some(&ter))?;
-                        let sn = snapped(&s, &[&est], &probe);
-                        for t in truth(r, leg) {
-                            if let Some(n) = nearest(&sn, t).filter(|n| (n - t).abs() < 0.4) {
-                                d.push(t - n);
+                    hits.push(impacts(&Session::of(r)?, &ch.name, sign).unwrap_or_default());
+                }
+                for window_s in [0.08, 0.12, 0.16, 0.2] {
+                    let mut d = Vec::new();
+                    let probe = Snap {
+                        channel: ch.name.to_string(),
+                        sign,
+                        window_s,
+                        offset_s: 0.0,
+                    };
+                    for ((r, e), h) in recs.iter().zip(&est).zip(&hits) {
+                        for (leg, e) in e.iter().enumerate() {
+                            let sn = snap_to(h, &[e], &probe);
+                            for t in truth(r, leg) {
+                                if let Some(n) = nearest(&sn, t).filter(|n| (n - t).abs() < 0.4) {
+                                    d.push(t - n);
+                                }
                             }
                         }
                     }
-                }
-                let off = median(&mut d);
-                let mut dev: Vec<f64> = d.iter().map(|x| (x - off).abs()).collect();
-                let sp = median(&mut dev);
-                let loss = capped(&d, off);
-                // Adopt a snap only if it clearly beats the current choice.
-                if loss.is_finite() && loss < best_loss * 0.8 {
-                    best_loss = loss;
-                    cal.fit_median_abs_ms = sp * 1e3;
-                    cal.snap = Some(Snap {
-                        offset_s: off,
-                        ..probe
-                    });
+                    let off = median(&mut d);
+                    let mut dev: Vec<f64> = d.iter().map(|x| (x - off).abs()).collect();
+                    let sp = median(&mut dev);
+                    let loss = capped(&d, off);
+                    // Adopt a snap only if it clearly beats the current choice.
+                    if loss.is_finite() && loss < best_loss * 0.8 {
+                        best_loss = loss;
+                        cal.fit_median_abs_ms = sp * 1e3;
+                        cal.snap = Some(Snap {
+                            offset_s: off,
+                            ..probe
+                        });
+                    }
                 }
             }
         }
@@ -840,6 +863,14 @@ impl Calibration {
     #[tracing::instrument(skip_all, fields(n = s.t_s.len()))]
     pub fn label(&self, s: &Session) -> Result<SessionLabels, CloudError> {
         let n = s.t_s.len();
+        let mut hs = self.strikes(s)?;
+        self.bouts.apply(&mut hs);
+        self.labels_from(s, n, hs)
+    }
+
+    /// Both legs' heel strikes before the bout rules.
+    fn strikes(&self, s: &Session) -> Result<[Vec<f64>; 2], CloudError> {
+        let n = s.t_s.len();
         // Pass 1: the global offset, to find the strides and classify their terrain.
         let first = self.heel_strikes(s, 0, None)?;
         let mut ter1: Vec<Option<Terrain>> = vec![None; n];
@@ -855,11 +886,20 @@ impl Calibration {
             }
         }
         // Pass 2: each anchor with its terrain's offset.
-        let mut hs = [
+        let hs = [
             self.heel_strikes(s, 0, Some(&ter1))?,
             self.heel_strikes(s, 1, Some(&ter1))?,
         ];
-        self.bouts.apply(&mut hs);
+        Ok(hs)
+    }
+
+    /// Phase, rate, terrain and events of a session from both legs' heel strikes.
+    fn labels_from(
+        &self,
+        s: &Session,
+        n: usize,
+        hs: [Vec<f64>; 2],
+    ) -> Result<SessionLabels, CloudError> {
         let idx: Vec<Vec<usize>> = hs
             .iter()
             .map(|v| {
@@ -927,6 +967,59 @@ impl Calibration {
             heel_strike_times: hs,
         })
     }
+}
+
+/// The reference heel strikes of a recording's leg (0 left, 1 right) during walking.
+fn truth_strikes(r: &Recording, leg: usize) -> Vec<(f64, Terrain)> {
+    let hs = if leg == 0 {
+        &r.labels.heel_strike
+    } else {
+        &r.labels.heel_strike_other
+    };
+    r.t_s
+        .iter()
+        .zip(hs)
+        .enumerate()
+        .filter(|(i, (_, h))| **h && r.labels.terrain[*i] != Terrain::ST)
+        .map(|(i, (t, _))| (*t, r.labels.terrain[i]))
+        .collect()
+}
+
+/// Reference and detected heel strikes during walking of every recording, laid end to end on
+/// one time axis (legs 10⁵ s apart) for the matching, each with the reference terrain.
+type Strikes = Vec<(f64, Terrain)>;
+fn strike_axis(recs: &[Recording], det: &[[Vec<f64>; 2]]) -> (Strikes, Strikes) {
+    let (mut truth, mut found) = (Vec::new(), Vec::new());
+    let mut offset = 0.0;
+    for (r, d) in recs.iter().zip(det) {
+        for (leg, dl) in d.iter().enumerate() {
+            let shift = offset + 1e5 * leg as f64;
+            truth.extend(
+                truth_strikes(r, leg)
+                    .into_iter()
+                    .map(|(t, k)| (t + shift, k)),
+            );
+            for t in dl {
+                let k = r.labels.terrain[index_of(&r.t_s, *t)];
+                if k != Terrain::ST {
+                    found.push((t + shift, k));
+                }
+            }
+        }
+        offset += r.t_s.last().copied().unwrap_or(0.0) + 100.0;
+    }
+    truth.sort_by(|a, b| a.0.total_cmp(&b.0));
+    found.sort_by(|a, b| a.0.total_cmp(&b.0));
+    (truth, found)
+}
+
+/// Missed + extra heel strikes, % of the reference ones.
+fn missed_plus_extra(recs: &[Recording], det: &[[Vec<f64>; 2]]) -> f64 {
+    let (truth, found) = strike_axis(recs, det);
+    let tt: Vec<f64> = truth.iter().map(|x| x.0).collect();
+    let dt: Vec<f64> = found.iter().map(|x| x.0).collect();
+    let m = match_events(&tt, &dt, MATCH_TOL_S);
+    100.0 * ((m.truth - m.hits) + m.extra) as f64 / m.truth.max(1) as f64
 }
 
 fn nearest(sorted: &[f64], t: f64) -> Option<f64> {
@@ -1079,30 +1172,11 @@ pub fn evaluate(
     recs: &[Recording],
     what: &str,
 ) -> Result<LabelQuality, CloudError> {
-    let (mut truth, mut det) = (Vec::new(), Vec::new());
-    let (mut truth_ter, mut det_ter) = (Vec::new(), Vec::new());
     let (mut se, mut np, mut tok, mut tn) = (0.0, 0usize, 0usize, 0usize);
-    let mut offset = 0.0;
+    let mut dets = Vec::with_capacity(recs.len());
     for r in recs {
         let s = Session::of(r)?;
         let lab = cal.label(&s)?;
-        for (leg, flags) in [&r.labels.heel_strike, &r.labels.heel_strike_other]
-            .into_iter()
-            .enumerate()
-        {
-            // Sessions are laid end to end on one time axis for the matching.
-            for (i, f) in flags.iter().enumerate() {
-                if *f && r.labels.terrain[i] != Terrain::ST {
-                    truth.push((offset + r.t_s[i] + 1e5 * leg as f64, r.labels.terrain[i]));
-                }
-            }
-            for t in &lab.heel_strike_times[leg] {
-                let i = index_of(&r.t_s, *t);
-                if r.labels.terrain[i] != Terrain::ST {
-                    det.push((offset + t + 1e5 * leg as f64, r.labels.terrain[i]));
-                }
-            }
-        }
         for i in 0..r.len() {
             let (p, t) = (r.labels.phase[i], r.labels.terrain[i]);
             if !p.is_finite() || t == Terrain::ST || r.labels.phase_rate[i] <= 0.0 {
@@ -1118,16 +1192,15 @@ pub fn evaluate(
                 tok += usize::from(lt == t);
             }
         }
-        offset += r.t_s.last().copied().unwrap_or(0.0) + 100.0;
+        dets.push(lab.heel_strike_times);
     }
-    truth.sort_by(|a, b| a.0.total_cmp(&b.0));
-    det.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (truth, det) = strike_axis(recs, &dets);
     let (tt, dt): (Vec<f64>, Vec<f64>) = (
         truth.iter().map(|x| x.0).collect(),
         det.iter().map(|x| x.0).collect(),
     );
-    truth_ter.extend(truth.iter().map(|x| x.1));
-    det_ter.extend(det.iter().map(|x| x.1));
+    let truth_ter: Vec<Terrain> = truth.iter().map(|x| x.1).collect();
+    let det_ter: Vec<Terrain> = det.iter().map(|x| x.1).collect();
     let m = match_events(&tt, &dt, MATCH_TOL_S);
     let mut by_terrain: std::collections::BTreeMap<String, (usize, usize, usize)> =
         Default::default();

@@ -78,6 +78,10 @@ enum Cmd {
         /// Only this session.
         #[arg(long)]
         session: Option<String>,
+        /// Print to stderr how long opening the store and running the query took (without
+        /// the process start and the output).
+        #[arg(long)]
+        timing: bool,
     },
     /// Retrospective labels: fit the offline heel-strike detector and terrain classifier on
     /// labelled recordings, and measure label quality against reference labels.
@@ -278,6 +282,7 @@ fn main() -> Result<()> {
             fleet,
             device,
             session,
+            timing,
         } => {
             std::env::set_var("POLARS_FMT_MAX_ROWS", "200");
             std::env::set_var("POLARS_FMT_MAX_COLS", "40");
@@ -290,7 +295,9 @@ fn main() -> Result<()> {
                 }
                 return Ok(());
             }
+            let t0 = std::time::Instant::now();
             let tables = Tables::open_many(&data)?;
+            let t_open = t0.elapsed().as_secs_f64();
             let df = match (&name, &sql) {
                 (_, Some(q)) => tables.sql(q)?,
                 (Some(n), None) => tables.builtin(
@@ -306,6 +313,14 @@ fn main() -> Result<()> {
                     analytics::BUILTIN.map(|b| b.0).join(", ")
                 ),
             };
+            if timing {
+                let total = t0.elapsed().as_secs_f64();
+                eprintln!(
+                    "query_s {total:.6} (open {t_open:.6}, run {:.6}), {} rows",
+                    total - t_open,
+                    df.height()
+                );
+            }
             println!("{}", analytics::render(&df, format));
             Ok(())
         }
