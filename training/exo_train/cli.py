@@ -90,7 +90,11 @@ def main(argv=None) -> int:
                     help="ablation: whole channels (default) or random (channel, time) elements")
 
     e = sub.add_parser("export", help="write model.onnx + manifest.json, verified with onnxruntime and tract")
-    e.add_argument("--run", required=True, help="a fit run folder")
+    src = e.add_mutually_exclusive_group(required=True)
+    src.add_argument("--run", help="a fit run folder")
+    src.add_argument("--model", help="an exported model folder with checkpoint.pt: export it again (the "
+                                     "current export and its edge rewrites), keeping its id, version, "
+                                     "metrics and training record")
     e.add_argument("--out", required=True, help="output folder")
     e.add_argument("--id", help="model id (default base-<layout>)")
     e.add_argument("--version", type=int, default=1)
@@ -137,10 +141,13 @@ def main(argv=None) -> int:
             _print_metrics(m)
             print(f"run folder: {a.out} (config.json, metrics.json, curves.png, ckpt/)")
         elif a.cmd == "export":
-            from .export import export_run
+            from .export import export_model_dir, export_run
 
-            man = export_run(Path(a.run), Path(a.out), a.id, a.version)
-            if a.with_checkpoint:
+            if a.model:
+                man = export_model_dir(Path(a.model), Path(a.out))
+            else:
+                man = export_run(Path(a.run), Path(a.out), a.id, a.version)
+            if a.with_checkpoint and a.run:
                 import hashlib
                 import shutil
 

@@ -18,6 +18,7 @@ import datetime as _dt
 import hashlib
 import tempfile
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -216,6 +217,26 @@ def export_checkpoint(ck: dict, out: Path, data_dirs=None, model_id: str = "base
         "inputs": [x.reshape(-1).tolist() for x in xs[:2]], "shape": list(xs.shape[1:]),
         "outputs": [[o[i].tolist() for o in ref] for i in range(min(2, len(xs)))], "tolerance": TOL,
     }) + "\n")
+    return man
+
+
+def export_model_dir(model: Path, out: Path) -> dict:
+    """Exports an exported model folder again from its `checkpoint.pt` (after an update of the
+    export or its edge rewrites), keeping its manifest's id, version, parent, metrics and
+    training record; `out` may be the folder itself. Returns the new manifest."""
+    model, out = Path(model), Path(out)
+    ckp = model / "checkpoint.pt"
+    if not ckp.exists():
+        raise ExportError(f"{model} has no checkpoint.pt to export from")
+    old = json.loads((model / "manifest.json").read_text())
+    ck = load_checkpoint(ckp)
+    td = {k: v for k, v in old.get("training_data", {}).items()
+          if k not in ("export_parity", "onnx_ops", "edge_rewrites")}
+    data = [d for d in td.get("datasets", []) if Path(d).exists()] or None
+    man = export_checkpoint(ck, out, data, old["id"], old["version"], old.get("parent_version"),
+                            metrics=old.get("metrics", {}), training_data=td)
+    if out.resolve() != model.resolve():
+        shutil.copyfile(ckp, out / "checkpoint.pt")
     return man
 
 

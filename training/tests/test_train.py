@@ -74,6 +74,20 @@ def test_export_parity_and_manifest(fitted, tmp_path, sim_hipexo):
     assert abs(a["phase_rmse_pct"] - b["phase_rmse_pct"]) < 1e-3
     with pytest.raises(D.DataError):  # a subject the data do not hold is a typed error
         evaluate_exported(tmp_path / "model", [str(sim_hipexo)], ["NOPE"])
+    # `exo-train export --model`: exported again from its checkpoint, same identity and outputs.
+    import shutil
+
+    from exo_train.export import ExportError, export_model_dir
+
+    with pytest.raises(ExportError):  # no checkpoint.pt to export from
+        export_model_dir(tmp_path / "model", tmp_path / "again")
+    shutil.copyfile(out / "ckpt" / "best.pt", tmp_path / "model" / "checkpoint.pt")
+    man2 = export_model_dir(tmp_path / "model", tmp_path / "again")
+    for k in ("id", "version", "parent_version", "metrics", "inputs", "outputs", "normalisation"):
+        assert man2[k] == man[k], k
+    assert (tmp_path / "again" / "checkpoint.pt").exists()
+    c = evaluate_exported(tmp_path / "again", [str(sim_hipexo)], ["SIM006"])
+    assert abs(c["phase_rmse_pct"] - a["phase_rmse_pct"]) < 1e-6
 
 
 def test_pretrain_then_finetune_loads_the_backbone(sim_hipexo, tmp_path):
