@@ -166,7 +166,7 @@ def _plots(out: Path, results: dict, methods: list[str], windows: list[int], pro
         fig.savefig(out / "fig7_lookback.png", dpi=110)
         plt.close(fig)
         files.append("fig7_lookback.png")
-    w0 = windows[0]
+    w0 = proposed_window(results, windows, proposed)
     if proposed in results and w0 in results[proposed]:
         subj = sorted(results[proposed][w0])
         mat = np.array([[results[proposed][w0][s].get(f"{t}_phase_rmse_pct", np.nan) for t in WALK_TERRAINS]
@@ -186,6 +186,12 @@ def _plots(out: Path, results: dict, methods: list[str], windows: list[int], pro
         plt.close(fig)
         files.append("fig8_heatmap.png")
     return files
+
+
+def proposed_window(results: dict, windows: list[int], proposed: str) -> int:
+    """The look-back the per-subject figures show: the first with results of the proposed
+    method (other methods may have run at more windows), else the first."""
+    return next((w for w in windows if w in results.get(proposed, {})), windows[0])
 
 
 def _transition_plot(out: Path, ds: D.Dataset, proposed: str, window: int) -> str | None:
@@ -239,7 +245,7 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
     (out / "summary.json").write_text(json.dumps({"results": results, **sm}, indent=1, default=float))
     files = _plots(out, results, methods, windows, proposed)
     try:
-        tp = _transition_plot(out, ds, proposed, windows[0])
+        tp = _transition_plot(out, ds, proposed, proposed_window(results, windows, proposed))
         if tp:
             files.append(tp)
     except Exception as e:  # a plot must not lose the report
