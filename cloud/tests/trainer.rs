@@ -73,7 +73,7 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
             samples: batch.clone(),
             layout: "hipexo10".into(),
             rate_hz: 100.0,
-            seconds: 6.0,
+            seconds: 15.0,
             holdout: 0.25,
             model_id: "exo-7".into(),
             version: 2,
