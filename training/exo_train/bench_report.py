@@ -246,6 +246,8 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
     files = _plots(out, results, methods, windows, proposed)
     try:
         tp = _transition_plot(out, ds, proposed, proposed_window(results, windows, proposed))
+        if tp is None and (out / "fig_transition.png").exists():
+            tp = "fig_transition.png"  # restored with the results (the model is not on disk)
         if tp:
             files.append(tp)
     except Exception as e:  # a plot must not lose the report

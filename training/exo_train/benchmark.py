@@ -138,7 +138,7 @@ def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple,
 def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list[str] | None = None,
                   windows: list[int] | None = None, threads: int = 1, seed: int = 0, folds: int | None = None,
                   log=print, epochs: int | None = None, bar_pct: float | None = None,
-                  report_only: bool = False) -> dict:
+                  report_only: bool = False, restore_from: Path | None = None) -> dict:
     """Runs (or resumes) every method × window × fold; writes the results and the report.
 
     The report covers every result on disk under `out` (so runs of method subsets in parallel
@@ -154,6 +154,8 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
     subjects = ds.subjects
     cv = D.cv_folds(subjects, folds or n_folds_for(len(subjects)), seed=seed)
     (out / "folds.json").write_text(json.dumps([{"train": a, "val": b, "test": c} for a, b, c in cv], indent=2))
+    if restore_from is not None:
+        log(f"[benchmark] restored {restore(Path(restore_from), out, cv)} result files from {restore_from}")
     t0 = time.time()
     for w in ([] if report_only else windows):
         for m in methods:
@@ -177,6 +179,37 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
     all_windows = sorted({w for by_w in results.values() for w in by_w}) or windows
     write_report(out, results, ds, all_methods, all_windows, budget, time.time() - t0, bar_pct=bar_pct)
     return results
+
+
+def restore(src: Path, out: Path, cv: list) -> int:
+    """Seeds `out/results/` from an earlier report folder (its `summary.json` and `folds.json`,
+    e.g. the committed copy under `docs/`), so a benchmark whose run folder was lost resumes
+    where the report left off. Only whole folds are restored (every test subject present), only
+    when the folds are the same, and never over an existing result. Returns the files written."""
+    src = Path(src)
+    try:
+        folds = json.loads((src / "folds.json").read_text())
+        results = json.loads((src / "summary.json").read_text())["results"]
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"{src}: not a benchmark report folder (summary.json, folds.json): {e}") from e
+    if [sorted(f["test"]) for f in folds] != [sorted(c[2]) for c in cv] or \
+            [sorted(f["train"]) for f in folds] != [sorted(c[0]) for c in cv]:
+        raise ValueError(f"{src}/folds.json: other folds than this dataset and seed give; nothing restored")
+    n = 0
+    for m, by_w in results.items():
+        for w, by_s in by_w.items():
+            for k, fold in enumerate(cv):
+                p = out / "results" / f"{m}-w{w}-fold{k}.json"
+                if p.exists() or not all(s in by_s for s in fold[2]):
+                    continue
+                p.write_text(json.dumps({"method": m, "window": int(w), "fold": k, "seconds": None,
+                                         "restored_from": str(src), "subjects": {s: by_s[s] for s in fold[2]}},
+                                        default=float, indent=1))
+                n += 1
+    fig = src / "fig_transition.png"
+    if fig.exists() and not (out / "fig_transition.png").exists():
+        (out / "fig_transition.png").write_bytes(fig.read_bytes())
+    return n
 
 
 def collect(out: Path) -> dict:

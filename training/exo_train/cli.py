@@ -124,6 +124,9 @@ def main(argv=None) -> int:
     bm.add_argument("--epochs", type=int, help="override the budget's epochs (smoke runs)")
     bm.add_argument("--bar", type=float, help="absolute phase-RMSE bar (%%) the proposed method is reported against")
     bm.add_argument("--report-only", action="store_true", help="rebuild the report from the results on disk")
+    bm.add_argument("--restore-from", metavar="REPORT_DIR",
+                    help="seed results/ from an earlier report folder (summary.json + folds.json, e.g. "
+                         "docs/benchmark-hipexo10) when the run folder was lost; same folds only")
 
     ft = sub.add_parser("finetune", help="per-user fine-tuning of a model on one user's labelled data")
     ft.add_argument("--init", required=True, help="checkpoint (a run's ckpt/best.pt) to start from")
@@ -162,7 +165,8 @@ def main(argv=None) -> int:
             from .benchmark import run_benchmark
 
             run_benchmark(a.data, Path(a.out), a.budget, a.methods, a.windows, a.threads, a.seed, a.folds,
-                          epochs=a.epochs, bar_pct=a.bar, report_only=a.report_only)
+                          epochs=a.epochs, bar_pct=a.bar, report_only=a.report_only,
+                          restore_from=a.restore_from)
             print(f"report: {a.out}/report.md (numbers in summary.json, per fold in results/)")
         elif a.cmd == "evaluate":
             from .api import evaluate_exported, evaluate_run

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .models import TERRAINS
+from .models import N_PHASE_STATE, TCTST, TERRAINS
 from .train import load_checkpoint, model_from_checkpoint
 
 OPSET = 18
@@ -50,9 +50,42 @@ class Exported(nn.Module):
         return out
 
 
+class FoldedTCTST(nn.Module):
+    """TCTST for deployment, outputs unchanged: outside pre-training the G tokens are zeros,
+    so their channel-wise embedding is the same on every window; it is computed once here and
+    the deployed graph embeds only the C sensor channels (3 of the 13 tokens' convolutions
+    and linear maps of the `hipexo10` layout are gone from every tick)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+        bb = model.backbone
+        with torch.no_grad():
+            g0 = torch.zeros(N_PHASE_STATE, bb.cfg.window)
+            self.register_buffer("g_emb", bb.embed(g0).reshape(1, N_PHASE_STATE, -1).clone())
+
+    def forward(self, x):  # [B, C, L] -> as TCTST.forward in eval mode
+        m, bb = self.model, self.model.backbone
+        z = bb.norm(x)
+        b, c, length = z.shape
+        e = bb.embed(z.reshape(b * c, length)).reshape(b, c, -1)
+        e = torch.cat([e, self.g_emb.expand(b, -1, -1)], dim=1) + bb.pos
+        h = bb.encoder(e).mean(dim=1)
+        g = m.head(h)
+        return g if m.terrain is None else (g, m.terrain(h))
+
+
+def deployable(model: nn.Module) -> nn.Module:
+    """The module the export traces: `FoldedTCTST` where it applies, else the model itself."""
+    model = model.eval()
+    if isinstance(model, TCTST) and model.cfg.phase_channels:
+        return FoldedTCTST(model).eval()
+    return model
+
+
 def onnx_bytes(model: nn.Module, n_channels: int, window: int) -> bytes:
     torch.backends.mha.set_fastpath_enabled(False)  # fused MHA ops do not export
-    wrapped = Exported(model).eval()
+    wrapped = Exported(deployable(model)).eval()
     has_terrain = getattr(model, "terrain", None) is not None
     names = ["g", "terrain"] if has_terrain else ["g"]
     x = torch.zeros(1, n_channels, window)

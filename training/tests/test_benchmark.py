@@ -101,3 +101,29 @@ def test_ci_benchmark_runs_every_method_and_writes_the_report(tmp_path, sim_hipe
                   epochs=1)
     assert {p.name: p.stat().st_mtime for p in (out / "results").glob("*.json")} == before
     assert set(METHODS) >= set(methods)
+
+
+def test_a_lost_run_folder_is_restored_from_its_report_whole_folds_only(tmp_path):
+    from exo_train.benchmark import restore
+
+    cv = [(["A", "B"], ["C"], ["D", "E"]), (["D", "E"], ["C"], ["A", "B"])]
+    src = tmp_path / "report"
+    src.mkdir()
+    (src / "folds.json").write_text(json.dumps([{"train": a, "val": b, "test": c} for a, b, c in cv]))
+    m = {"phase_rmse_pct": 5.0}
+    (src / "summary.json").write_text(json.dumps({"results": {
+        "tcn": {"100": {"A": m, "B": m, "D": m, "E": m}},
+        "tctst": {"100": {"D": m, "E": m, "A": m}},  # fold 1 lacks B: not restored
+    }}))
+    out = tmp_path / "run"
+    (out / "results").mkdir(parents=True)
+    assert restore(src, out, cv) == 3
+    names = sorted(p.name for p in (out / "results").glob("*.json"))
+    assert names == ["tcn-w100-fold0.json", "tcn-w100-fold1.json", "tctst-w100-fold0.json"]
+    r = json.loads((out / "results" / "tcn-w100-fold1.json").read_text())
+    assert r["window"] == 100 and r["fold"] == 1 and sorted(r["subjects"]) == ["A", "B"]
+    assert restore(src, out, cv) == 0  # never over an existing result
+    with pytest.raises(ValueError, match="other folds"):
+        restore(src, out, [cv[1], cv[0]])
+    with pytest.raises(ValueError, match="not a benchmark report"):
+        restore(tmp_path / "nowhere", out, cv)

@@ -81,3 +81,29 @@ def test_conv_relu_maxpool_with_its_padding_is_exact():
     assert counts["Conv+Relu+MaxPool"] == 1 and "MaxPool" not in ops(new)
     x = rng.standard_normal((4, 3, 20)).astype(np.float32)
     np.testing.assert_allclose(run(data, x, "x")[0], run(new, x, "x")[0], rtol=0, atol=1e-6)
+
+
+def test_the_folded_tctst_keeps_the_outputs_and_embeds_only_the_sensor_channels():
+    import torch
+
+    from exo_train.export import FoldedTCTST, deployable
+    from exo_train.models import TCTST, preset
+
+    torch.manual_seed(0)
+    for terrain in (False, True):
+        model = TCTST(preset("tiny", n_channels=10, window=40, terrain_head=terrain)).eval()
+        model.norm.set(np.linspace(-1, 1, 10), np.linspace(0.5, 2, 10))
+        folded = deployable(model)
+        assert isinstance(folded, FoldedTCTST)
+        x = torch.randn(4, 10, 40) * 3
+        calls = []
+        hook = model.backbone.embed.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+        with torch.no_grad():
+            ref, new = model(x), folded(x)
+        hook.remove()
+        assert calls == [4 * 13, 4 * 10]  # the original embeds C' = 13 tokens, the folded C = 10
+        for a, b in zip(ref if terrain else (ref,), new if terrain else (new,)):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+    # Nothing to fold without the G channels: the model itself is traced.
+    plain = TCTST(preset("tiny", n_channels=10, window=40, phase_channels=False))
+    assert deployable(plain) is plain
