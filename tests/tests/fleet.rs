@@ -214,8 +214,16 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
     cfg.canary.min_windows = 10;
     cfg.canary.rollback_invalid = 1_000_000;
     let agent = Agent::start(cfg).unwrap();
-    std::thread::sleep(Duration::from_secs(25)); // 100 s of walking at 4×
-                                                 // Label what is stored (the writer lock: the service pauses; the agent spools meanwhile).
+    // 100 s of walking (25 s at 4× on an idle machine), every batch of it acknowledged; on a
+    // loaded machine the simulated clock runs behind, so wait for the ticks, not the time.
+    let t0 = std::time::Instant::now();
+    while t0.elapsed() < Duration::from_secs(150) {
+        std::thread::sleep(Duration::from_millis(500));
+        if agent.status().is_some_and(|s| s.ticks >= 10_000 && s.spool_depth == 0) {
+            break;
+        }
+    }
+    // Label what is stored (the writer lock: the service pauses; the agent spools meanwhile).
     svc.stop().unwrap();
     let st = exo_cloud::store::Store::open_existing(&store).unwrap();
     let cal =

@@ -91,21 +91,27 @@ def write_parquet(out: Path, results: dict, folds: list[dict]) -> Path:
 
 
 def cost_lines(out: Path, methods: list[str], window: int) -> list[str]:
-    """Parameters and training time per fold of each learned method, from its runs' metrics."""
-    from .benchmark import LABELS
+    """Parameters and training time per fold of each learned method: from the cost its result
+    files carry, else from its run folders."""
+    from .benchmark import LABELS, METHODS, costs, run_cost
 
+    have = costs(out)
     rows = []
     for m in methods:
-        runs = sorted((Path(out) / "runs" / f"{m}-w{window}").glob("fold*/metrics.json"))
-        if not runs:
+        if METHODS[m][0] != "learned":
             continue
-        ms = [json.loads(r.read_text()) for r in runs]
-        pre = sorted((Path(out) / "runs" / f"pretrain-tcn-w{window}").glob("fold*/metrics.json")) \
-            if m == "tctst-pre" else []
-        pre_s = [json.loads(r.read_text())["train_seconds"] for r in pre]
+        by_fold = dict(have.get(m, {}).get(str(window), {}))
+        for r in (Path(out) / "runs" / f"{m}-w{window}").glob("fold*/metrics.json"):
+            k = r.parent.name[len("fold"):]
+            if k not in by_fold and (c := run_cost(out, m, window, int(k))):
+                by_fold[k] = c
+        ms = [c for c in by_fold.values() if c.get("train_seconds") is not None]
+        if not ms:
+            continue
+        pre_s = [c["pretrain_seconds"] for c in ms if c.get("pretrain_seconds") is not None]
         rows.append(f"| {LABELS.get(m, m)} | {ms[0]['params'] / 1e6:.2f} M | "
-                    f"{np.median([x['train_seconds'] for x in ms]) / 60:.1f} | "
-                    f"{np.median([x['epochs'] for x in ms]):.0f} | "
+                    f"{np.median([c['train_seconds'] for c in ms]) / 60:.1f} | "
+                    f"{np.median([c['epochs'] for c in ms]):.0f} | "
                     f"{(f'{np.median(pre_s) / 60:.1f}' if pre_s else '—')} | {len(ms)} |")
     if not rows:
         return []
@@ -242,7 +248,10 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
 
     out = Path(out)
     sm = summary(results, proposed)
-    (out / "summary.json").write_text(json.dumps({"results": results, **sm}, indent=1, default=float))
+    from .benchmark import costs
+
+    (out / "summary.json").write_text(json.dumps({"results": results, **sm, "costs": costs(out)}, indent=1,
+                                                 default=float))
     files = _plots(out, results, methods, windows, proposed)
     try:
         tp = _transition_plot(out, ds, proposed, proposed_window(results, windows, proposed))

@@ -170,8 +170,10 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
                     res = _learned(m, over, data, ds, fold, k, w, budget, out, threads, seed, epochs)
                 else:
                     res = _non_learned(kind, ds, fold[0], fold[2], w)
-                p.write_text(json.dumps({"method": m, "window": w, "fold": k, "seconds": time.time() - t1,
-                                         "subjects": res}, default=float, indent=1))
+                rec = {"method": m, "window": w, "fold": k, "seconds": time.time() - t1, "subjects": res}
+                if kind == "learned":
+                    rec["cost"] = run_cost(out, m, w, k)
+                p.write_text(json.dumps(rec, default=float, indent=1))
     results = collect(out)
     from .bench_report import write_report
 
@@ -179,6 +181,40 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
     all_windows = sorted({w for by_w in results.values() for w in by_w}) or windows
     write_report(out, results, ds, all_methods, all_windows, budget, time.time() - t0, bar_pct=bar_pct)
     return results
+
+
+def run_cost(out: Path, m: str, w: int, k: int) -> dict | None:
+    """Parameters, epochs and training (and pre-training) seconds of a learned method's fold,
+    from its run folders; kept in the result file so the cost table outlives the runs."""
+    try:
+        mt = json.loads((Path(out) / "runs" / f"{m}-w{w}" / f"fold{k}" / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+    cost = {"params": mt.get("params"), "epochs": mt.get("epochs"),
+            "train_seconds": mt.get("train_seconds")}
+    if METHODS.get(m, ("", {}))[1].get("pretrain"):
+        emb = METHODS[m][1].get("embedding", "tcn")
+        try:
+            pre = json.loads((Path(out) / "runs" / f"pretrain-{emb}-w{w}" / f"fold{k}" / "metrics.json").read_text())
+            cost["pretrain_seconds"] = pre.get("train_seconds")
+        except (OSError, ValueError):
+            pass
+    return cost
+
+
+def costs(out: Path) -> dict:
+    """method → window → fold → cost, from the result files (a learned result without one gets
+    it from its run folder when that is still on disk, written back into the file)."""
+    res: dict = {}
+    for p in sorted((Path(out) / "results").glob("*.json")):
+        r = json.loads(p.read_text())
+        if not r.get("cost") and METHODS.get(r["method"], ("",))[0] == "learned":
+            if c := run_cost(out, r["method"], int(r["window"]), int(r["fold"])):
+                r["cost"] = c
+                p.write_text(json.dumps(r, default=float, indent=1))
+        if r.get("cost"):
+            res.setdefault(r["method"], {}).setdefault(str(r["window"]), {})[str(r["fold"])] = r["cost"]
+    return res
 
 
 def restore(src: Path, out: Path, cv: list) -> int:
@@ -189,7 +225,8 @@ def restore(src: Path, out: Path, cv: list) -> int:
     src = Path(src)
     try:
         folds = json.loads((src / "folds.json").read_text())
-        results = json.loads((src / "summary.json").read_text())["results"]
+        summary = json.loads((src / "summary.json").read_text())
+        results, cost = summary["results"], summary.get("costs", {})
     except (OSError, ValueError, KeyError) as e:
         raise ValueError(f"{src}: not a benchmark report folder (summary.json, folds.json): {e}") from e
     if [sorted(f["test"]) for f in folds] != [sorted(c[2]) for c in cv] or \
@@ -202,9 +239,11 @@ def restore(src: Path, out: Path, cv: list) -> int:
                 p = out / "results" / f"{m}-w{w}-fold{k}.json"
                 if p.exists() or not all(s in by_s for s in fold[2]):
                     continue
-                p.write_text(json.dumps({"method": m, "window": int(w), "fold": k, "seconds": None,
-                                         "restored_from": str(src), "subjects": {s: by_s[s] for s in fold[2]}},
-                                        default=float, indent=1))
+                rec = {"method": m, "window": int(w), "fold": k, "seconds": None, "restored_from": str(src),
+                       "subjects": {s: by_s[s] for s in fold[2]}}
+                if cost.get(m, {}).get(str(w), {}).get(str(k)):
+                    rec["cost"] = cost[m][str(w)][str(k)]
+                p.write_text(json.dumps(rec, default=float, indent=1))
                 n += 1
     fig = src / "fig_transition.png"
     if fig.exists() and not (out / "fig_transition.png").exists():

@@ -114,7 +114,8 @@ def test_a_lost_run_folder_is_restored_from_its_report_whole_folds_only(tmp_path
     (src / "summary.json").write_text(json.dumps({"results": {
         "tcn": {"100": {"A": m, "B": m, "D": m, "E": m}},
         "tctst": {"100": {"D": m, "E": m, "A": m}},  # fold 1 lacks B: not restored
-    }}))
+    }, "costs": {"tcn": {"100": {"0": {"params": 350000, "epochs": 13, "train_seconds": 60.0},
+                                 "1": {"params": 350000, "epochs": 15, "train_seconds": 84.0}}}}}))
     out = tmp_path / "run"
     (out / "results").mkdir(parents=True)
     assert restore(src, out, cv) == 3
@@ -122,6 +123,12 @@ def test_a_lost_run_folder_is_restored_from_its_report_whole_folds_only(tmp_path
     assert names == ["tcn-w100-fold0.json", "tcn-w100-fold1.json", "tctst-w100-fold0.json"]
     r = json.loads((out / "results" / "tcn-w100-fold1.json").read_text())
     assert r["window"] == 100 and r["fold"] == 1 and sorted(r["subjects"]) == ["A", "B"]
+    assert r["cost"]["epochs"] == 15
+    # The cost table outlives the run folders: it is read from the result files.
+    from exo_train.bench_report import cost_lines
+
+    row = [x for x in cost_lines(out, ["tcn", "tctst", "tbe"], 100) if x.startswith("| TCN")]
+    assert row == ["| TCN | 0.35 M | 1.2 | 14 | — | 2 |"]
     assert restore(src, out, cv) == 0  # never over an existing result
     with pytest.raises(ValueError, match="other folds"):
         restore(src, out, [cv[1], cv[0]])
