@@ -219,7 +219,10 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
     let t0 = std::time::Instant::now();
     while t0.elapsed() < Duration::from_secs(150) {
         std::thread::sleep(Duration::from_millis(500));
-        if agent.status().is_some_and(|s| s.ticks >= 10_000 && s.spool_depth == 0) {
+        if agent
+            .status()
+            .is_some_and(|s| s.ticks >= 10_000 && s.spool_depth == 0)
+        {
             break;
         }
     }
