@@ -84,6 +84,10 @@ def test_ci_benchmark_runs_every_method_and_writes_the_report(tmp_path, sim_hipe
     assert (out / "fig8_heatmap.png").exists()
     s = json.loads((out / "summary.json").read_text())
     assert "t_tests" in s and "tbe" in s["t_tests"]["50"]
+    # Each learned fold's cost is kept with its result (the cost table outlives the runs).
+    c = s["costs"]["tctst-pre"]["50"]["0"]
+    assert c["params"] > 0 and c["epochs"] >= 1 and c["train_seconds"] > 0 and c["pretrain_seconds"] > 0
+    assert "tbe" not in s["costs"] and "### Cost" in report
     # The bar: against the oracle, every learned baseline and the absolute figure.
     assert "### The bar" in report and "absolute bar | 4.00" in report
     for m in ("tbe-oracle", "tctst", "bilstm", "tcn", "patchtst"):
