@@ -90,21 +90,14 @@ def write_parquet(out: Path, results: dict, folds: list[dict]) -> Path:
     return path
 
 
-def cost_lines(out: Path, methods: list[str], window: int) -> list[str]:
-    """Parameters and training time per fold of each learned method: from the cost its result
-    files carry, else from its run folders."""
-    from .benchmark import LABELS, METHODS, costs, run_cost
+def cost_lines(cost: dict, methods: list[str], window: int) -> list[str]:
+    """Parameters and training time per fold of each learned method, from `benchmark.costs`
+    (the cost each learned result file carries)."""
+    from .benchmark import LABELS
 
-    have = costs(out)
     rows = []
     for m in methods:
-        if METHODS[m][0] != "learned":
-            continue
-        by_fold = dict(have.get(m, {}).get(str(window), {}))
-        for r in (Path(out) / "runs" / f"{m}-w{window}").glob("fold*/metrics.json"):
-            k = r.parent.name[len("fold"):]
-            if k not in by_fold and (c := run_cost(out, m, window, int(k))):
-                by_fold[k] = c
+        by_fold = cost.get(m, {}).get(str(window), {})
         ms = [c for c in by_fold.values() if c.get("train_seconds") is not None]
         if not ms:
             continue
@@ -250,7 +243,8 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
     sm = summary(results, proposed)
     from .benchmark import costs
 
-    (out / "summary.json").write_text(json.dumps({"results": results, **sm, "costs": costs(out)}, indent=1,
+    cost = costs(out)
+    (out / "summary.json").write_text(json.dumps({"results": results, **sm, "costs": cost}, indent=1,
                                                  default=float))
     files = _plots(out, results, methods, windows, proposed)
     try:
@@ -299,7 +293,7 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
                 a = agg[m][ws]
                 lines.append(f"| {LABELS[m]} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['rate_mae_pct'], 3)} |")
         lines += bar_lines(agg, ws, proposed, bar_pct)
-        lines += cost_lines(out, methods, w)
+        lines += cost_lines(cost, methods, w)
         tt = sm["t_tests"].get(ws, {})
         if tt:
             lines += ["", f"### Paired t-tests, {LABELS.get(proposed, proposed)} vs each (Table IV)", "",

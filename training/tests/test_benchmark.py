@@ -130,8 +130,9 @@ def test_a_lost_run_folder_is_restored_from_its_report_whole_folds_only(tmp_path
     assert r["cost"]["epochs"] == 15
     # The cost table outlives the run folders: it is read from the result files.
     from exo_train.bench_report import cost_lines
+    from exo_train.benchmark import costs
 
-    row = [x for x in cost_lines(out, ["tcn", "tctst", "tbe"], 100) if x.startswith("| TCN")]
+    row = [x for x in cost_lines(costs(out), ["tcn", "tctst", "tbe"], 100) if x.startswith("| TCN")]
     assert row == ["| TCN | 0.35 M | 1.2 | 14 | — | 2 |"]
     assert restore(src, out, cv) == 0  # never over an existing result
     with pytest.raises(ValueError, match="other folds"):
