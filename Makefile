@@ -38,7 +38,11 @@ edge-bin:
 test-python: venv edge-bin
 	EXO_EDGE=$(CARGO_TARGET_DIR)/debug/exo-edge $(VENV)/bin/python -m pytest -q training/tests deploy/fleet/tests
 
-test: venv lint test-rust test-python
+# The Python environment is installed while the Rust tests compile (neither needs the other);
+# the tests themselves then run one suite at a time (the real-time tests want the cores).
+test: lint
+	$(MAKE) --no-print-directory -j2 venv edge-bin
+	$(MAKE) --no-print-directory test-rust test-python
 
 demo: venv edge-bin
 	$(CARGO_TARGET_DIR)/debug/exo-fleet demo --out out/demo
