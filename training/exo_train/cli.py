@@ -41,7 +41,7 @@ def _run_config(a, mode: str):
         train_subjects=a.train_subjects, val_subjects=a.val_subjects, test_subjects=a.test_subjects,
         seed=a.seed, epochs=a.epochs, max_seconds=a.max_seconds, threads=a.threads, progress=not a.quiet,
         **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,
-            "terrain_detach": a.terrain_detach, "augment": a.augment,
+            "terrain_detach": a.terrain_detach, "augment": a.augment, "time_warp": a.time_warp,
             "pretrain": a.pretrain} if mode == "fit" else
            {"mask_ratio": a.mask_ratio, "decoder": not a.no_decoder, "recon_target": a.target,
             "masking": a.masking}),
@@ -79,6 +79,9 @@ def main(argv=None) -> int:
     f.add_argument("--augment", type=float, default=0.0, metavar="A",
                    help="random per-window channel gain 1 + A·N(0,1) and offset A·σ·N(0,1) (wearer-to-wearer "
                         "sensor differences); default 0 (off)")
+    f.add_argument("--time-warp", type=float, default=0.0, metavar="A",
+                   help="random per-window time scaling by U(1-A, 1+A), the target phase rate scaled with it "
+                        "(cadence differences); default 0 (off)")
 
     pr = sub.add_parser("pretrain", help="channel-wise masked reconstruction pre-training")
     _common(pr, "pretrain")

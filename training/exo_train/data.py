@@ -153,12 +153,14 @@ class Windows:
     subjects: list[str]
     ends: np.ndarray
     window: int
+    # Global index of the first sample of each sample's session (a window never reaches before it).
+    start: np.ndarray | None = None
 
 
 def windows(ds: Dataset, window: int, stride: int = 1, labelled_only: bool = True,
             walking_only: bool = False) -> Windows:
     """Windows of `window` samples ending at every `stride`-th sample of every session."""
-    xs, gs, ts, trs, ws, sis, ends = [], [], [], [], [], [], []
+    xs, gs, ts, trs, ws, sis, ends, starts = [], [], [], [], [], [], [], []
     subjects = ds.subjects
     off = 0
     for s in ds.sessions:
@@ -169,6 +171,7 @@ def windows(ds: Dataset, window: int, stride: int = 1, labelled_only: bool = Tru
         trs.append(s.transition)
         ws.append(s.walking)
         sis.append(np.full(n, subjects.index(s.subject), dtype=np.int16))
+        starts.append(np.full(n, off, dtype=np.int64))
         if n >= window:
             e = np.arange(window - 1, n, stride)
             ok = np.isfinite(s.x[:, e]).all(axis=0)
@@ -180,7 +183,7 @@ def windows(ds: Dataset, window: int, stride: int = 1, labelled_only: bool = Tru
         off += n
     cat = np.concatenate
     return Windows(cat(xs, axis=1), cat(gs, axis=1), cat(ts), cat(trs), cat(ws), cat(sis), subjects,
-                   cat(ends) if ends else np.zeros(0, dtype=np.int64), window)
+                   cat(ends) if ends else np.zeros(0, dtype=np.int64), window, cat(starts))
 
 
 def norm_stats(ds: Dataset) -> tuple[np.ndarray, np.ndarray]:

@@ -90,6 +90,9 @@ class RunConfig:
     # random offset a·σ_c·N(0, 1) (σ_c the channel's training std): sensor placement and
     # calibration differ between wearers. 0 disables it.
     augment: float = 0.0
+    # Supervised training only: random time scaling of each window by s ~ U(1 − a, 1 + a), the
+    # target rate scaled with it (`batches`). 0 disables it.
+    time_warp: float = 0.0
 
     def budget_(self) -> Budget:
         if self.budget not in BUDGETS:
@@ -139,19 +142,45 @@ class Schedule:
         self.__dict__.update(s)
 
 
-def batches(w: D.Windows, ends: np.ndarray, batch: int, with_g_window: bool = False):
-    """Yields (x [B, C, L], g_end [B, 3], terrain [B], g_win [B, 3, L] or None)."""
+def batches(w: D.Windows, ends: np.ndarray, batch: int, with_g_window: bool = False,
+            warp: tuple[float, torch.Generator] | None = None):
+    """Yields (x [B, C, L], g_end [B, 3], terrain [B], g_win [B, 3, L] or None).
+
+    `warp = (a, generator)`: each window is resampled in time by a factor s ~ U(1 − a, 1 + a)
+    (s recorded samples per window sample, linear interpolation, never before the window's
+    session start), so the walking in it is s times faster: the phase at the window's end is
+    unchanged and the target rate is s·φ' (cadence differs between wearers and strides)."""
     L = w.window
     off = np.arange(-L + 1, 1)
     x_all = torch.from_numpy(w.x)
     g_all = torch.from_numpy(w.g)
     t_all = torch.from_numpy(w.terrain.astype(np.int64))
+    off_t = torch.from_numpy(off.astype(np.float64))
+    start_all = torch.from_numpy(w.start) if warp is not None and w.start is not None else None
     for i in range(0, len(ends), batch):
         e = torch.from_numpy(ends[i:i + batch].astype(np.int64))
-        idx = e[:, None] + torch.from_numpy(off)[None, :]  # [B, L]
-        x = x_all[:, idx].permute(1, 0, 2).contiguous()  # [B, C, L]
-        gw = g_all[:, idx].permute(1, 0, 2).contiguous() if with_g_window else None
-        yield x, g_all[:, e].T.contiguous(), t_all[e], gw
+        g_end = g_all[:, e].T.contiguous()
+        if warp is not None:
+            a, gen = warp
+            s = 1.0 + a * (2.0 * torch.rand(len(e), generator=gen, dtype=torch.float64) - 1.0)
+            if start_all is not None:
+                # Longest stretch that stays inside the session.
+                room = (e - start_all[e]).to(torch.float64) / max(L - 1, 1)
+                s = torch.minimum(s, torch.clamp(room, min=0.0))
+            pos = e[:, None].to(torch.float64) + s[:, None] * off_t[None, :]  # [B, L]
+            lo = torch.floor(pos)
+            frac = (pos - lo).to(x_all.dtype)
+            lo = lo.to(torch.int64)
+            hi = torch.minimum(lo + 1, e[:, None])
+            x = (x_all[:, lo] * (1 - frac) + x_all[:, hi] * frac).permute(1, 0, 2).contiguous()
+            g_end = g_end.clone()
+            g_end[:, 2] *= s.to(g_end.dtype)
+            gw = None
+        else:
+            idx = e[:, None] + torch.from_numpy(off)[None, :]  # [B, L]
+            x = x_all[:, idx].permute(1, 0, 2).contiguous()  # [B, C, L]
+            gw = g_all[:, idx].permute(1, 0, 2).contiguous() if with_g_window else None
+        yield x, g_end, t_all[e], gw
 
 
 def draw(ends: np.ndarray, k: int | None, rng: np.random.Generator) -> np.ndarray:
@@ -358,7 +387,9 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         bar = tqdm(total=len(ends), desc=f"{cfg.mode} epoch {epoch + 1}/{n_epochs}", unit="win",
                    disable=not cfg.progress, leave=False)
         aug_gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
-        for x, g, terr, gw in batches(wt, ends, b.batch, with_g_window=pre):
+        warp = (cfg.time_warp, torch.Generator().manual_seed(cfg.seed * 1000 + epoch + 7)) \
+            if cfg.time_warp > 0 and not pre else None
+        for x, g, terr, gw in batches(wt, ends, b.batch, with_g_window=pre, warp=warp):
             if cfg.augment > 0 and not pre:
                 shape = (x.shape[0], x.shape[1], 1)
                 gain = 1.0 + cfg.augment * torch.randn(shape, generator=aug_gen)

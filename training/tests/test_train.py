@@ -144,3 +144,41 @@ def test_augmentation_changes_training_but_not_the_data(sim_hipexo, tmp_path):
     b = run(RunConfig(out=str(tmp_path / "b"), augment=0.1, **common))
     assert a["val"]["phase_rmse_pct"] != b["val"]["phase_rmse_pct"]
     assert a["train_windows"] == b["train_windows"]
+
+
+def _ramp_windows(n_per_session=(40, 60), window=10):
+    """Two sessions whose channel 0 is the sample's time within its session."""
+    xs, starts, ends, off = [], [], [], 0
+    for n in n_per_session:
+        xs.append(np.arange(n, dtype=np.float32))
+        starts.append(np.full(n, off, dtype=np.int64))
+        ends.append(np.arange(window - 1, n) + off)
+        off += n
+    x = np.concatenate(xs)[None, :].repeat(2, axis=0)
+    n = x.shape[1]
+    g = np.stack([np.ones(n), np.zeros(n), np.full(n, 0.9)]).astype(np.float32)
+    z = np.zeros(n, dtype=bool)
+    return D.Windows(x, g, np.zeros(n, np.int8), z, ~z, np.zeros(n, np.int16), ["S"], np.concatenate(ends),
+                     window, np.concatenate(starts))
+
+
+def test_time_warp_resamples_windows_inside_their_session_and_scales_the_rate():
+    from exo_train.train import batches
+
+    w = _ramp_windows()
+    plain = list(batches(w, w.ends, 16))
+    same = list(batches(w, w.ends, 16, warp=(0.0, torch.Generator().manual_seed(0))))
+    for (xa, ga, _, _), (xb, gb, _, _) in zip(plain, same):
+        assert torch.equal(xa, xb) and torch.equal(ga, gb)
+    warped = list(batches(w, w.ends, 1000, warp=(0.3, torch.Generator().manual_seed(1))))
+    x, g, _, _ = warped[0]
+    ramp = x[:, 0, :].double()  # time within the session at each window sample
+    steps = ramp[:, 1:] - ramp[:, :-1]  # = s, constant along each window
+    s = steps[:, 0]
+    assert torch.allclose(steps, s[:, None].expand_as(steps), atol=1e-4)
+    assert float(s.min()) >= 0.7 - 1e-6 and float(s.max()) <= 1.3 + 1e-6 and float(s.std()) > 0.05
+    assert torch.all(ramp[:, 0] >= -1e-5)  # never before the session's first sample
+    end_t = torch.from_numpy((w.ends - w.start[w.ends]).astype(np.float64))
+    assert torch.allclose(ramp[:, -1], end_t)  # the window still ends at its sample
+    assert torch.allclose(g[:, 2].double(), 0.9 * s, atol=1e-5)  # rate in window samples
+    assert torch.equal(g[:, :2], torch.from_numpy(w.g[:2, w.ends].T.copy()))  # phase unchanged
