@@ -113,23 +113,34 @@ def cost_lines(cost: dict, methods: list[str], window: int) -> list[str]:
             "|---|---|---|---|---|---|"] + rows
 
 
-def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, reference: str = "tbe-oracle") -> list[str]:
+def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, reference: str = "tbe-oracle",
+              results: dict | None = None) -> list[str]:
     """The acceptance bar of the real data: the proposed method against the oracle time-based
-    estimator, every learned baseline and an absolute phase-RMSE figure."""
+    estimator, every learned baseline and an absolute phase-RMSE figure. With the per-subject
+    `results`, each method is compared on the test subjects both have (a method still running
+    may have fewer)."""
     from .benchmark import LABELS, METHODS
 
     a = agg.get(proposed, {}).get(ws)
     if not a:
         return []
     mine = a["phase_rmse_pct"][0]
-    out = ["", "### The bar", "", "| against | its phase RMSE % | proposed | met |", "|---|---|---|---|"]
+    out = ["", "### The bar", "", "| against | its phase RMSE % | proposed, same subjects | subjects | met |",
+           "|---|---|---|---|---|"]
     others = [m for m in agg if m != proposed and ws in agg[m]
               and (m == reference or METHODS.get(m, ("",))[0] == "learned")]
+    w = int(ws)
     for m in others:
-        theirs = agg[m][ws]["phase_rmse_pct"][0]
-        out.append(f"| {LABELS.get(m, m)} | {theirs:.2f} | {mine:.2f} | {'yes' if mine < theirs else 'no'} |")
+        theirs, ours, n = agg[m][ws]["phase_rmse_pct"][0], mine, agg[m][ws]["phase_rmse_pct"][2]
+        if results is not None and w in results.get(m, {}) and w in results.get(proposed, {}):
+            common = sorted(set(results[m][w]) & set(results[proposed][w]))
+            if common:
+                theirs = mean_std([results[m][w][s_]["phase_rmse_pct"] for s_ in common])[0]
+                ours = mean_std([results[proposed][w][s_]["phase_rmse_pct"] for s_ in common])[0]
+                n = len(common)
+        out.append(f"| {LABELS.get(m, m)} | {theirs:.2f} | {ours:.2f} | {n} | {'yes' if ours < theirs else 'no'} |")
     if bar_pct is not None:
-        out.append(f"| absolute bar | {bar_pct:.2f} | {mine:.2f} | "
+        out.append(f"| absolute bar | {bar_pct:.2f} | {mine:.2f} | {a['phase_rmse_pct'][2]} | "
                    f"{'yes' if mine <= bar_pct else f'no (short by {mine - bar_pct:.2f} points)'} |")
     sd = a.get("SD_phase_rmse_pct")
     if sd:
@@ -185,6 +196,52 @@ def _plots(out: Path, results: dict, methods: list[str], windows: list[int], pro
         plt.close(fig)
         files.append("fig8_heatmap.png")
     return files
+
+
+def error_shares(by_subject: dict) -> dict:
+    """Where a method's squared phase error is, from its per-subject results: per terrain the
+    share of the squared error and of the walking samples, pooled over the subjects, and the
+    per-subject phase RMSE over walking without stair descent (mean, std, n)."""
+    tot_e = tot_n = 0.0
+    per = {t: [0.0, 0.0] for t in WALK_TERRAINS}
+    no_sd = []
+    for r in by_subject.values():
+        n, rm = r.get("samples", 0), r.get("phase_rmse_pct", float("nan"))
+        if not n or not np.isfinite(rm):
+            continue
+        e = n * rm * rm
+        tot_e += e
+        tot_n += n
+        for t in WALK_TERRAINS:
+            nt, rt = r.get(f"{t}_samples", 0), r.get(f"{t}_phase_rmse_pct", float("nan"))
+            if nt and np.isfinite(rt):
+                per[t][0] += nt * rt * rt
+                per[t][1] += nt
+        n_sd, r_sd = r.get("SD_samples", 0), r.get("SD_phase_rmse_pct", float("nan"))
+        if n_sd and np.isfinite(r_sd) and n > n_sd:
+            no_sd.append(float(np.sqrt(max(e - n_sd * r_sd * r_sd, 0.0) / (n - n_sd))))
+        elif not n_sd:
+            no_sd.append(float(rm))
+    out = {t: {"error_share": v[0] / tot_e if tot_e else float("nan"),
+               "sample_share": v[1] / tot_n if tot_n else float("nan")} for t, v in per.items()}
+    out["without_SD_phase_rmse_pct"] = mean_std(no_sd)
+    return out
+
+
+def error_share_lines(agg_methods: list[str], results: dict, w: int, labels: dict) -> list[str]:
+    rows = [(m, error_shares(results[m][w])) for m in agg_methods if w in results.get(m, {})]
+    if not rows:
+        return []
+    lines = ["", "### Where the error is", "",
+             "Share of each method's squared phase error per terrain, pooled over its test subjects (the "
+             "terrain's share of the walking samples in brackets), and its phase RMSE over walking without "
+             "stair descent (mean ± std over subjects).", "",
+             "| method | " + " | ".join(WALK_TERRAINS) + " | RMSE % without SD |",
+             "|---|" + "---|" * (len(WALK_TERRAINS) + 1)]
+    for m, sh in rows:
+        cells = [f"{100 * sh[t]['error_share']:.0f} % ({100 * sh[t]['sample_share']:.0f} %)" for t in WALK_TERRAINS]
+        lines.append(f"| {labels.get(m, m)} | " + " | ".join(cells) + f" | {_fmt(sh['without_SD_phase_rmse_pct'])} |")
+    return lines
 
 
 def proposed_window(results: dict, windows: list[int], proposed: str) -> int:
@@ -285,6 +342,7 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
             if a:
                 lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(_fmt(a[f"{t}_phase_rmse_pct"]) for t in WALK_TERRAINS)
                              + " |")
+        lines += error_share_lines([m for m in methods if agg.get(m, {}).get(ws)], results, w, LABELS)
         emb = [m for m in ("tctst", "tctst-rnn", "tctst-mlp", "tctst-patch") if agg.get(m, {}).get(ws)]
         if len(emb) > 1:
             lines += ["", "### Embeddings inside TCTST (Table I)", "", "| embedding | phase RMSE % | rate MAE |",
@@ -292,7 +350,7 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
             for m in emb:
                 a = agg[m][ws]
                 lines.append(f"| {LABELS[m]} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['rate_mae_pct'], 3)} |")
-        lines += bar_lines(agg, ws, proposed, bar_pct)
+        lines += bar_lines(agg, ws, proposed, bar_pct, results=results)
         lines += cost_lines(cost, methods, w)
         tt = sm["t_tests"].get(ws, {})
         if tt:

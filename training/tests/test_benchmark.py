@@ -25,6 +25,34 @@ def test_paired_t_and_marks_on_hand_made_numbers():
     assert np.isnan(paired_t([1.0], [2.0])[1])
 
 
+def test_error_shares_on_hand_made_numbers():
+    from exo_train.bench_report import error_shares
+
+    # A: 80 LW samples at 2 %, 20 SD at 8 %: squared error 320 + 1280 = 1600 over 100 samples (4 %).
+    # B: 100 LW samples at 3 %: 900.
+    by = {"A": {"samples": 100, "phase_rmse_pct": 4.0, "LW_samples": 80, "LW_phase_rmse_pct": 2.0,
+                "SD_samples": 20, "SD_phase_rmse_pct": 8.0},
+          "B": {"samples": 100, "phase_rmse_pct": 3.0, "LW_samples": 100, "LW_phase_rmse_pct": 3.0}}
+    sh = error_shares(by)
+    assert sh["LW"]["error_share"] == pytest.approx((320 + 900) / 2500)
+    assert sh["SD"]["error_share"] == pytest.approx(1280 / 2500)
+    assert sh["SD"]["sample_share"] == pytest.approx(0.1) and sh["LW"]["sample_share"] == pytest.approx(0.9)
+    assert sh["SA"]["error_share"] == 0.0
+    m, sd, n = sh["without_SD_phase_rmse_pct"]  # A: sqrt(320 / 80) = 2, B: 3
+    assert (m, n) == (pytest.approx(2.5), 2) and sd == pytest.approx(np.std([2.0, 3.0], ddof=1))
+
+
+def test_the_bar_compares_a_method_on_the_subjects_both_have():
+    from exo_train.bench_report import bar_lines, summary
+
+    res = {"tctst-pre": {100: {"A": {"phase_rmse_pct": 4.0, "rate_mae_pct": 0.1}, "B": {"phase_rmse_pct": 6.0, "rate_mae_pct": 0.1}}},
+           "tcn": {100: {"A": {"phase_rmse_pct": 4.5, "rate_mae_pct": 0.1}}}}  # TCN has only A so far
+    lines = bar_lines(summary(res)["aggregate"], "100", "tctst-pre", 4.5, results=res)
+    row = next(line for line in lines if line.startswith("| TCN |"))
+    assert row == "| TCN | 4.50 | 4.00 | 1 | yes |"  # 4.0 on A, not the 5.0 over A and B
+    assert next(line for line in lines if "absolute bar" in line) == "| absolute bar | 4.50 | 5.00 | 2 | no (short by 0.50 points) |"
+
+
 def test_summary_aggregates_over_subjects_and_tests_against_the_proposed():
     res = {
         "tctst-pre": {100: {"A": {"phase_rmse_pct": 2.0, "rate_mae_pct": 0.1},
