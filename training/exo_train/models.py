@@ -183,6 +183,15 @@ class TCTSTBackbone(nn.Module):
         return self.embed(z.reshape(b * c, l)).reshape(b, c, -1) + self.pos
 
     def forward(self, x, g=None):  # -> [B, C', E]
+        if g is None and self.cfg.phase_channels:
+            # Outside pre-training the G tokens are zeros: their embedding is the same for
+            # every window, so it is computed once per batch, not once per window (the same
+            # values and gradients; about a tenth of a training step of the `edge` preset).
+            z = self.norm(x)
+            b, c, length = z.shape
+            e = self.embed(z.reshape(b * c, length)).reshape(b, c, -1)
+            e0 = self.embed(self.g_zeros[0]).reshape(1, N_PHASE_STATE, -1).expand(b, -1, -1)
+            return self.encoder(torch.cat([e, e0], dim=1) + self.pos)
         return self.encoder(self.embed_tokens(self.tokens_input(x, g)))
 
 

@@ -159,3 +159,29 @@ def test_detached_terrain_head_leaves_the_phase_path_unchanged():
         return out[0] if head else out
 
     assert torch.equal(train(False), train(True))
+
+
+@pytest.mark.parametrize("emb", sorted(EMBEDDINGS))
+def test_the_g_tokens_embedded_once_per_batch_give_the_per_window_values_and_gradients(emb):
+    torch.manual_seed(0)
+    # float64: the two orders of summation then agree far below float32 rounding.
+    m = build(preset("tiny", n_channels=4, window=40, embedding=emb, dropout=0.0)).double()
+    bb = m.backbone
+    x = torch.randn(6, 4, 40, dtype=torch.float64)
+
+    def per_window(x):  # every window's G tokens (zeros) through the embedding
+        return bb.encoder(bb.embed_tokens(bb.tokens_input(x)))
+
+    m.eval()
+    with torch.no_grad():
+        assert torch.allclose(bb(x), per_window(x), rtol=0, atol=1e-10)
+    m.train()
+    grads = []
+    for f in (bb, per_window):
+        m.zero_grad()
+        f(x).square().sum().backward()
+        grads.append({n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys()
+    for n in grads[0]:
+        scale = float(grads[1][n].abs().max()) + 1e-30
+        assert float((grads[0][n] - grads[1][n]).abs().max()) <= 1e-8 * scale, n
