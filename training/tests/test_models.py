@@ -185,3 +185,23 @@ def test_the_g_tokens_embedded_once_per_batch_give_the_per_window_values_and_gra
     for n in grads[0]:
         scale = float(grads[1][n].abs().max()) + 1e-30
         assert float((grads[0][n] - grads[1][n]).abs().max()) <= 1e-8 * scale, n
+
+
+@pytest.mark.parametrize("window", [50, 100, 150])
+def test_the_tcn_embeddings_training_form_gives_the_sequential_values_and_gradients(window):
+    from exo_train.models import ChannelTCN
+
+    torch.manual_seed(0)
+    e = ChannelTCN(window, 16).double()
+    x = torch.randn(7, window, dtype=torch.float64)
+    grads = []
+    for training in (True, False):
+        e.train(training)
+        e.zero_grad()
+        y = e(x)
+        y.square().sum().backward()
+        grads.append((y.detach(), {n: p.grad.clone() for n, p in e.named_parameters()}))
+    (y_fast, g_fast), (y_seq, g_seq) = grads
+    assert torch.allclose(y_fast, y_seq, rtol=0, atol=1e-12)
+    for n in g_seq:
+        assert torch.allclose(g_fast[n], g_seq[n], rtol=1e-10, atol=1e-12), n
