@@ -101,7 +101,9 @@ def test_the_folded_tctst_keeps_the_outputs_and_embeds_only_the_sensor_channels(
         with torch.no_grad():
             ref, new = model(x), folded(x)
         hook.remove()
-        assert calls == [4 * 13, 4 * 10]  # the original embeds C' = 13 tokens, the folded C = 10
+        # The model embeds the C = 10 sensor tokens of every window and the 3 G tokens once per
+        # batch; the folded module only the sensor tokens (the G tokens' embedding is a constant).
+        assert calls == [4 * 10, 3, 4 * 10]
         for a, b in zip(ref if terrain else (ref,), new if terrain else (new,)):
             torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
     # Nothing to fold without the G channels: the model itself is traced.
