@@ -86,6 +86,11 @@ enum Cmd {
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
+        /// Also time every node of the optimised graph (tract's per-node evaluation, median of
+        /// 200 inferences) and print the N slowest nodes and the time per op kind (in the JSON:
+        /// `profile`).
+        #[arg(long, value_name = "N")]
+        profile: Option<usize>,
     },
     /// Run the agent: the 100 Hz loop, Zenoh streaming, the outbox and updates.
     Run {
@@ -486,7 +491,8 @@ fn main() -> Result<()> {
             iters,
             warmup,
             json,
-        } => cli::bench::run(&model, iters, warmup, json),
+            profile,
+        } => cli::bench::run(&model, iters, warmup, json, profile),
         Cmd::Run {
             config,
             device,

@@ -61,6 +61,17 @@ pub struct ModelOutput {
     pub terrain: Option<(Terrain, f32)>,
 }
 
+/// One node's share of an inference ([`PhaseModel::profile`]).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct NodeTime {
+    /// The node's name in the optimised graph (ONNX node name plus tract's suffixes).
+    pub name: String,
+    /// tract's op (e.g. `OptMatMul`, `Im2col`).
+    pub op: String,
+    /// Median time of one evaluation, µs.
+    pub micros: f64,
+}
+
 /// A loaded model with its reusable state and input buffer.
 pub struct PhaseModel {
     state: TypedSimpleState,
@@ -201,6 +212,44 @@ impl PhaseModel {
             signature: None,
         };
         PhaseModel::load(&manifest, onnx)
+    }
+
+    /// Times every node of the optimised graph over `runs` inferences on the current input
+    /// (tract's per-node evaluation with a timer around each op): for each node, its name, op
+    /// and the median time of one evaluation, slowest first. For finding where a tick goes;
+    /// not for the loop (it allocates).
+    pub fn profile(&mut self, runs: usize) -> Result<Vec<NodeTime>, ModelError> {
+        let n = self.state.model().nodes().len();
+        let mut times: Vec<Vec<f64>> = vec![Vec::with_capacity(runs); n];
+        for _ in 0..runs.max(1) {
+            self.state
+                .run_plan_with_eval(
+                    tvec![TValue::from_const(self.input.clone())],
+                    |ctx, st, node, input| {
+                        let t0 = std::time::Instant::now();
+                        let r = tract_onnx::tract_core::plan::eval(ctx, st, node, input);
+                        times[node.id].push(t0.elapsed().as_secs_f64() * 1e6);
+                        r
+                    },
+                )
+                .map_err(tract_err)?;
+        }
+        let model = self.state.model();
+        let mut out: Vec<NodeTime> = times
+            .into_iter()
+            .enumerate()
+            .filter(|(_, t)| !t.is_empty())
+            .map(|(id, mut t)| {
+                let node = model.node(id);
+                NodeTime {
+                    name: node.name.clone(),
+                    op: node.op().name().to_string(),
+                    micros: crate::metrics::percentile(&mut t, 50.0),
+                }
+            })
+            .collect();
+        out.sort_by(|a, b| b.micros.total_cmp(&a.micros));
+        Ok(out)
     }
 
     /// The manifest the model was loaded with.

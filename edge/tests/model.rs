@@ -136,3 +136,70 @@ fn garbage_with_a_matching_digest_is_a_typed_error() {
         Err(ModelError::Tract(_))
     ));
 }
+
+#[test]
+fn the_profile_times_every_node_and_leaves_the_model_usable() {
+    let (man, onnx) = load();
+    let mut m = PhaseModel::load(&man, &onnx).unwrap();
+    let nodes = m.profile(5).unwrap();
+    assert!(nodes.len() > 10, "{} nodes", nodes.len());
+    assert!(nodes
+        .iter()
+        .all(|n| n.micros.is_finite() && n.micros >= 0.0 && !n.op.is_empty()));
+    assert!(
+        nodes.windows(2).all(|w| w[0].micros >= w[1].micros),
+        "slowest first"
+    );
+    assert!(nodes.iter().map(|n| n.micros).sum::<f64>() > 0.0);
+    // The embedding's convolutions are in the graph (as matrix products).
+    assert!(
+        nodes.iter().any(|n| n.op.contains("MatMul")),
+        "{:?}",
+        nodes.iter().map(|n| &n.op).collect::<Vec<_>>()
+    );
+    // The state still runs ordinary inferences after profiling, with the same output.
+    let mut w = RingWindow::new(man.inputs[0].shape[1], man.window);
+    let x = vec![0.1f32; man.inputs[0].shape[1]];
+    for _ in 0..man.window {
+        w.push(&x);
+    }
+    let a = m.infer(&w).unwrap();
+    m.profile(2).unwrap();
+    let b = m.infer(&w).unwrap();
+    assert_eq!(a.phase, b.phase);
+}
+
+#[test]
+fn bench_prints_the_tick_percentiles_and_the_profile_as_json() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_exo-edge"))
+        .args([
+            "bench",
+            "--iters",
+            "50",
+            "--warmup",
+            "5",
+            "--json",
+            "--profile",
+            "5",
+            "--model",
+        ])
+        .arg(fixture())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for k in ["p50_us", "p99_us", "max_us"] {
+        assert!(j[k].as_f64().unwrap() > 0.0, "{k}");
+    }
+    assert!(j["engine"].as_str().unwrap().starts_with("tract"));
+    let p = &j["profile"];
+    assert_eq!(p["slowest"].as_array().unwrap().len(), 5);
+    assert!(p["sum_us"].as_f64().unwrap() > 0.0);
+    let by_op = p["by_op"].as_array().unwrap();
+    let nodes: u64 = by_op.iter().map(|o| o["nodes"].as_u64().unwrap()).sum();
+    assert_eq!(nodes, p["nodes_total"].as_u64().unwrap());
+}

@@ -8,14 +8,25 @@ use exo_schemas::{Channel, SensorLayout};
 use std::path::Path;
 use std::time::Instant;
 
-/// Runs the benchmark and prints the result.
-pub fn run(path: &Path, iters: usize, warmup: usize, json: bool) -> Result<()> {
-    let model = if path.is_dir() {
-        super::demo::load_model_dir(path)?
+fn load(path: &Path) -> Result<PhaseModel> {
+    if path.is_dir() {
+        super::demo::load_model_dir(path)
     } else {
         let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-        PhaseModel::load_bare(&bytes).with_context(|| format!("loading {}", path.display()))?
-    };
+        PhaseModel::load_bare(&bytes).with_context(|| format!("loading {}", path.display()))
+    }
+}
+
+/// Runs the benchmark and prints the result; with `profile = Some(n)`, also tract's per-node
+/// times (the `n` slowest nodes and the sum per op kind).
+pub fn run(
+    path: &Path,
+    iters: usize,
+    warmup: usize,
+    json: bool,
+    profile: Option<usize>,
+) -> Result<()> {
+    let model = load(path)?;
     let (c, l) = (model.channels(), model.window());
     let known = exo_schemas::layout(&model.manifest().layout).ok();
     // Without a known layout, a synthetic one of C generic channels (no unit checks).
@@ -69,7 +80,7 @@ pub fn run(path: &Path, iters: usize, warmup: usize, json: bool) -> Result<()> {
     let p99 = percentile(&mut sorted, 99.0);
     let max = times.iter().cloned().fold(0.0, f64::max);
     let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
-    let out = serde_json::json!({
+    let mut out = serde_json::json!({
         "model": path.display().to_string(),
         "model_id": id,
         "input": [1, c, l],
@@ -81,6 +92,37 @@ pub fn run(path: &Path, iters: usize, warmup: usize, json: bool) -> Result<()> {
         "engine": format!("tract-onnx {}", TRACT_VERSION),
         "threads": 1,
     });
+    let nodes = match profile {
+        Some(_) => {
+            let mut m = load(path)?;
+            Some(m.profile(200).context("profiling the model")?)
+        }
+        None => None,
+    };
+    // Sum per op kind, slowest first.
+    let by_op = nodes.as_ref().map(|nodes| {
+        let mut by: Vec<(String, f64, usize)> = Vec::new();
+        for n in nodes {
+            match by.iter_mut().find(|(op, _, _)| *op == n.op) {
+                Some(e) => {
+                    e.1 += n.micros;
+                    e.2 += 1;
+                }
+                None => by.push((n.op.clone(), n.micros, 1)),
+            }
+        }
+        by.sort_by(|a, b| b.1.total_cmp(&a.1));
+        by
+    });
+    if let (Some(nodes), Some(by_op), Some(top)) = (&nodes, &by_op, profile) {
+        out["profile"] = serde_json::json!({
+            "runs": 200,
+            "nodes_total": nodes.len(),
+            "sum_us": nodes.iter().map(|n| n.micros).sum::<f64>(),
+            "slowest": nodes.iter().take(top).collect::<Vec<_>>(),
+            "by_op": by_op.iter().map(|(op, us, k)| serde_json::json!({"op": op, "us": us, "nodes": k})).collect::<Vec<_>>(),
+        });
+    }
     if json {
         println!("{out}");
     } else {
@@ -89,6 +131,20 @@ pub fn run(path: &Path, iters: usize, warmup: usize, json: bool) -> Result<()> {
             path.display(),
             TRACT_VERSION
         );
+        if let (Some(nodes), Some(by_op), Some(top)) = (&nodes, &by_op, profile) {
+            let sum: f64 = nodes.iter().map(|n| n.micros).sum();
+            println!(
+                "per node (median of 200 inferences): {} nodes, {sum:.0} µs in all",
+                nodes.len()
+            );
+            for n in nodes.iter().take(top) {
+                println!("  {:8.1} µs  {:<24} {}", n.micros, n.op, n.name);
+            }
+            println!("per op kind:");
+            for (op, us, k) in by_op {
+                println!("  {us:8.1} µs  {op:<24} {k} nodes");
+            }
+        }
     }
     Ok(())
 }
