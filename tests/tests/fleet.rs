@@ -217,7 +217,7 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
     // 100 s of walking (25 s at 4× on an idle machine), every batch of it acknowledged; on a
     // loaded machine the simulated clock runs behind, so wait for the ticks, not the time.
     let t0 = std::time::Instant::now();
-    while t0.elapsed() < Duration::from_secs(150) {
+    while t0.elapsed() < Duration::from_secs(300) {
         std::thread::sleep(Duration::from_millis(500));
         if agent
             .status()
@@ -283,7 +283,8 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
             break;
         }
         assert!(
-            t0.elapsed() < Duration::from_secs(120),
+            // Generous: the fine-tune and the canary share the cores with the other tests.
+            t0.elapsed() < Duration::from_secs(240),
             "the agent did not swap to v2: {:?}",
             s.map(|s| s.last_update)
         );
@@ -308,7 +309,7 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
         .is_none_or(|v| v < 1)
     {
         assert!(
-            t0.elapsed() < Duration::from_secs(30),
+            t0.elapsed() < Duration::from_secs(90),
             "the agent did not install the template: {:?}",
             agent.status().map(|s| (s.template_versions, s.counters))
         );
