@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .models import N_PHASE_STATE, TCTST, TERRAINS
+from .models import TCTST, TERRAINS
 from .train import load_checkpoint, model_from_checkpoint
 
 OPSET = 18
@@ -61,15 +61,12 @@ class FoldedTCTST(nn.Module):
         self.model = model
         bb = model.backbone
         with torch.no_grad():
-            g0 = torch.zeros(N_PHASE_STATE, bb.cfg.window)
-            self.register_buffer("g_emb", bb.embed(g0).reshape(1, N_PHASE_STATE, -1).clone())
+            self.register_buffer("g_emb", bb.zero_g_tokens().clone())
 
     def forward(self, x):  # [B, C, L] -> as TCTST.forward in eval mode
         m, bb = self.model, self.model.backbone
-        z = bb.norm(x)
-        b, c, length = z.shape
-        e = bb.embed(z.reshape(b * c, length)).reshape(b, c, -1)
-        e = torch.cat([e, self.g_emb.expand(b, -1, -1)], dim=1) + bb.pos
+        e = bb.sensor_tokens(x)
+        e = torch.cat([e, self.g_emb.expand(e.shape[0], -1, -1)], dim=1) + bb.pos
         h = bb.encoder(e).mean(dim=1)
         g = m.head(h)
         return g if m.terrain is None else (g, m.terrain(h))

@@ -194,15 +194,22 @@ class TCTSTBackbone(nn.Module):
         b, c, l = z.shape
         return self.embed(z.reshape(b * c, l)).reshape(b, c, -1) + self.pos
 
+    def sensor_tokens(self, x):  # [B, C, L] raw -> [B, C, E]: the sensor channels embedded
+        z = self.norm(x)
+        b, c, length = z.shape
+        return self.embed(z.reshape(b * c, length)).reshape(b, c, -1)
+
+    def zero_g_tokens(self):  # -> [1, 3, E]: the embedding of the G channels when they are zeros
+        return self.embed(self.g_zeros[0]).reshape(1, N_PHASE_STATE, -1)
+
     def forward(self, x, g=None):  # -> [B, C', E]
         if g is None and self.cfg.phase_channels:
             # Outside pre-training the G tokens are zeros: their embedding is the same for
             # every window, so it is computed once per batch, not once per window (the same
-            # values and gradients; about a tenth of a training step of the `edge` preset).
-            z = self.norm(x)
-            b, c, length = z.shape
-            e = self.embed(z.reshape(b * c, length)).reshape(b, c, -1)
-            e0 = self.embed(self.g_zeros[0]).reshape(1, N_PHASE_STATE, -1).expand(b, -1, -1)
+            # values and gradients; with the TCN embedding's training form, a training step of
+            # the `edge` preset takes 0.58x the time it did).
+            e = self.sensor_tokens(x)
+            e0 = self.zero_g_tokens().expand(e.shape[0], -1, -1)
             return self.encoder(torch.cat([e, e0], dim=1) + self.pos)
         return self.encoder(self.embed_tokens(self.tokens_input(x, g)))
 

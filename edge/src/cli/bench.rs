@@ -26,7 +26,12 @@ pub fn run(
     json: bool,
     profile: Option<usize>,
 ) -> Result<()> {
-    let model = load(path)?;
+    let mut model = load(path)?;
+    // The per-node profile first, on the same loaded model (it stays usable for the ticks).
+    let nodes = match profile {
+        Some(_) => Some(model.profile(PROFILE_RUNS).context("profiling the model")?),
+        None => None,
+    };
     let (c, l) = (model.channels(), model.window());
     let known = exo_schemas::layout(&model.manifest().layout).ok();
     // Without a known layout, a synthetic one of C generic channels (no unit checks).
@@ -92,13 +97,6 @@ pub fn run(
         "engine": format!("tract-onnx {}", TRACT_VERSION),
         "threads": 1,
     });
-    let nodes = match profile {
-        Some(_) => {
-            let mut m = load(path)?;
-            Some(m.profile(200).context("profiling the model")?)
-        }
-        None => None,
-    };
     // Sum per op kind, slowest first.
     let by_op = nodes.as_ref().map(|nodes| {
         let mut by: Vec<(String, f64, usize)> = Vec::new();
@@ -116,7 +114,7 @@ pub fn run(
     });
     if let (Some(nodes), Some(by_op), Some(top)) = (&nodes, &by_op, profile) {
         out["profile"] = serde_json::json!({
-            "runs": 200,
+            "runs": PROFILE_RUNS,
             "nodes_total": nodes.len(),
             "sum_us": nodes.iter().map(|n| n.micros).sum::<f64>(),
             "slowest": nodes.iter().take(top).collect::<Vec<_>>(),
@@ -134,7 +132,7 @@ pub fn run(
         if let (Some(nodes), Some(by_op), Some(top)) = (&nodes, &by_op, profile) {
             let sum: f64 = nodes.iter().map(|n| n.micros).sum();
             println!(
-                "per node (median of 200 inferences): {} nodes, {sum:.0} µs in all",
+                "per node (median of {PROFILE_RUNS} inferences): {} nodes, {sum:.0} µs in all",
                 nodes.len()
             );
             for n in nodes.iter().take(top) {
@@ -148,6 +146,9 @@ pub fn run(
     }
     Ok(())
 }
+
+/// Inferences the per-node profile takes each node's median over.
+const PROFILE_RUNS: usize = 200;
 
 /// The tract version this binary links (the workspace pins it).
 pub const TRACT_VERSION: &str = "0.23.10";
