@@ -52,8 +52,10 @@ def ort_times(path: Path, iters: int, warmup: int) -> dict:
             "engine": f"onnxruntime {ort.__version__}", "input": shape}
 
 
-def tract_times(exe: str, model: Path, iters: int, warmup: int) -> dict:
+def tract_times(exe: str, model: Path, iters: int, warmup: int, full_graph: bool = False) -> dict:
     cmd = [exe, "bench", "--model", str(model), "--iters", str(iters), "--warmup", str(warmup), "--json"]
+    if full_graph:
+        cmd.append("--full-graph")
     if shutil.which("taskset"):
         cmd = ["taskset", "-c", "0"] + cmd
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
@@ -68,6 +70,8 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=200)
     p.add_argument("--exo-edge", default="target/debug/exo-edge")
     p.add_argument("--out", type=Path, default=Path("out/bench/edge.json"))
+    p.add_argument("--full-graph-too", action="store_true",
+                   help="also time tract running the whole graph every tick (no streaming embedding)")
     a = p.parse_args(argv)
     if shutil.which("taskset"):
         os.sched_setaffinity(0, {0})
@@ -77,23 +81,34 @@ def main(argv=None) -> int:
     for m in a.models:
         key = str(m)
         r = res.setdefault(key, {"tract": [], "onnxruntime": []})
-        while len(r["tract"]) < a.runs or len(r["onnxruntime"]) < a.runs:
-            # Interleave the engines so that machine noise hits both alike.
+        if a.full_graph_too:
+            r.setdefault("tract_full", [])
+        full_n = lambda: len(r["tract_full"]) if a.full_graph_too else a.runs
+        while len(r["tract"]) < a.runs or len(r["onnxruntime"]) < a.runs or full_n() < a.runs:
+            # Interleave the engines so that machine noise hits all alike.
             if len(r["tract"]) < a.runs:
                 r["tract"].append(tract_times(a.exo_edge, m, a.iters, a.warmup))
+            if full_n() < a.runs:
+                r["tract_full"].append(tract_times(a.exo_edge, m, a.iters, a.warmup, full_graph=True))
             if len(r["onnxruntime"]) < a.runs:
                 r["onnxruntime"].append(ort_times(onnx_path(m), a.iters, a.warmup))
             a.out.write_text(json.dumps(res, indent=2) + "\n")
             print(f"{m}: run {len(r['tract'])}/{a.runs}", file=sys.stderr)
         med = lambda eng, k: statistics.median(x[k] for x in r[eng][: a.runs])
         ratios = [t["p50_us"] / o["p50_us"] for t, o in zip(r["tract"][: a.runs], r["onnxruntime"][: a.runs])]
+        full = ""
+        if a.full_graph_too:
+            full = f"{med('tract_full', 'p50_us'):.0f} / {med('tract_full', 'p99_us'):.0f}"
         rows.append((m, r["tract"][0].get("input"), med("tract", "p50_us"), med("tract", "p99_us"),
                      med("tract", "max_us"), med("onnxruntime", "p50_us"), med("onnxruntime", "p99_us"),
-                     statistics.median(ratios), r["tract"][0].get("engine"), r["onnxruntime"][0]["engine"]))
-    print("| model | input | tract tick p50 / p99 / max µs | onnxruntime inference p50 / p99 µs | tract ÷ ort (median of per-run p50 ratios) |")
-    print("|---|---|---|---|---|")
-    for m, inp, tp50, tp99, tmax, op50, op99, ratio, te, oe in rows:
-        print(f"| {m} | {inp} | {tp50:.0f} / {tp99:.0f} / {tmax:.0f} | {op50:.0f} / {op99:.0f} | {ratio:.2f} |")
+                     statistics.median(ratios), r["tract"][0].get("engine"), r["onnxruntime"][0]["engine"],
+                     r["tract"][0].get("streaming_embedding"), full))
+    print("| model | input | streaming embedding | tract tick p50 / p99 / max µs | tract full graph p50 / p99 µs "
+          "| onnxruntime inference p50 / p99 µs | tract ÷ ort (median of per-run p50 ratios) |")
+    print("|---|---|---|---|---|---|---|")
+    for m, inp, tp50, tp99, tmax, op50, op99, ratio, te, oe, st, full in rows:
+        print(f"| {m} | {inp} | {'yes' if st else 'no'} | {tp50:.0f} / {tp99:.0f} / {tmax:.0f} | {full or '–'} "
+              f"| {op50:.0f} / {op99:.0f} | {ratio:.2f} |")
     print(f"\n{rows[0][8]}, {rows[0][9]}; {a.runs} runs × {a.iters} iterations, one core.")
     return 0
 

@@ -308,6 +308,9 @@ impl LoopCore {
             self.since_fault = self.since_fault.saturating_add(1);
         }
         self.window.push(x);
+        if let Some(m) = self.model.as_mut() {
+            m.observe(&self.window); // the streaming embedding's new columns
+        }
         // The fallback always runs, so that it is ready the moment the model is not.
         let angle = x[self.joints.channels[0]] as f64;
         let peak = self.tbe.push(t, angle);

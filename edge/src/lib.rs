@@ -12,6 +12,8 @@
 //!   paper's gait-event rule.
 //! * [`template`]: trajectory templates θ(φ) from labelled strides.
 //! * [`model`]: the ONNX phase model run by tract on one reusable state.
+//! * `stream` (internal): the TCTST embedding's convolutions one new column per sample, with
+//!   the rest of the graph in tract.
 //! * [`metrics`]: phase RMSE with circular error, event matching, percentiles.
 
 #![warn(missing_docs)]
@@ -23,6 +25,7 @@ pub mod metrics;
 pub mod model;
 pub mod source;
 pub mod spool;
+mod stream;
 pub mod tbe;
 pub mod template;
 pub mod update;

@@ -91,6 +91,10 @@ enum Cmd {
         /// `profile`).
         #[arg(long, value_name = "N")]
         profile: Option<usize>,
+        /// Run the whole graph in tract every tick, without the streaming embedding (for
+        /// comparison; the agent streams whenever the model allows it).
+        #[arg(long)]
+        full_graph: bool,
     },
     /// Run the agent: the 100 Hz loop, Zenoh streaming, the outbox and updates.
     Run {
@@ -492,7 +496,8 @@ fn main() -> Result<()> {
             warmup,
             json,
             profile,
-        } => cli::bench::run(&model, iters, warmup, json, profile),
+            full_graph,
+        } => cli::bench::run(&model, iters, warmup, json, profile, full_graph),
         Cmd::Run {
             config,
             device,

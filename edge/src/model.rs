@@ -5,6 +5,11 @@
 //! samples in layout order, oldest first; output `g` `[1, 3]` = (cos 2πφ, sin 2πφ, φ' in % of
 //! the cycle per sample); optional output `terrain` `[1, 6]` of probabilities in
 //! [`Terrain::ALL`] order.
+//!
+//! When the graph starts with the TCTST channel embedding (recognised by [`crate::stream`]),
+//! the embedding's convolutions are computed one new column per sample outside tract and only
+//! the graph after them runs in tract; the result is checked against the full graph on
+//! synthetic windows at load, and the full graph is used when it differs or does not apply.
 
 use crate::window::RingWindow;
 use exo_schemas::{ModelManifest, Terrain};
@@ -72,10 +77,23 @@ pub struct NodeTime {
     pub micros: f64,
 }
 
+/// The streamed form of a model: the embedding's front and the graph after it.
+struct Streaming {
+    front: crate::stream::Front,
+    state: TypedSimpleState,
+    input: Arc<Tensor>,
+}
+
+/// Largest difference between the streamed and the full graph's outputs accepted at load.
+pub const STREAM_TOLERANCE: f64 = 1e-4;
+
 /// A loaded model with its reusable state and input buffer.
 pub struct PhaseModel {
     state: TypedSimpleState,
     input: Arc<Tensor>,
+    stream: Option<Streaming>,
+    stream_on: bool,
+    stream_note: String,
     channels: usize,
     window: usize,
     has_terrain: bool,
@@ -89,6 +107,7 @@ impl std::fmt::Debug for PhaseModel {
             .field("version", &self.manifest.version)
             .field("channels", &self.channels)
             .field("window", &self.window)
+            .field("streaming", &self.streaming())
             .finish()
     }
 }
@@ -121,8 +140,11 @@ impl PhaseModel {
             }
         };
         let mut reader = onnx;
+        let proto = tract_onnx::onnx()
+            .proto_model_for_read(&mut reader)
+            .map_err(tract_err)?;
         let model = tract_onnx::onnx()
-            .model_for_read(&mut reader)
+            .model_for_proto_model(&proto)
             .map_err(tract_err)?
             .with_input_fact(0, f32::fact([1, c, l]).into())
             .map_err(tract_err)?
@@ -138,16 +160,115 @@ impl PhaseModel {
         let plan = model.into_runnable().map_err(tract_err)?;
         let state = plan.spawn().map_err(tract_err)?;
         let input = Arc::new(Tensor::zero::<f32>(&[1, c, l]).map_err(tract_err)?);
+        let (stream, note) = match streamed(&proto, c, l, n_out) {
+            Ok(s) => (Some(s), String::new()),
+            Err(why) => (None, why),
+        };
         let mut m = PhaseModel {
             state,
             input,
+            stream,
+            stream_on: false,
+            stream_note: note,
             channels: c,
             window: l,
             has_terrain: n_out > 1,
             manifest: manifest.clone(),
         };
         m.run_input()?;
+        if m.stream.is_some() {
+            match m.check_stream() {
+                Ok(worst) => {
+                    m.stream_on = true;
+                    m.stream_note = format!(
+                        "streaming embedding: largest difference to the full graph {worst:.1e}"
+                    );
+                }
+                Err(why) => {
+                    m.stream = None;
+                    m.stream_note = why;
+                }
+            }
+        }
+        tracing::info!(streaming = m.stream_on, note = %m.stream_note, "model loaded");
         Ok(m)
+    }
+
+    /// Runs the streamed and the full graph side by side on a synthetic signal (a first window,
+    /// a jump of several samples, then sample by sample) and returns the largest difference of
+    /// their outputs, or why it is above [`STREAM_TOLERANCE`].
+    fn check_stream(&mut self) -> Result<f64, String> {
+        let (c, l) = (self.channels, self.window);
+        let (mean, std) = match &self.stream {
+            Some(s) => s.front.sensor_scale(),
+            None => return Err("no streamed form".into()),
+        };
+        let mut win = RingWindow::new(c, l);
+        let mut x = vec![0f32; c];
+        let mut worst = 0f64;
+        for n in 0..l + 24 {
+            let t = n as f64 * 0.01;
+            for (j, v) in x.iter_mut().enumerate() {
+                let u = (std::f64::consts::TAU * (0.9 * t + 0.13 * j as f64)).sin()
+                    + 0.4 * (std::f64::consts::TAU * (2.7 * t + 0.31 * j as f64)).cos();
+                *v = mean[j] + std[j] * u as f32;
+            }
+            win.push(&x);
+            if !(n + 1 == l || n >= l + 8) {
+                continue;
+            }
+            self.stream_on = false;
+            let a = self.infer(&win).map_err(|e| format!("full graph: {e}"))?;
+            self.stream_on = true;
+            let b = self
+                .infer(&win)
+                .map_err(|e| format!("streamed graph: {e}"))?;
+            self.stream_on = false;
+            let mut d = (0..3)
+                .map(|k| (a.g[k] as f64 - b.g[k] as f64).abs())
+                .fold(0.0, f64::max);
+            if let (Some((ta, pa)), Some((tb, pb))) = (a.terrain, b.terrain) {
+                if ta != tb && (pa - pb).abs() > 1e-3 {
+                    return Err(format!("streamed terrain {tb:?} differs from {ta:?}"));
+                }
+                d = d.max((pa as f64 - pb as f64).abs());
+            }
+            if d.is_nan() || d > STREAM_TOLERANCE {
+                return Err(format!(
+                    "streamed outputs differ from the full graph's by {d:.2e} (> {STREAM_TOLERANCE:e}) at sample {n}"
+                ));
+            }
+            worst = worst.max(d);
+        }
+        Ok(worst)
+    }
+
+    /// Whether ticks use the streaming embedding.
+    pub fn streaming(&self) -> bool {
+        self.stream_on && self.stream.is_some()
+    }
+
+    /// How the model runs: the streaming embedding's check at load, or why it is not used.
+    pub fn streaming_note(&self) -> &str {
+        &self.stream_note
+    }
+
+    /// Turns the streaming embedding off (every tick runs the full graph) or back on when the
+    /// model has it; returns whether it is on.
+    pub fn set_streaming(&mut self, on: bool) -> bool {
+        self.stream_on = on && self.stream.is_some();
+        self.stream_on
+    }
+
+    /// Follows the window without inferring: keeps the streaming embedding's columns current,
+    /// so that the next [`infer`](Self::infer) only adds the newest sample. Call it after every
+    /// push (cheap; nothing without the streaming form).
+    pub fn observe(&mut self, window: &RingWindow) {
+        if let (true, Some(s)) = (self.stream_on, self.stream.as_mut()) {
+            if window.channels() == self.channels && window.len() == self.window {
+                s.front.catch_up(window);
+            }
+        }
     }
 
     /// Loads a bare ONNX file without a manifest (benchmarks): the input shape must be fixed
@@ -218,13 +339,33 @@ impl PhaseModel {
     /// (tract's per-node evaluation with a timer around each op): for each node, its name, op
     /// and the median time of one evaluation, slowest first. For finding where a tick goes;
     /// not for the loop (it allocates).
+    ///
+    /// With the streaming embedding, the graph after the embedding is profiled, and one more
+    /// entry (op `StreamFront`) times the front's assembly of the features (the boundary columns
+    /// and the copy; a new sample's columns come on top, in [`observe`](Self::observe)).
     pub fn profile(&mut self, runs: usize) -> Result<Vec<NodeTime>, ModelError> {
-        let n = self.state.model().nodes().len();
+        let mut front_us = vec![];
+        let (state, input) = match (self.stream_on, self.stream.as_mut()) {
+            (true, Some(s)) if s.front.covers_window() => {
+                for _ in 0..runs.max(1) {
+                    let t0 = std::time::Instant::now();
+                    let t = Arc::get_mut(&mut s.input)
+                        .ok_or_else(|| ModelError::Tract("input tensor still shared".into()))?;
+                    let mut view = t.try_as_plain_ram_mut().map_err(tract_err)?;
+                    s.front
+                        .assemble(view.as_slice_mut::<f32>().map_err(tract_err)?);
+                    front_us.push(t0.elapsed().as_secs_f64() * 1e6);
+                }
+                (&mut s.state, s.input.clone())
+            }
+            _ => (&mut self.state, self.input.clone()),
+        };
+        let n = state.model().nodes().len();
         let mut times: Vec<Vec<f64>> = vec![Vec::with_capacity(runs); n];
         for _ in 0..runs.max(1) {
-            self.state
+            state
                 .run_plan_with_eval(
-                    tvec![TValue::from_const(self.input.clone())],
+                    tvec![TValue::from_const(input.clone())],
                     |ctx, st, node, input| {
                         let t0 = std::time::Instant::now();
                         let r = tract_onnx::tract_core::plan::eval(ctx, st, node, input);
@@ -234,7 +375,7 @@ impl PhaseModel {
                 )
                 .map_err(tract_err)?;
         }
-        let model = self.state.model();
+        let model = state.model();
         let mut out: Vec<NodeTime> = times
             .into_iter()
             .enumerate()
@@ -248,6 +389,13 @@ impl PhaseModel {
                 }
             })
             .collect();
+        if !front_us.is_empty() {
+            out.push(NodeTime {
+                name: "streaming embedding (boundary columns and copy)".into(),
+                op: "StreamFront".into(),
+                micros: crate::metrics::percentile(&mut front_us, 50.0),
+            });
+        }
         out.sort_by(|a, b| b.micros.total_cmp(&a.micros));
         Ok(out)
     }
@@ -277,6 +425,27 @@ impl PhaseModel {
                 want_l: self.window,
             });
         }
+        if let (true, Some(s)) = (self.stream_on, self.stream.as_mut()) {
+            if !window.is_full() {
+                return Err(ModelError::Shape {
+                    channels: window.channels(),
+                    len: window.filled(),
+                    want_c: self.channels,
+                    want_l: self.window,
+                });
+            }
+            s.front.catch_up(window);
+            let t = Arc::get_mut(&mut s.input)
+                .ok_or_else(|| ModelError::Tract("input tensor still shared".into()))?;
+            let mut view = t.try_as_plain_ram_mut().map_err(tract_err)?;
+            s.front
+                .assemble(view.as_slice_mut::<f32>().map_err(tract_err)?);
+            let outputs = s
+                .state
+                .run(tvec![TValue::from_const(s.input.clone())])
+                .map_err(tract_err)?;
+            return read_outputs(&outputs, self.has_terrain);
+        }
         {
             let t = Arc::get_mut(&mut self.input)
                 .ok_or_else(|| ModelError::Tract("input tensor still shared".into()))?;
@@ -292,6 +461,43 @@ impl PhaseModel {
             .state
             .run(tvec![TValue::from_const(self.input.clone())])
             .map_err(tract_err)?;
+        read_outputs(&outputs, self.has_terrain)
+    }
+}
+
+/// The graph after the streaming embedding, loaded and optimised, or why it cannot be.
+fn streamed(
+    proto: &tract_onnx::pb::ModelProto,
+    c: usize,
+    l: usize,
+    n_out: usize,
+) -> Result<Streaming, String> {
+    let sp = crate::stream::split(proto, c, l)?;
+    let err = |e: TractError| format!("the graph after the embedding: {e:#}");
+    let model = tract_onnx::onnx()
+        .model_for_proto_model(&sp.tail)
+        .map_err(err)?
+        .with_input_fact(0, f32::fact(sp.tail_shape).into())
+        .map_err(err)?
+        .into_optimized()
+        .map_err(err)?;
+    let n = model.output_outlets().map_err(err)?.len();
+    if n != n_out {
+        return Err(format!(
+            "the graph after the embedding has {n} outputs, not {n_out}"
+        ));
+    }
+    let state = model.into_runnable().map_err(err)?.spawn().map_err(err)?;
+    let input = Arc::new(Tensor::zero::<f32>(&sp.tail_shape).map_err(err)?);
+    Ok(Streaming {
+        front: sp.front,
+        state,
+        input,
+    })
+}
+
+fn read_outputs(outputs: &TVec<TValue>, has_terrain: bool) -> Result<ModelOutput, ModelError> {
+    {
         let g0 = outputs[0].try_as_plain_ram().map_err(tract_err)?;
         let g = g0.as_slice::<f32>().map_err(tract_err)?;
         if g.len() != 3 {
@@ -301,7 +507,7 @@ impl PhaseModel {
             )));
         }
         let g = [g[0], g[1], g[2]];
-        let terrain = if self.has_terrain {
+        let terrain = if has_terrain {
             let p1 = outputs[1].try_as_plain_ram().map_err(tract_err)?;
             let p = p1.as_slice::<f32>().map_err(tract_err)?;
             if p.len() != Terrain::ALL.len() {

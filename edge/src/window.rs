@@ -3,13 +3,36 @@
 /// A fixed-size ring of the last `len` samples of `channels` values each. Pushing never
 /// allocates; [`copy_channel_major`](Self::copy_channel_major) writes the model input
 /// `[C, L]` (oldest sample first) into a caller-owned buffer.
-#[derive(Debug, Clone)]
+///
+/// Every window also carries a lineage for readers that follow it sample by sample (the
+/// streaming embedding, [`crate::stream`]): [`seq`](Self::seq) counts the samples pushed, and
+/// [`epoch`](Self::epoch) is unique to this window and changes on [`clear`](Self::clear) (a
+/// clone gets its own), so that equal `(epoch, seq)` always means the same samples.
+#[derive(Debug)]
 pub struct RingWindow {
     channels: usize,
     len: usize,
     data: Vec<f32>,
     head: usize,
     filled: usize,
+    seq: u64,
+    epoch: u64,
+}
+
+static EPOCHS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+fn new_epoch() -> u64 {
+    EPOCHS.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+}
+
+impl Clone for RingWindow {
+    fn clone(&self) -> Self {
+        RingWindow {
+            data: self.data.clone(),
+            epoch: new_epoch(),
+            ..*self
+        }
+    }
 }
 
 impl RingWindow {
@@ -21,7 +44,24 @@ impl RingWindow {
             data: vec![0.0; channels * len],
             head: 0,
             filled: 0,
+            seq: 0,
+            epoch: new_epoch(),
         }
+    }
+
+    /// Samples pushed since the window was made or last cleared.
+    pub fn seq(&self) -> u64 {
+        self.seq
+    }
+
+    /// This window's lineage: unique among windows, new after every [`clear`](Self::clear).
+    pub fn epoch(&self) -> u64 {
+        self.epoch
+    }
+
+    /// Samples held (up to [`len`](Self::len)).
+    pub fn filled(&self) -> usize {
+        self.filled
     }
 
     /// Channels per sample.
@@ -51,6 +91,7 @@ impl RingWindow {
         self.data[o..o + self.channels].copy_from_slice(&sample[..self.channels]);
         self.head = (self.head + 1) % self.len;
         self.filled = (self.filled + 1).min(self.len);
+        self.seq += 1;
     }
 
     /// Sample `i` counted from the oldest (0) to the newest (`len - 1`).
@@ -77,6 +118,8 @@ impl RingWindow {
     pub fn clear(&mut self) {
         self.head = 0;
         self.filled = 0;
+        self.seq = 0;
+        self.epoch = new_epoch();
     }
 }
 

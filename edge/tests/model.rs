@@ -203,3 +203,85 @@ fn bench_prints_the_tick_percentiles_and_the_profile_as_json() {
     let nodes: u64 = by_op.iter().map(|o| o["nodes"].as_u64().unwrap()).sum();
     assert_eq!(nodes, p["nodes_total"].as_u64().unwrap());
 }
+
+/// A walking-like signal on the model's scale: channel `j` at sample `n` (`v` varies the shape).
+fn signal(man: &ModelManifest, n: usize, j: usize, v: f64) -> f32 {
+    let t = n as f64 * 0.01;
+    let (m, s) = (
+        man.normalisation.mean.get(j).copied().unwrap_or(0.0),
+        man.normalisation.std.get(j).copied().unwrap_or(1.0),
+    );
+    let u = (std::f64::consts::TAU * (1.05 * t + 0.11 * j as f64 + v)).sin()
+        + 0.3 * (std::f64::consts::TAU * (3.1 * t + 0.7 * j as f64)).sin()
+        + 0.05 * ((n * 7919 + j * 104729) % 997) as f64 / 997.0;
+    (m + s * u) as f32
+}
+
+/// The streaming embedding (the TCN embedding's convolutions one new column per sample, the
+/// rest of the graph in tract) is used for the shipped models and the test fixture, and gives
+/// the full graph's outputs tick by tick: through warm-up, stretches where the model is not told
+/// of new samples (it catches up), a cleared window, and two windows read in turn.
+#[test]
+fn streamed_embedding_follows_the_full_graph_tick_by_tick() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    for dir in [
+        root.join("models/base-hipexo10"),
+        root.join("../models/hipexo10"),
+        fixture(),
+    ] {
+        let man =
+            ModelManifest::decode(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+        let onnx = std::fs::read(dir.join("model.onnx")).unwrap();
+        let mut s = PhaseModel::load(&man, &onnx).unwrap();
+        assert!(s.streaming(), "{}: {}", dir.display(), s.streaming_note());
+        assert!(s.streaming_note().contains("largest difference"));
+        let mut f = PhaseModel::load(&man, &onnx).unwrap();
+        assert!(!f.set_streaming(false));
+        let (c, l) = (s.channels(), s.window());
+        let mut w = RingWindow::new(c, l);
+        let mut w2 = RingWindow::new(c, l);
+        let (mut x, mut x2) = (vec![0f32; c], vec![0f32; c]);
+        let (mut compared, mut worst) = (0usize, 0f64);
+        for n in 0..3 * l + 60 {
+            if n == 2 * l {
+                w.clear();
+            }
+            for j in 0..c {
+                x[j] = signal(&man, n, j, 0.0);
+                x2[j] = signal(&man, n, j, 0.37);
+            }
+            w.push(&x);
+            w2.push(&x2);
+            if n % 11 != 5 {
+                s.observe(&w);
+            }
+            if !w.is_full() || n % 5 == 2 {
+                continue;
+            }
+            let mut pairs = vec![(s.infer(&w).unwrap(), f.infer(&w).unwrap())];
+            if n % 4 == 0 {
+                pairs.push((s.infer(&w2).unwrap(), f.infer(&w2).unwrap()));
+            }
+            for (a, b) in pairs {
+                for k in 0..3 {
+                    let d = (a.g[k] as f64 - b.g[k] as f64).abs();
+                    worst = worst.max(d);
+                    assert!(
+                        d <= 1e-4,
+                        "{} sample {n} g[{k}]: streamed {} full {}",
+                        dir.display(),
+                        a.g[k],
+                        b.g[k]
+                    );
+                }
+                assert_eq!(a.terrain.map(|t| t.0), b.terrain.map(|t| t.0));
+                compared += 1;
+            }
+        }
+        assert!(compared > l, "{compared} windows compared");
+        eprintln!(
+            "{}: {compared} windows, largest |Δg| {worst:.2e}",
+            dir.display()
+        );
+    }
+}

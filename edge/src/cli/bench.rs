@@ -25,13 +25,12 @@ pub fn run(
     warmup: usize,
     json: bool,
     profile: Option<usize>,
+    full_graph: bool,
 ) -> Result<()> {
     let mut model = load(path)?;
-    // The per-node profile first, on the same loaded model (it stays usable for the ticks).
-    let nodes = match profile {
-        Some(_) => Some(model.profile(PROFILE_RUNS).context("profiling the model")?),
-        None => None,
-    };
+    model.set_streaming(!full_graph);
+    let streaming = model.streaming();
+    let streaming_note = model.streaming_note().to_string();
     let (c, l) = (model.channels(), model.window());
     let known = exo_schemas::layout(&model.manifest().layout).ok();
     // Without a known layout, a synthetic one of C generic channels (no unit checks).
@@ -80,6 +79,14 @@ pub fn run(
             times.push(dt.as_secs_f64() * 1e6);
         }
     }
+    // The per-node profile after the ticks, on the same model as they left it (with the
+    // streaming embedding, the graph after the embedding plus the front's assembly).
+    let nodes = match (profile, core.take_model()) {
+        (Some(_), Some(mut model)) => {
+            Some(model.profile(PROFILE_RUNS).context("profiling the model")?)
+        }
+        _ => None,
+    };
     let mut sorted = times.clone();
     let p50 = percentile(&mut sorted, 50.0);
     let p99 = percentile(&mut sorted, 99.0);
@@ -96,6 +103,8 @@ pub fn run(
         "mean_us": mean,
         "engine": format!("tract-onnx {}", TRACT_VERSION),
         "threads": 1,
+        "streaming_embedding": streaming,
+        "streaming_note": streaming_note,
     });
     // Sum per op kind, slowest first.
     let by_op = nodes.as_ref().map(|nodes| {
@@ -125,9 +134,10 @@ pub fn run(
         println!("{out}");
     } else {
         println!(
-            "{}: input [1, {c}, {l}], {iters} ticks: p50 {p50:.1} µs, p99 {p99:.1} µs, max {max:.1} µs (tract {})",
+            "{}: input [1, {c}, {l}], {iters} ticks: p50 {p50:.1} µs, p99 {p99:.1} µs, max {max:.1} µs (tract {}, {})",
             path.display(),
-            TRACT_VERSION
+            TRACT_VERSION,
+            if streaming { "streaming embedding" } else { "full graph every tick" }
         );
         if let (Some(nodes), Some(by_op), Some(top)) = (&nodes, &by_op, profile) {
             let sum: f64 = nodes.iter().map(|n| n.micros).sum();
