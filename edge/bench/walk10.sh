@@ -2,10 +2,12 @@
 # Benchmark: a 10-minute simulated walk at 100 Hz in real time through the agent with the
 # committed base model, publishing everything over Zenoh to a listening, acknowledging peer
 # (`exo-edge listen --ack`). Writes out/bench/walk10/{report.json,listen.json,summary.md}.
-# Run from the repository root after `make edge-bin`. MINUTES=1 for a short run.
+# Run from the repository root after `make edge-bin`. MINUTES=1 for a short run; STREAM=false
+# runs the model's whole graph every tick (no streaming embedding), for comparison.
 set -euo pipefail
 exe=${EXO_EDGE:-target/debug/exo-edge}
 minutes=${MINUTES:-10}
+stream=${STREAM:-true}
 out=out/bench/walk10
 rm -rf "$out" && mkdir -p "$out"
 port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
@@ -19,6 +21,7 @@ cat > "$out/agent.json5" <<CFG
   fleet_public_key_file: "$out/keys/fleet.pub",
   speed: 1.0,
   rt_priority: 80,
+  stream_embedding: $stream,
   zenoh: { connect: ["tcp/127.0.0.1:$port"] },
   spool: { dir: "$out/spool" },
 }

@@ -178,6 +178,10 @@ pub struct AgentConfig {
     /// CAP_SYS_NICE). Without it the loop runs at normal priority. A failure is logged and the
     /// loop runs at normal priority.
     pub rt_priority: Option<i32>,
+    /// Compute the TCTST embedding's convolutions one new column per sample (the model's
+    /// graph after them in tract) when the model allows it and matches its full graph at load;
+    /// `false` runs the whole graph every tick (for comparison).
+    pub stream_embedding: bool,
     /// Zenoh.
     pub zenoh: ZenohConfig,
     /// Outbox.
@@ -211,6 +215,7 @@ impl Default for AgentConfig {
             deadline_ms: None,
             queue_ticks: 4096,
             rt_priority: None,
+            stream_embedding: true,
             zenoh: ZenohConfig::default(),
             spool: SpoolConfig::default(),
             core: CoreConfig::default(),
@@ -579,6 +584,8 @@ struct Updater {
     /// The running model's own instance for canary comparisons, and the one before it.
     reference: Option<PhaseModel>,
     previous: Option<PhaseModel>,
+    /// [`AgentConfig::stream_embedding`] for the loop's instances.
+    stream_embedding: bool,
     stop: Arc<AtomicBool>,
 }
 
@@ -678,9 +685,10 @@ impl Updater {
         )
         .map_err(fail)?;
         // The loop gets its own instance; this one becomes the canary reference.
-        let for_loop = PhaseModel::load(&u.manifest, &u.onnx)
+        let mut for_loop = PhaseModel::load(&u.manifest, &u.onnx)
             .map_err(UpdateError::Load)
             .map_err(fail)?;
+        for_loop.set_streaming(self.stream_embedding);
         match self.cmd.try_send(Command::Model(Box::new(for_loop))) {
             Ok(()) => {}
             Err(_) => {
@@ -1290,7 +1298,10 @@ impl Agent {
                 reason: e.to_string(),
             })
         };
-        let model = startup.as_ref().map(load).transpose()?;
+        let mut model = startup.as_ref().map(load).transpose()?;
+        if let Some(m) = model.as_mut() {
+            m.set_streaming(cfg.stream_embedding);
+        }
         let window = model.as_ref().map(|m| m.window()).unwrap_or(100);
         let contract = Contract {
             layout: layout.id.into(),
@@ -1371,6 +1382,7 @@ impl Agent {
             out: outcome_tx,
             reference,
             previous: None,
+            stream_embedding: cfg.stream_embedding,
             stop: stop.clone(),
         };
         let updater = std::thread::Builder::new()

@@ -634,3 +634,54 @@ impl Front {
         self.next >= self.start + self.l as u64
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tract_onnx::prelude::Framework;
+
+    fn fixture() -> pb::ModelProto {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/tiny-hipexo10/model.onnx");
+        let bytes = std::fs::read(p).unwrap();
+        tract_onnx::onnx()
+            .proto_model_for_read(&mut bytes.as_slice())
+            .unwrap()
+    }
+
+    #[test]
+    fn the_embedding_of_the_fixture_splits_off_with_its_sizes() {
+        let sp = split(&fixture(), 10, 50).unwrap();
+        // 10 sensor channels + 3 constant (zero) phase-state channels, conv 32 then 64, 50 → 12.
+        assert_eq!(sp.tail_shape, [13, 64, 12]);
+        assert_eq!(sp.front.w.extra, vec![0.0; 3]);
+        let g = sp.tail.graph.as_ref().unwrap();
+        assert_eq!(g.input[0].name, "max_pool1d_1");
+        assert!(g.node.iter().all(|n| n.op_type != "Conv"));
+    }
+
+    #[test]
+    fn a_graph_that_is_not_the_embedding_says_why() {
+        let mut p = fixture();
+        let g = p.graph.as_mut().unwrap();
+        let conv = g.node.iter_mut().find(|n| n.op_type == "Conv").unwrap();
+        for a in conv.attribute.iter_mut().filter(|a| a.name == "pads") {
+            a.ints = vec![0, 0];
+        }
+        let why = split(&p, 10, 50).err().unwrap();
+        assert!(why.contains("not `same`"), "{why}");
+        assert!(split(&fixture(), 10, 49).err().unwrap().contains("odd"));
+        let mut p = fixture();
+        let g = p.graph.as_mut().unwrap();
+        let relu = g.node.iter().position(|n| n.op_type == "Relu").unwrap();
+        // A second reader of an inner value: the embedding cannot be cut out.
+        let inner = g.node[relu].output[0].clone();
+        let mut extra = g.node[relu].clone();
+        extra.input = vec![inner];
+        extra.output = vec!["stray".into()];
+        extra.name = "stray".into();
+        g.node.push(extra);
+        let why = split(&p, 10, 50).err().unwrap();
+        assert!(why.contains("feeds 2 nodes"), "{why}");
+    }
+}
