@@ -95,6 +95,9 @@ enum Cmd {
         /// comparison; the agent streams whenever the model allows it).
         #[arg(long)]
         full_graph: bool,
+        /// Also write every timed tick's duration (µs, one per line, in order) to this file.
+        #[arg(long, value_name = "FILE")]
+        times: Option<PathBuf>,
     },
     /// Run the agent: the 100 Hz loop, Zenoh streaming, the outbox and updates.
     Run {
@@ -497,7 +500,16 @@ fn main() -> Result<()> {
             json,
             profile,
             full_graph,
-        } => cli::bench::run(&model, iters, warmup, json, profile, full_graph),
+            times,
+        } => cli::bench::run(
+            &model,
+            iters,
+            warmup,
+            json,
+            profile,
+            full_graph,
+            times.as_deref(),
+        ),
         Cmd::Run {
             config,
             device,

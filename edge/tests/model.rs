@@ -202,6 +202,44 @@ fn bench_prints_the_tick_percentiles_and_the_profile_as_json() {
     let by_op = p["by_op"].as_array().unwrap();
     let nodes: u64 = by_op.iter().map(|o| o["nodes"].as_u64().unwrap()).sum();
     assert_eq!(nodes, p["nodes_total"].as_u64().unwrap());
+    // The fixture's embedding streams; the profile has the front's own entry.
+    assert_eq!(j["streaming_embedding"], serde_json::json!(true));
+    assert!(by_op.iter().any(|o| o["op"] == "StreamFront"));
+    assert!(j["p90_us"].as_f64().unwrap() <= j["p99_us"].as_f64().unwrap());
+
+    // The whole graph every tick, and every tick's time written out.
+    let dir = tempfile::tempdir().unwrap();
+    let times = dir.path().join("ticks.txt");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_exo-edge"))
+        .args([
+            "bench",
+            "--iters",
+            "40",
+            "--warmup",
+            "5",
+            "--json",
+            "--full-graph",
+        ])
+        .arg("--times")
+        .arg(&times)
+        .arg("--model")
+        .arg(fixture())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["streaming_embedding"], serde_json::json!(false));
+    let t: Vec<f64> = std::fs::read_to_string(&times)
+        .unwrap()
+        .lines()
+        .map(|l| l.parse().unwrap())
+        .collect();
+    assert_eq!(t.len(), 40);
+    assert!(t.iter().all(|v| *v > 0.0));
 }
 
 /// A walking-like signal on the model's scale: channel `j` at sample `n` (`v` varies the shape).

@@ -26,6 +26,7 @@ pub fn run(
     json: bool,
     profile: Option<usize>,
     full_graph: bool,
+    times_out: Option<&Path>,
 ) -> Result<()> {
     let mut model = load(path)?;
     model.set_streaming(!full_graph);
@@ -87,8 +88,13 @@ pub fn run(
         }
         _ => None,
     };
+    if let Some(p) = times_out {
+        let text: String = times.iter().map(|t| format!("{t:.3}\n")).collect();
+        std::fs::write(p, text).with_context(|| format!("writing {}", p.display()))?;
+    }
     let mut sorted = times.clone();
     let p50 = percentile(&mut sorted, 50.0);
+    let p90 = percentile(&mut sorted, 90.0);
     let p99 = percentile(&mut sorted, 99.0);
     let max = times.iter().cloned().fold(0.0, f64::max);
     let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
@@ -98,6 +104,7 @@ pub fn run(
         "input": [1, c, l],
         "iters": iters,
         "p50_us": p50,
+        "p90_us": p90,
         "p99_us": p99,
         "max_us": max,
         "mean_us": mean,
