@@ -47,6 +47,8 @@ struct Weights {
     b1: Vec<f32>,
     /// `[3][O1][O2]`.
     w2: Vec<f32>,
+    /// `[O1][3][O2]`: the three taps of one input channel side by side.
+    w2t: Vec<f32>,
     b2: Vec<f32>,
 }
 
@@ -341,10 +343,12 @@ pub(crate) fn split(
         }
     }
     let mut w2 = vec![0f32; 3 * o1 * o2];
+    let mut w2t = vec![0f32; 3 * o1 * o2];
     for o in 0..o2 {
         for i in 0..o1 {
             for k in 0..3 {
                 w2[(k * o1 + i) * o2 + o] = w2v[(o * o1 + i) * 3 + k];
+                w2t[(i * 3 + k) * o2 + o] = w2v[(o * o1 + i) * 3 + k];
             }
         }
     }
@@ -393,6 +397,7 @@ pub(crate) fn split(
         w1,
         b1,
         w2,
+        w2t,
         b2,
     };
     let front = Front::new(w, window);
@@ -404,15 +409,29 @@ pub(crate) fn split(
     })
 }
 
-/// `out += W · p` for one kernel tap: `w` is `[I][O]`, `p` has I values.
+/// `out += W · p`: `w` is `[I][O]` (O = `out.len()`), `p` has I values. With AVX2 (checked
+/// once per call, cached by the standard library) the same loop compiled 8 floats wide.
 #[inline]
 fn acc(out: &mut [f32], w: &[f32], p: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above); the function is safe otherwise.
+        unsafe { acc_avx2(out, w, p) };
+        return;
+    }
+    acc_body(out, w, p)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn acc_avx2(out: &mut [f32], w: &[f32], p: &[f32]) {
+    acc_body(out, w, p)
+}
+
+#[inline(always)]
+fn acc_body(out: &mut [f32], w: &[f32], p: &[f32]) {
     let o = out.len();
-    for (i, &v) in p.iter().enumerate() {
-        if v == 0.0 {
-            continue; // after a ReLU about half the inputs are exactly zero
-        }
-        let row = &w[i * o..(i + 1) * o];
+    for (row, &v) in w.chunks_exact(o).zip(p) {
         for (y, wv) in out.iter_mut().zip(row) {
             *y += wv * v;
         }
@@ -517,13 +536,7 @@ impl Front {
                 let kd = (t * ring + ((a - 2) as usize & mask)) * 3 * o2;
                 let taps = &mut self.taps[kd..kd + 3 * o2];
                 taps.fill(0.0);
-                for (k, tap) in taps.chunks_exact_mut(o2).enumerate() {
-                    acc(
-                        tap,
-                        &self.w.w2[k * o1 * o2..(k + 1) * o1 * o2],
-                        &self.p1[i0..i0 + o1],
-                    );
-                }
+                acc(taps, &self.w.w2t, &self.p1[i0..i0 + o1]);
             }
             if a >= st + 7 {
                 // Y2[a-4] = b2 + W0·P1[a-6] + W1·P1[a-4] + W2·P1[a-2].

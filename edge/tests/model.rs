@@ -206,6 +206,8 @@ fn bench_prints_the_tick_percentiles_and_the_profile_as_json() {
     assert_eq!(j["streaming_embedding"], serde_json::json!(true));
     assert!(by_op.iter().any(|o| o["op"] == "StreamFront"));
     assert!(j["p90_us"].as_f64().unwrap() <= j["p99_us"].as_f64().unwrap());
+    assert!(j["load_ms"].as_f64().unwrap() > 0.0);
+    assert!(j["fresh_window_inference_us"].as_f64().unwrap() > 0.0);
 
     // The whole graph every tick, and every tick's time written out.
     let dir = tempfile::tempdir().unwrap();

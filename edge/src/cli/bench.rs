@@ -28,7 +28,9 @@ pub fn run(
     full_graph: bool,
     times_out: Option<&Path>,
 ) -> Result<()> {
+    let t_load = Instant::now();
     let mut model = load(path)?;
+    let load_ms = t_load.elapsed().as_secs_f64() * 1e3;
     model.set_streaming(!full_graph);
     let streaming = model.streaming();
     let streaming_note = model.streaming_note().to_string();
@@ -82,12 +84,31 @@ pub fn run(
     }
     // The per-node profile after the ticks, on the same model as they left it (with the
     // streaming embedding, the graph after the embedding plus the front's assembly).
-    let nodes = match (profile, core.take_model()) {
-        (Some(_), Some(mut model)) => {
-            Some(model.profile(PROFILE_RUNS).context("profiling the model")?)
-        }
+    let mut model = core.take_model();
+    let nodes = match (profile, model.as_mut()) {
+        (Some(_), Some(model)) => Some(model.profile(PROFILE_RUNS).context("profiling the model")?),
         _ => None,
     };
+    // An inference on a window the model has not followed (the first tick after a model swap
+    // or a gap): with the streaming embedding, the window's columns are computed from scratch.
+    let mut cold = Vec::with_capacity(COLD_RUNS);
+    if let Some(model) = model.as_mut() {
+        for k in 0..COLD_RUNS {
+            let mut w = exo_edge::window::RingWindow::new(c, l);
+            for i in 0..l {
+                let t = (i + 37 * k) as f64 * 0.01;
+                for (j, v) in x.iter_mut().enumerate() {
+                    *v = (0.3 * (std::f64::consts::TAU * (t + j as f64 * 0.07)).sin()
+                        + 0.01 * j as f64) as f32;
+                }
+                w.push(&x);
+            }
+            let t0 = Instant::now();
+            std::hint::black_box(model.infer(&w).context("inference on a fresh window")?);
+            cold.push(t0.elapsed().as_secs_f64() * 1e6);
+        }
+    }
+    let cold_us = (!cold.is_empty()).then(|| percentile(&mut cold, 50.0));
     if let Some(p) = times_out {
         let text: String = times.iter().map(|t| format!("{t:.3}\n")).collect();
         std::fs::write(p, text).with_context(|| format!("writing {}", p.display()))?;
@@ -112,6 +133,8 @@ pub fn run(
         "threads": 1,
         "streaming_embedding": streaming,
         "streaming_note": streaming_note,
+        "load_ms": load_ms,
+        "fresh_window_inference_us": cold_us,
     });
     // Sum per op kind, slowest first.
     let by_op = nodes.as_ref().map(|nodes| {
@@ -146,6 +169,11 @@ pub fn run(
             TRACT_VERSION,
             if streaming { "streaming embedding" } else { "full graph every tick" }
         );
+        if let Some(us) = cold_us {
+            println!(
+                "load and check {load_ms:.0} ms; an inference on a window not followed (after a swap or a gap) {us:.0} µs"
+            );
+        }
         if let (Some(nodes), Some(by_op), Some(top)) = (&nodes, &by_op, profile) {
             let sum: f64 = nodes.iter().map(|n| n.micros).sum();
             println!(
@@ -163,6 +191,9 @@ pub fn run(
     }
     Ok(())
 }
+
+/// Inferences on fresh windows `fresh_window_inference_us` is the median of.
+const COLD_RUNS: usize = 21;
 
 /// Inferences the per-node profile takes each node's median over.
 const PROFILE_RUNS: usize = 200;
