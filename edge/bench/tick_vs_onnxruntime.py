@@ -96,19 +96,21 @@ def main(argv=None) -> int:
             print(f"{m}: run {len(r['tract'])}/{a.runs}", file=sys.stderr)
         med = lambda eng, k: statistics.median(x[k] for x in r[eng][: a.runs])
         ratios = [t["p50_us"] / o["p50_us"] for t, o in zip(r["tract"][: a.runs], r["onnxruntime"][: a.runs])]
+        best = min(x["p50_us"] for x in r["tract"][: a.runs]) / min(x["p50_us"] for x in r["onnxruntime"][: a.runs])
         full = ""
         if a.full_graph_too:
             full = f"{med('tract_full', 'p50_us'):.0f} / {med('tract_full', 'p99_us'):.0f}"
         rows.append((m, r["tract"][0].get("input"), med("tract", "p50_us"), med("tract", "p99_us"),
                      med("tract", "max_us"), med("onnxruntime", "p50_us"), med("onnxruntime", "p99_us"),
                      statistics.median(ratios), r["tract"][0].get("engine"), r["onnxruntime"][0]["engine"],
-                     r["tract"][0].get("streaming_embedding"), full))
+                     r["tract"][0].get("streaming_embedding"), full, best))
     print("| model | input | streaming embedding | tract tick p50 / p99 / max µs | tract full graph p50 / p99 µs "
-          "| onnxruntime inference p50 / p99 µs | tract ÷ ort (median of per-run p50 ratios) |")
-    print("|---|---|---|---|---|---|---|")
-    for m, inp, tp50, tp99, tmax, op50, op99, ratio, te, oe, st, full in rows:
+          "| onnxruntime inference p50 / p99 µs | tract ÷ ort (median of per-run p50 ratios) "
+          "| tract ÷ ort (fastest run's p50 each) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for m, inp, tp50, tp99, tmax, op50, op99, ratio, te, oe, st, full, best in rows:
         print(f"| {m} | {inp} | {'yes' if st else 'no'} | {tp50:.0f} / {tp99:.0f} / {tmax:.0f} | {full or '–'} "
-              f"| {op50:.0f} / {op99:.0f} | {ratio:.2f} |")
+              f"| {op50:.0f} / {op99:.0f} | {ratio:.2f} | {best:.2f} |")
     print(f"\n{rows[0][8]}, {rows[0][9]}; {a.runs} runs × {a.iters} iterations, one core.")
     return 0
 
