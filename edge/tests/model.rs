@@ -169,20 +169,12 @@ fn the_profile_times_every_node_and_leaves_the_model_usable() {
     assert_eq!(a.phase, b.phase);
 }
 
-#[test]
-fn bench_prints_the_tick_percentiles_and_the_profile_as_json() {
+/// Runs `exo-edge bench --json ARGS --model <fixture>` and returns its JSON.
+fn bench_json(args: &[&std::ffi::OsStr]) -> serde_json::Value {
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_exo-edge"))
-        .args([
-            "bench",
-            "--iters",
-            "50",
-            "--warmup",
-            "5",
-            "--json",
-            "--profile",
-            "5",
-            "--model",
-        ])
+        .args(["bench", "--json", "--warmup", "5"])
+        .args(args)
+        .arg("--model")
         .arg(fixture())
         .output()
         .unwrap();
@@ -191,7 +183,12 @@ fn bench_prints_the_tick_percentiles_and_the_profile_as_json() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn bench_prints_the_tick_percentiles_and_the_profile_as_json() {
+    let j = bench_json(&["--iters", "50", "--profile", "5"].map(std::ffi::OsStr::new));
     for k in ["p50_us", "p99_us", "max_us"] {
         assert!(j[k].as_f64().unwrap() > 0.0, "{k}");
     }
@@ -212,28 +209,13 @@ fn bench_prints_the_tick_percentiles_and_the_profile_as_json() {
     // The whole graph every tick, and every tick's time written out.
     let dir = tempfile::tempdir().unwrap();
     let times = dir.path().join("ticks.txt");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_exo-edge"))
-        .args([
-            "bench",
-            "--iters",
-            "40",
-            "--warmup",
-            "5",
-            "--json",
-            "--full-graph",
-        ])
-        .arg("--times")
-        .arg(&times)
-        .arg("--model")
-        .arg(fixture())
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let j = bench_json(&[
+        "--iters".as_ref(),
+        "40".as_ref(),
+        "--full-graph".as_ref(),
+        "--times".as_ref(),
+        times.as_os_str(),
+    ]);
     assert_eq!(j["streaming_embedding"], serde_json::json!(false));
     let t: Vec<f64> = std::fs::read_to_string(&times)
         .unwrap()
