@@ -688,7 +688,8 @@ impl Updater {
         let mut for_loop = PhaseModel::load(&u.manifest, &u.onnx)
             .map_err(UpdateError::Load)
             .map_err(fail)?;
-        for_loop.set_streaming(self.stream_embedding);
+        // Streamed only if the canary found it equal to the full graph on every window.
+        for_loop.set_streaming(self.stream_embedding && rep.stream_mismatch == 0);
         match self.cmd.try_send(Command::Model(Box::new(for_loop))) {
             Ok(()) => {}
             Err(_) => {

@@ -5,7 +5,7 @@
 //! updater thread, and only a verified, loaded model reaches the loop, as one pointer to swap
 //! between two ticks.
 
-use crate::checks::{check_output, CheckConfig};
+use crate::checks::{check_output, CheckConfig, OutputFault};
 use crate::core::Joints;
 use crate::model::{ModelError, PhaseModel};
 use crate::window::RingWindow;
@@ -257,6 +257,10 @@ pub struct CanaryReport {
     pub disagreement_pct: f64,
     /// Walking windows compared.
     pub compared: usize,
+    /// Windows where the candidate's streaming embedding differed from its full graph by more
+    /// than [`crate::model::STREAM_TOLERANCE`] (the full graph's output is the one checked;
+    /// any such window turns streaming off for this model).
+    pub stream_mismatch: usize,
 }
 
 fn circ_pct(a: f64, b: f64) -> f64 {
@@ -277,7 +281,7 @@ pub fn canary(
     let l = candidate.window();
     let mut win = RingWindow::new(candidate.channels(), l);
     let (mut windows, mut invalid, mut compared, mut se) = (0usize, 0usize, 0usize, 0.0f64);
-    let mut clean_run = 0usize;
+    let (mut clean_run, mut stream_mismatch, mut faults) = (0usize, 0usize, [0usize; 3]);
     for i in 0..history.len() {
         let (x, clean) = history.get(i);
         win.push(x);
@@ -286,12 +290,32 @@ pub fn canary(
             continue;
         }
         windows += 1;
-        let c = candidate.infer(&win).map_err(UpdateError::Load)?;
+        let mut c = candidate.infer(&win).map_err(UpdateError::Load)?;
+        if candidate.streaming() {
+            // Every canary window also checks the streamed form against the full graph.
+            candidate.set_streaming(false);
+            let full = candidate.infer(&win).map_err(UpdateError::Load)?;
+            candidate.set_streaming(true);
+            let d = (0..3)
+                .map(|k| (c.g[k] as f64 - full.g[k] as f64).abs())
+                .fold(0.0, f64::max);
+            if d.is_nan() || d > crate::model::STREAM_TOLERANCE {
+                stream_mismatch += 1;
+            }
+            c = full;
+        }
         let c_rate = c.rate_pct_per_sample / 100.0 * rate_hz;
-        let c_ok = check_output(checks, c.g, c.pair_norm, c_rate);
-        if c_ok.is_err() {
-            invalid += 1;
-            continue;
+        match check_output(checks, c.g, c.pair_norm, c_rate) {
+            Ok(_) => {}
+            Err(f) => {
+                invalid += 1;
+                match f {
+                    OutputFault::NonFinite => faults[0] += 1,
+                    OutputFault::PairNorm(_) => faults[1] += 1,
+                    OutputFault::Rate(_) => faults[2] += 1,
+                }
+                continue;
+            }
         }
         if let Some(r) = running.as_deref_mut() {
             let o = r.infer(&win).map_err(UpdateError::Load)?;
@@ -307,11 +331,20 @@ pub fn canary(
     } else {
         0.0
     };
+    if stream_mismatch > 0 {
+        candidate.set_streaming(false);
+        tracing::warn!(
+            stream_mismatch,
+            windows,
+            "the candidate's streaming embedding differs from its full graph; it runs the full graph"
+        );
+    }
     let rep = CanaryReport {
         windows,
         invalid,
         disagreement_pct,
         compared,
+        stream_mismatch,
     };
     if windows < cfg.min_windows {
         return Err(UpdateError::Canary(format!(
@@ -321,7 +354,8 @@ pub fn canary(
     }
     if invalid as f64 > cfg.max_invalid_fraction * windows as f64 {
         return Err(UpdateError::Canary(format!(
-            "{invalid} of {windows} outputs fail the output checks (non-finite, off the unit circle or outside the stride bounds)"
+            "{invalid} of {windows} outputs fail the output checks ({} non-finite, {} off the unit circle, {} outside the stride bounds)",
+            faults[0], faults[1], faults[2]
         )));
     }
     if disagreement_pct > cfg.max_disagreement_pct {
@@ -429,6 +463,41 @@ mod tests {
         assert_eq!(h.get(0), (&[2.0f32, -2.0][..], true));
         assert_eq!(h.get(1), (&[3.0f32, -3.0][..], false));
         assert_eq!(h.get(2), (&[4.0f32, -4.0][..], true));
+    }
+
+    /// The canary runs the candidate's streamed and full graph on every window: equal on the
+    /// fixture model (through an unclean stretch that breaks the windows' continuity).
+    #[test]
+    fn the_canary_checks_the_streamed_model_against_its_full_graph() {
+        let dir =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-hipexo10");
+        let man =
+            ModelManifest::decode(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+        let onnx = std::fs::read(dir.join("model.onnx")).unwrap();
+        let mut cand = PhaseModel::load(&man, &onnx).unwrap();
+        assert!(cand.streaming(), "{}", cand.streaming_note());
+        let c = cand.channels();
+        let mut h = History::new(c, 1000);
+        for n in 0..600 {
+            let t = n as f64 * 0.01;
+            let x: Vec<f32> = (0..c)
+                .map(|j| {
+                    let (m, s) = (man.normalisation.mean[j], man.normalisation.std[j]);
+                    (m + s * (std::f64::consts::TAU * (1.1 * t + 0.1 * j as f64)).sin()) as f32
+                })
+                .collect();
+            h.push(&x, !(300..310).contains(&n));
+        }
+        let cfg = CanaryConfig {
+            min_windows: 1,
+            max_invalid_fraction: 1.0,
+            max_disagreement_pct: 100.0,
+            ..Default::default()
+        };
+        let rep = canary(&mut cand, None, &h, &cfg, &CheckConfig::default(), 100.0).unwrap();
+        assert!(rep.windows > 50, "{rep:?}");
+        assert_eq!(rep.stream_mismatch, 0, "{rep:?}");
+        assert!(cand.streaming());
     }
 
     #[test]
