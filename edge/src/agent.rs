@@ -610,8 +610,9 @@ impl Updater {
                                     version,
                                     accepted: true,
                                     reason: format!(
-                                        "ok: canary {} windows, {:.2} % RMS from the running model",
-                                        rep.windows, rep.disagreement_pct
+                                        "ok: canary {} windows ({} failed the output checks), \
+                                         {:.2} % RMS from the running model",
+                                        rep.windows, rep.invalid, rep.disagreement_pct
                                     ),
                                 },
                                 counter: "update_model_accepted",

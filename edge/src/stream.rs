@@ -63,6 +63,9 @@ pub(crate) struct Front {
     l: usize,
     h: usize,
     q: usize,
+    /// Whether the features go out as `[tokens, Q, O2]` (the linear map's weight permuted to
+    /// match) rather than `[tokens, O2, Q]`.
+    time_major: bool,
     /// Ring length (a power of two ≥ L + 8) and its mask.
     ring: usize,
     mask: usize,
@@ -257,6 +260,51 @@ impl<'a> Graph<'a> {
     }
 }
 
+impl Graph<'_> {
+    /// When the pooled features `x` (`[tokens, O2, Q]`) go only through `Reshape` to
+    /// `[tokens, O2·Q]` and a `Gemm` with a constant `[E, O2·Q]` weight (`transB = 1`), the
+    /// weight's name and its columns permuted to the time-major order `i·O2 + o`, so that the
+    /// front can hand the features over as `[tokens, Q, O2]` (whole columns copied, the same
+    /// products summed in another order).
+    fn time_major_linear(&self, x: &str, o2: usize, q: usize) -> Option<(String, Vec<u8>)> {
+        let rs = self.only_consumer(x, "Reshape").ok()?;
+        let gm = self
+            .only_consumer(&self.g.node[rs].output[0], "Gemm")
+            .ok()?;
+        let n = &self.g.node[gm];
+        if n.input.first() != Some(&self.g.node[rs].output[0])
+            || self.g.node[gm]
+                .attribute
+                .iter()
+                .any(|a| (a.name == "transA" && a.i != 0) || (a.name == "transB" && a.i != 1))
+            || !n.attribute.iter().any(|a| a.name == "transB")
+        {
+            return None;
+        }
+        let w = n.input.get(1)?;
+        if self.consumers.get(w.as_str()).map(|v| v.len()) != Some(1) {
+            return None;
+        }
+        let (shape, v) = self.consts_f32(w).ok()?;
+        let [e, k] = shape.as_slice() else {
+            return None;
+        };
+        if *k != o2 * q {
+            return None;
+        }
+        let mut out = Vec::with_capacity(v.len() * 4);
+        for r in 0..*e {
+            let row = &v[r * k..(r + 1) * k];
+            for i in 0..q {
+                for o in 0..o2 {
+                    out.extend_from_slice(&row[o * q + i].to_le_bytes());
+                }
+            }
+        }
+        Some((w.clone(), out))
+    }
+}
+
 /// Recognises `imu → Sub(mean) → Div(std) → [Concat(constant channels)] → Reshape → Unsqueeze →
 /// stage → stage` at the start of the graph, for a `[1, C, L]` input, and splits it off.
 pub(crate) fn split(
@@ -373,8 +421,20 @@ pub(crate) fn split(
     }) {
         return Err("a graph output comes from the embedding".into());
     }
+    let q = window / 4;
+    let time_major = gr.time_major_linear(&out2, o2, q);
     let mut tail = proto.clone();
     let tg = tail.graph.as_mut().ok_or("the model has no graph")?;
+    if let Some((name, bytes)) = &time_major {
+        let t = tg
+            .initializer
+            .iter_mut()
+            .find(|t| &t.name == name)
+            .ok_or("the linear map's weight is not an initializer")?;
+        t.raw_data = bytes.clone();
+        t.float_data.clear();
+        t.data_type = 1; // FLOAT
+    }
     let mut keep = Vec::with_capacity(tg.node.len());
     for (i, n) in tg.node.drain(..).enumerate() {
         if !inside.contains(&i) {
@@ -385,6 +445,8 @@ pub(crate) fn split(
     let mut cut = (*input).clone();
     cut.name = out2;
     tg.input.retain(|i| i.name != input.name);
+    // The features' shape is set when the remainder is loaded (it may be time-major now).
+    tg.value_info.retain(|v| v.name != cut.name);
     tg.input.insert(0, cut);
     let tokens = channels + extra.len();
     let w = Weights {
@@ -400,8 +462,12 @@ pub(crate) fn split(
         w2t,
         b2,
     };
-    let front = Front::new(w, window);
-    let tail_shape = [tokens, o2, front.q];
+    let front = Front::new(w, window, time_major.is_some());
+    let tail_shape = if front.time_major {
+        [tokens, front.q, o2]
+    } else {
+        [tokens, o2, front.q]
+    };
     Ok(Split {
         front,
         tail,
@@ -447,12 +513,13 @@ fn relu_max(out: &mut [f32], a: &[f32], b: &[f32]) {
 }
 
 impl Front {
-    fn new(w: Weights, l: usize) -> Front {
+    fn new(w: Weights, l: usize, time_major: bool) -> Front {
         let tokens = w.sensors + w.extra.len();
         let ring = (l + 8).next_power_of_two();
         let (o1, o2) = (w.o1, w.o2);
         Front {
             tokens,
+            time_major,
             l,
             h: l / 2,
             q: l / 4,
@@ -624,14 +691,26 @@ impl Front {
             }
             let base = t * o2 * q;
             let s2 = &self.s2;
-            for o in 0..o2 {
-                out[base + o * q] = s2[o].max(s2[o2 + o]).max(0.0);
-                out[base + o * q + q - 1] = s2[2 * o2 + o].max(s2[3 * o2 + o]).max(0.0);
-            }
-            for i in 1..q - 1 {
-                let k = (t * ring + ((s + 4 * i as u64) as usize & mask)) * o2;
-                for (o, v) in self.p2[k..k + o2].iter().enumerate() {
-                    out[base + o * q + i] = *v;
+            if self.time_major {
+                let feats = &mut out[base..base + q * o2];
+                let (first, rest) = feats.split_at_mut(o2);
+                relu_max(first, &s2[..o2], &s2[o2..2 * o2]);
+                let last = (q - 2) * o2;
+                relu_max(&mut rest[last..], &s2[2 * o2..3 * o2], &s2[3 * o2..]);
+                for (i, col) in rest[..last].chunks_exact_mut(o2).enumerate() {
+                    let k = (t * ring + ((s + 4 * (i + 1) as u64) as usize & mask)) * o2;
+                    col.copy_from_slice(&self.p2[k..k + o2]);
+                }
+            } else {
+                for o in 0..o2 {
+                    out[base + o * q] = s2[o].max(s2[o2 + o]).max(0.0);
+                    out[base + o * q + q - 1] = s2[2 * o2 + o].max(s2[3 * o2 + o]).max(0.0);
+                }
+                for i in 1..q - 1 {
+                    let k = (t * ring + ((s + 4 * i as u64) as usize & mask)) * o2;
+                    for (o, v) in self.p2[k..k + o2].iter().enumerate() {
+                        out[base + o * q + i] = *v;
+                    }
                 }
             }
         }
@@ -665,8 +744,10 @@ mod tests {
     #[test]
     fn the_embedding_of_the_fixture_splits_off_with_its_sizes() {
         let sp = split(&fixture(), 10, 50).unwrap();
-        // 10 sensor channels + 3 constant (zero) phase-state channels, conv 32 then 64, 50 → 12.
-        assert_eq!(sp.tail_shape, [13, 64, 12]);
+        // 10 sensor channels + 3 constant (zero) phase-state channels, conv 32 then 64, 50 → 12,
+        // handed over time-major (the linear map's weight permuted to match).
+        assert!(sp.front.time_major);
+        assert_eq!(sp.tail_shape, [13, 12, 64]);
         assert_eq!(sp.front.w.extra, vec![0.0; 3]);
         let g = sp.tail.graph.as_ref().unwrap();
         assert_eq!(g.input[0].name, "max_pool1d_1");
