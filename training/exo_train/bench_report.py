@@ -102,9 +102,12 @@ def cost_lines(cost: dict, methods: list[str], window: int) -> list[str]:
         if not ms:
             continue
         pre_s = [c["pretrain_seconds"] for c in ms if c.get("pretrain_seconds") is not None]
+        caps = sorted({int(c["epochs_cap"]) for c in ms if c.get("epochs_cap") is not None})
+        cap = f" (capped at {', '.join(map(str, caps))} in {sum(c.get('epochs_cap') is not None for c in ms)} " \
+              f"of {len(ms)} folds)" if caps else ""
         rows.append(f"| {LABELS.get(m, m)} | {ms[0]['params'] / 1e6:.2f} M | "
                     f"{np.median([c['train_seconds'] for c in ms]) / 60:.1f} | "
-                    f"{np.median([c['epochs'] for c in ms]):.0f} | "
+                    f"{np.median([c['epochs'] for c in ms]):.0f}{cap} | "
                     f"{(f'{np.median(pre_s) / 60:.1f}' if pre_s else '—')} | {len(ms)} |")
     if not rows:
         return []

@@ -138,11 +138,14 @@ def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple,
 def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list[str] | None = None,
                   windows: list[int] | None = None, threads: int = 1, seed: int = 0, folds: int | None = None,
                   log=print, epochs: int | None = None, bar_pct: float | None = None,
-                  report_only: bool = False, restore_from: Path | None = None) -> dict:
+                  report_only: bool = False, restore_from: Path | None = None,
+                  only_folds: list[int] | None = None) -> dict:
     """Runs (or resumes) every method × window × fold; writes the results and the report.
 
-    The report covers every result on disk under `out` (so runs of method subsets in parallel
-    processes end in one report); `report_only` skips the runs."""
+    The report covers every result on disk under `out` (so runs of method subsets or of fold
+    subsets, `only_folds` (0-based), in parallel processes end in one report); `report_only`
+    skips the runs. With `epochs`, each learned result records the cap (`epochs_cap`), and the
+    report's cost table shows it."""
     out = Path(out)
     (out / "results").mkdir(parents=True, exist_ok=True)
     methods = methods or DEFAULT_METHODS
@@ -154,6 +157,8 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
     subjects = ds.subjects
     cv = D.cv_folds(subjects, folds or n_folds_for(len(subjects)), seed=seed)
     (out / "folds.json").write_text(json.dumps([{"train": a, "val": b, "test": c} for a, b, c in cv], indent=2))
+    if only_folds is not None and any(not 0 <= k < len(cv) for k in only_folds):
+        raise ValueError(f"folds {[k + 1 for k in only_folds]}: this dataset has folds 1–{len(cv)}")
     if restore_from is not None:
         log(f"[benchmark] restored {restore(Path(restore_from), out, cv)} result files from {restore_from}")
     t0 = time.time()
@@ -162,7 +167,7 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
             kind, over = METHODS[m]
             for k, fold in enumerate(cv):
                 p = out / "results" / f"{m}-w{w}-fold{k}.json"
-                if p.exists():
+                if p.exists() or (only_folds is not None and k not in only_folds):
                     continue
                 t1 = time.time()
                 log(f"[benchmark] {m} window {w} fold {k + 1}/{len(cv)} (test {', '.join(fold[2])})")
@@ -173,6 +178,8 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
                 rec = {"method": m, "window": w, "fold": k, "seconds": time.time() - t1, "subjects": res}
                 if kind == "learned":
                     rec["cost"] = run_cost(out, m, w, k)
+                    if epochs is not None and rec["cost"] is not None:
+                        rec["cost"]["epochs_cap"] = epochs
                 p.write_text(json.dumps(rec, default=float, indent=1))
     results = collect(out)
     from .bench_report import write_report

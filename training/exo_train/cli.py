@@ -122,9 +122,13 @@ def main(argv=None) -> int:
                                                  "also tctst-rnn tctst-mlp tctst-patch (Table I)")
     bm.add_argument("--windows", nargs="+", type=int, default=[100], help="look-back windows in samples")
     bm.add_argument("--folds", type=int, help="number of folds (default: 5 for 10 subjects, 4 for 8)")
+    bm.add_argument("--only-folds", nargs="+", type=int, metavar="K",
+                    help="run only these folds, numbered as in the log (1 = first); processes running "
+                         "other folds of the same --out end in one report")
     bm.add_argument("--threads", type=int, default=1)
     bm.add_argument("--seed", type=int, default=0)
-    bm.add_argument("--epochs", type=int, help="override the budget's epochs (smoke runs)")
+    bm.add_argument("--epochs", type=int, help="cap the budget's epochs (smoke runs, or a method too slow for "
+                                               "the budget: the cap is recorded and shown in the report)")
     bm.add_argument("--bar", type=float, help="absolute phase-RMSE bar (%%) the proposed method is reported against")
     bm.add_argument("--report-only", action="store_true", help="rebuild the report from the results on disk")
     bm.add_argument("--restore-from", metavar="REPORT_DIR",
@@ -169,7 +173,8 @@ def main(argv=None) -> int:
 
             run_benchmark(a.data, Path(a.out), a.budget, a.methods, a.windows, a.threads, a.seed, a.folds,
                           epochs=a.epochs, bar_pct=a.bar, report_only=a.report_only,
-                          restore_from=a.restore_from)
+                          restore_from=a.restore_from,
+                          only_folds=[k - 1 for k in a.only_folds] if a.only_folds else None)
             print(f"report: {a.out}/report.md (numbers in summary.json, per fold in results/)")
         elif a.cmd == "evaluate":
             from .api import evaluate_exported, evaluate_run

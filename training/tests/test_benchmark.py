@@ -116,6 +116,8 @@ def test_ci_benchmark_runs_every_method_and_writes_the_report(tmp_path, sim_hipe
     c = s["costs"]["tctst-pre"]["50"]["0"]
     assert c["params"] > 0 and c["epochs"] >= 1 and c["train_seconds"] > 0 and c["pretrain_seconds"] > 0
     assert "tbe" not in s["costs"] and "### Cost" in report
+    # The epoch cap of this call is recorded with every learned fold and shown in the cost table.
+    assert c["epochs_cap"] == 1 and "(capped at 1 in 2 of 2 folds)" in report
     # The bar: against the oracle, every learned baseline and the absolute figure.
     assert "### The bar" in report and "absolute bar | 4.00" in report
     for m in ("tbe-oracle", "tctst", "bilstm", "tcn", "patchtst"):
@@ -133,6 +135,23 @@ def test_ci_benchmark_runs_every_method_and_writes_the_report(tmp_path, sim_hipe
                   epochs=1)
     assert {p.name: p.stat().st_mtime for p in (out / "results").glob("*.json")} == before
     assert set(METHODS) >= set(methods)
+
+
+def test_only_folds_runs_the_given_folds_and_the_report_covers_every_result(tmp_path, sim_hipexo):
+    out = tmp_path / "bench"
+    subjects = D.load([str(sim_hipexo)]).subjects
+    res = run_benchmark([str(sim_hipexo)], out, budget="ci", methods=["tbe"], windows=[50], folds=2,
+                        log=lambda m: None, only_folds=[1])
+    assert sorted(p.name for p in (out / "results").glob("*.json")) == ["tbe-w50-fold1.json"]
+    fold1 = json.loads((out / "folds.json").read_text())[1]["test"]
+    assert set(res["tbe"][50]) == set(fold1) and len(fold1) < len(subjects)
+    # Another process's fold lands in the same folder; the report then has every subject.
+    res = run_benchmark([str(sim_hipexo)], out, budget="ci", methods=["tbe"], windows=[50], folds=2,
+                        log=lambda m: None, only_folds=[0])
+    assert set(res["tbe"][50]) == set(subjects)
+    with pytest.raises(ValueError, match="folds 1–2"):
+        run_benchmark([str(sim_hipexo)], out, budget="ci", methods=["tbe"], windows=[50], folds=2,
+                      log=lambda m: None, only_folds=[2])
 
 
 def test_a_lost_run_folder_is_restored_from_its_report_whole_folds_only(tmp_path):
