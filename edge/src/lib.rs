@@ -23,6 +23,7 @@ pub mod checks;
 pub mod core;
 pub mod metrics;
 pub mod model;
+mod rowsoftmax;
 pub mod source;
 pub mod spool;
 mod stream;

@@ -143,13 +143,14 @@ impl PhaseModel {
         let proto = tract_onnx::onnx()
             .proto_model_for_read(&mut reader)
             .map_err(tract_err)?;
-        let model = tract_onnx::onnx()
+        let mut model = tract_onnx::onnx()
             .model_for_proto_model(&proto)
             .map_err(tract_err)?
             .with_input_fact(0, f32::fact([1, c, l]).into())
             .map_err(tract_err)?
             .into_optimized()
             .map_err(tract_err)?;
+        crate::rowsoftmax::replace(&mut model).map_err(tract_err)?;
         let n_out = model.output_outlets().map_err(tract_err)?.len();
         if n_out != manifest.outputs.len() {
             return Err(ModelError::Contract(format!(
@@ -474,13 +475,14 @@ fn streamed(
 ) -> Result<Streaming, String> {
     let sp = crate::stream::split(proto, c, l)?;
     let err = |e: TractError| format!("the graph after the embedding: {e:#}");
-    let model = tract_onnx::onnx()
+    let mut model = tract_onnx::onnx()
         .model_for_proto_model(&sp.tail)
         .map_err(err)?
         .with_input_fact(0, f32::fact(sp.tail_shape).into())
         .map_err(err)?
         .into_optimized()
         .map_err(err)?;
+    crate::rowsoftmax::replace(&mut model).map_err(err)?;
     let n = model.output_outlets().map_err(err)?.len();
     if n != n_out {
         return Err(format!(
