@@ -348,11 +348,12 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
         lines += error_share_lines([m for m in methods if agg.get(m, {}).get(ws)], results, w, LABELS)
         emb = [m for m in ("tctst", "tctst-rnn", "tctst-mlp", "tctst-patch") if agg.get(m, {}).get(ws)]
         if len(emb) > 1:
-            lines += ["", "### Embeddings inside TCTST (Table I)", "", "| embedding | phase RMSE % | rate MAE |",
-                      "|---|---|---|"]
+            lines += ["", "### Embeddings inside TCTST (Table I)", "", "| embedding | phase RMSE % | rate MAE | n |",
+                      "|---|---|---|---|"]
             for m in emb:
                 a = agg[m][ws]
-                lines.append(f"| {LABELS[m]} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['rate_mae_pct'], 3)} |")
+                lines.append(f"| {LABELS[m]} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['rate_mae_pct'], 3)} | "
+                             f"{a['phase_rmse_pct'][2]} |")
         lines += bar_lines(agg, ws, proposed, bar_pct, results=results)
         lines += cost_lines(cost, methods, w)
         tt = sm["t_tests"].get(ws, {})
