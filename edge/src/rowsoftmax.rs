@@ -16,9 +16,8 @@ use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
 pub(crate) struct RowSoftmax;
 
 /// Below this, `exp` is under f32's smallest normal number (1.2e-38, e^−87.3): the term is
-/// written as 0 instead, which moves no output by more than that, and keeps libm off its
-/// underflow path (≈ 0.7 µs a call here: the −1e9 logits of the padded attention rows took
-/// this op from 5 to 125 µs).
+/// written as 0 instead (which moves no output by more than that), so the −1e9 logits of the
+/// padded attention rows never reach libm's underflow handling.
 const EXP_FLOOR: f32 = -87.0;
 
 /// Every `row`-long row of `data` in place. On x86_64 with AVX2 the loops are compiled with
