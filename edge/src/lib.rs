@@ -12,6 +12,7 @@
 //!   paper's gait-event rule.
 //! * [`template`]: trajectory templates θ(φ) from labelled strides.
 //! * [`model`]: the ONNX phase model run by tract on one reusable state.
+//! * [`linear`]: the Transformer's linear layers as packed-weight tile kernels (AVX-512/AVX2).
 //! * `stream` (internal): the TCTST embedding's convolutions one new column per sample, with
 //!   the rest of the graph in tract.
 //! * [`metrics`]: phase RMSE with circular error, event matching, percentiles.
@@ -21,6 +22,7 @@
 pub mod agent;
 pub mod checks;
 pub mod core;
+pub mod linear;
 pub mod metrics;
 pub mod model;
 mod rowsoftmax;

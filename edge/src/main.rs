@@ -95,6 +95,10 @@ enum Cmd {
         /// comparison; the agent streams whenever the model allows it).
         #[arg(long)]
         full_graph: bool,
+        /// Run the linear layers with tract's own matrix kernels instead of the edge's
+        /// packed-weight tiles (for comparison; the agent uses the tiles on CPUs with AVX2).
+        #[arg(long)]
+        tract_matmul: bool,
         /// Also write every timed tick's duration (µs, one per line, in order) to this file.
         #[arg(long, value_name = "FILE")]
         times: Option<PathBuf>,
@@ -500,16 +504,20 @@ fn main() -> Result<()> {
             json,
             profile,
             full_graph,
+            tract_matmul,
             times,
-        } => cli::bench::run(
-            &model,
-            iters,
-            warmup,
-            json,
-            profile,
-            full_graph,
-            times.as_deref(),
-        ),
+        } => {
+            exo_edge::linear::set_enabled(!tract_matmul);
+            cli::bench::run(
+                &model,
+                iters,
+                warmup,
+                json,
+                profile,
+                full_graph,
+                times.as_deref(),
+            )
+        }
         Cmd::Run {
             config,
             device,

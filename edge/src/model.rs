@@ -148,9 +148,9 @@ impl PhaseModel {
             .map_err(tract_err)?
             .with_input_fact(0, f32::fact([1, c, l]).into())
             .map_err(tract_err)?
-            .into_optimized()
+            .into_typed()
             .map_err(tract_err)?;
-        crate::rowsoftmax::replace(&mut model).map_err(tract_err)?;
+        optimise(&mut model).map_err(tract_err)?;
         let n_out = model.output_outlets().map_err(tract_err)?.len();
         if n_out != manifest.outputs.len() {
             return Err(ModelError::Contract(format!(
@@ -466,6 +466,18 @@ impl PhaseModel {
     }
 }
 
+/// tract's declutter passes, the edge's own linear layers in place of tract's products
+/// ([`crate::linear`]), tract's code generation, then the edge's row softmax
+/// ([`crate::rowsoftmax`]).
+fn optimise(model: &mut TypedModel) -> TractResult<()> {
+    model.declutter()?;
+    let linear = crate::linear::replace(model)?;
+    model.optimize()?;
+    let softmax = crate::rowsoftmax::replace(model)?;
+    tracing::debug!(linear, softmax, "edge ops in the plan");
+    Ok(())
+}
+
 /// The graph after the streaming embedding, loaded and optimised, or why it cannot be.
 fn streamed(
     proto: &tract_onnx::pb::ModelProto,
@@ -480,9 +492,9 @@ fn streamed(
         .map_err(err)?
         .with_input_fact(0, f32::fact(sp.tail_shape).into())
         .map_err(err)?
-        .into_optimized()
+        .into_typed()
         .map_err(err)?;
-    crate::rowsoftmax::replace(&mut model).map_err(err)?;
+    optimise(&mut model).map_err(err)?;
     let n = model.output_outlets().map_err(err)?.len();
     if n != n_out {
         return Err(format!(

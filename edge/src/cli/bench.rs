@@ -132,6 +132,7 @@ pub fn run(
         "engine": format!("tract-onnx {}", TRACT_VERSION),
         "threads": 1,
         "streaming_embedding": streaming,
+        "linear_kernels": exo_edge::linear::kernels(),
         "streaming_note": streaming_note,
         "load_ms": load_ms,
         "fresh_window_inference_us": cold_us,
@@ -164,10 +165,11 @@ pub fn run(
         println!("{out}");
     } else {
         println!(
-            "{}: input [1, {c}, {l}], {iters} ticks: p50 {p50:.1} µs, p99 {p99:.1} µs, max {max:.1} µs (tract {}, {})",
+            "{}: input [1, {c}, {l}], {iters} ticks: p50 {p50:.1} µs, p99 {p99:.1} µs, max {max:.1} µs (tract {}, {}, linear layers: {})",
             path.display(),
             TRACT_VERSION,
-            if streaming { "streaming embedding" } else { "full graph every tick" }
+            if streaming { "streaming embedding" } else { "full graph every tick" },
+            exo_edge::linear::kernels()
         );
         if let Some(us) = cold_us {
             println!(
