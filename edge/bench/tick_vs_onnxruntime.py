@@ -2,7 +2,8 @@
 per-inference time on the same ONNX file, one core, several runs, medians.
 
     .venv/bin/python edge/bench/tick_vs_onnxruntime.py MODEL [MODEL ...] [--runs 5] [--iters 2000]
-        [--exo-edge target/debug/exo-edge] [--out out/bench/edge.json]
+        [--exo-edge target/debug/exo-edge] [--out out/bench/edge.json] [--full-graph-too]
+        [--tract-matmul-too]
 
 MODEL: an ONNX file or a folder with model.onnx (+ manifest.json). Both engines are pinned to
 one core (`taskset -c 0` when available; onnxruntime with one intra-op thread). Results per
@@ -52,10 +53,9 @@ def ort_times(path: Path, iters: int, warmup: int) -> dict:
             "engine": f"onnxruntime {ort.__version__}", "input": shape}
 
 
-def tract_times(exe: str, model: Path, iters: int, warmup: int, full_graph: bool = False) -> dict:
-    cmd = [exe, "bench", "--model", str(model), "--iters", str(iters), "--warmup", str(warmup), "--json"]
-    if full_graph:
-        cmd.append("--full-graph")
+def tract_times(exe: str, model: Path, iters: int, warmup: int, flags: tuple = ()) -> dict:
+    cmd = [exe, "bench", "--model", str(model), "--iters", str(iters), "--warmup", str(warmup), "--json",
+           *flags]
     if shutil.which("taskset"):
         cmd = ["taskset", "-c", "0"] + cmd
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
@@ -72,6 +72,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=Path("out/bench/edge.json"))
     p.add_argument("--full-graph-too", action="store_true",
                    help="also time tract running the whole graph every tick (no streaming embedding)")
+    p.add_argument("--tract-matmul-too", action="store_true",
+                   help="also time the tick with tract's own matrix kernels for the linear layers "
+                        "(`exo-edge bench --linear-kernels tract`) instead of the edge's packed tiles")
     a = p.parse_args(argv)
     if shutil.which("taskset"):
         os.sched_setaffinity(0, {0})
@@ -81,17 +84,23 @@ def main(argv=None) -> int:
     for m in a.models:
         key = str(m)
         r = res.setdefault(key, {"tract": [], "onnxruntime": []})
+        # Variants beside the agent's own tick: list name, exo-edge flags.
+        variants = [("tract", ())]
         if a.full_graph_too:
-            r.setdefault("tract_full", [])
-        full_n = lambda: len(r["tract_full"]) if a.full_graph_too else a.runs
-        while len(r["tract"]) < a.runs or len(r["onnxruntime"]) < a.runs or full_n() < a.runs:
+            variants.append(("tract_full", ("--full-graph",)))
+        if a.tract_matmul_too:
+            variants.append(("tract_own_matmul", ("--linear-kernels", "tract")))
+        for name, _ in variants:
+            r.setdefault(name, [])
+        todo = lambda: [v for v in variants if len(r[v[0]]) < a.runs] + (
+            [("onnxruntime", None)] if len(r["onnxruntime"]) < a.runs else [])
+        while todo():
             # Interleave the engines so that machine noise hits all alike.
-            if len(r["tract"]) < a.runs:
-                r["tract"].append(tract_times(a.exo_edge, m, a.iters, a.warmup))
-            if full_n() < a.runs:
-                r["tract_full"].append(tract_times(a.exo_edge, m, a.iters, a.warmup, full_graph=True))
-            if len(r["onnxruntime"]) < a.runs:
-                r["onnxruntime"].append(ort_times(onnx_path(m), a.iters, a.warmup))
+            for name, flags in todo():
+                if flags is None:
+                    r[name].append(ort_times(onnx_path(m), a.iters, a.warmup))
+                else:
+                    r[name].append(tract_times(a.exo_edge, m, a.iters, a.warmup, flags))
             a.out.write_text(json.dumps(res, indent=2) + "\n")
             print(f"{m}: run {len(r['tract'])}/{a.runs}", file=sys.stderr)
         med = lambda eng, k: statistics.median(x[k] for x in r[eng][: a.runs])
@@ -100,18 +109,22 @@ def main(argv=None) -> int:
         full = ""
         if a.full_graph_too:
             full = f"{med('tract_full', 'p50_us'):.0f} / {med('tract_full', 'p99_us'):.0f}"
+        own = ""
+        if a.tract_matmul_too:
+            own = f"{med('tract_own_matmul', 'p50_us'):.0f} / {med('tract_own_matmul', 'p99_us'):.0f}"
         rows.append((m, r["tract"][0].get("input"), med("tract", "p50_us"), med("tract", "p99_us"),
                      med("tract", "max_us"), med("onnxruntime", "p50_us"), med("onnxruntime", "p99_us"),
                      statistics.median(ratios), r["tract"][0].get("engine"), r["onnxruntime"][0]["engine"],
-                     r["tract"][0].get("streaming_embedding"), full, best))
+                     r["tract"][0].get("streaming_embedding"), full, best, own))
     print("| model | input | streaming embedding | tract tick p50 / p99 / max µs | tract full graph p50 / p99 µs "
-          "| onnxruntime inference p50 / p99 µs | tract ÷ ort (median of per-run p50 ratios) "
-          "| tract ÷ ort (fastest run's p50 each) |")
-    print("|---|---|---|---|---|---|---|---|")
-    for m, inp, tp50, tp99, tmax, op50, op99, ratio, te, oe, st, full, best in rows:
+          "| tract's own matmul p50 / p99 µs | onnxruntime inference p50 / p99 µs "
+          "| tract ÷ ort (median of per-run p50 ratios) | tract ÷ ort (fastest run's p50 each) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for m, inp, tp50, tp99, tmax, op50, op99, ratio, te, oe, st, full, best, own in rows:
         print(f"| {m} | {inp} | {'yes' if st else 'no'} | {tp50:.0f} / {tp99:.0f} / {tmax:.0f} | {full or '–'} "
-              f"| {op50:.0f} / {op99:.0f} | {ratio:.2f} | {best:.2f} |")
-    print(f"\n{rows[0][8]}, {rows[0][9]}; {a.runs} runs × {a.iters} iterations, one core.")
+              f"| {own or '–'} | {op50:.0f} / {op99:.0f} | {ratio:.2f} | {best:.2f} |")
+    print(f"\n{rows[0][8]}, {rows[0][9]}, linear layers {r['tract'][0].get('linear_kernels', '?')}; "
+          f"{a.runs} runs × {a.iters} iterations, one core.")
     return 0
 
 

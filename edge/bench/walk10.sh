@@ -30,16 +30,21 @@ secs=$(python3 -c "print(int($minutes*60+20))")
 "$exe" listen --fleet bench --listen "tcp/127.0.0.1:$port" --ack --seconds "$secs" > "$out/listen.json" 2> "$out/listen.log" &
 lp=$!
 sleep 2
+# Steal time (the 8th value of /proc/stat's `cpu` line, in USER_HZ = 1/100 s): time the
+# virtual CPUs were ready to run but the host ran something else.
+steal0=$(awk '/^cpu /{print $9}' /proc/stat)
 "$exe" run --config "$out/agent.json5" --report "$out/report.json" 2> "$out/agent.log"
+steal1=$(awk '/^cpu /{print $9}' /proc/stat)
 wait $lp
-python3 - "$out" <<'PY'
+python3 - "$out" "$((steal1 - steal0))" <<'PY'
 import json, sys
 out = sys.argv[1]
+steal_s = int(sys.argv[2]) / 100
 r = json.load(open(f"{out}/report.json")); l = json.load(open(f"{out}/listen.json"))
 s = r["status"]; rt = r["rt"]
-md = f"""| ticks | deadline misses | late starts | queue full | tick p50 / p99 / max µs (last 10 s) | model ticks | batches published / acked | listener: batches, gaps, duplicates | spool depth at end |
-|---|---|---|---|---|---|---|---|---|
-| {rt['ticks']} | {rt['deadline_misses']} | {rt['late_starts']} | {rt['queue_full']} | {s['tick_p50_us']:.0f} / {s['tick_p99_us']:.0f} / {s['tick_max_us']:.0f} | {rt['counters']['model_ticks']} | {s['counters']['batches_published']} / {s['counters']['spool_acked']} | {l['streams'].get('imu',{}).get('valid',0)}, {l['batch_gaps']}, {l['batch_duplicates']} | {s['spool_depth']} |
+md = f"""| ticks | deadline misses | late starts | queue full | tick p50 / p99 / max µs (last 10 s) | model ticks | batches published / acked | listener: batches, gaps, duplicates | spool depth at end | steal time, both vCPUs |
+|---|---|---|---|---|---|---|---|---|---|
+| {rt['ticks']} | {rt['deadline_misses']} | {rt['late_starts']} | {rt['queue_full']} | {s['tick_p50_us']:.0f} / {s['tick_p99_us']:.0f} / {s['tick_max_us']:.0f} | {rt['counters']['model_ticks']} | {s['counters']['batches_published']} / {s['counters']['spool_acked']} | {l['streams'].get('imu',{}).get('valid',0)}, {l['batch_gaps']}, {l['batch_duplicates']} | {s['spool_depth']} | {steal_s:.2f} s |
 """
 open(f"{out}/summary.md", "w").write(md)
 print(md)

@@ -14,30 +14,56 @@
 //! outputs differ from tract's by rounding only.
 //!
 //! It is put in place of tract's `EinSum` in the decluttered model, before code generation
-//! ([`replace`]); on a CPU without AVX2 and FMA (or with [`set_enabled`]`(false)`) nothing is
+//! ([`replace`]); on a CPU without AVX2 and FMA (or with [`Kernels::Tract`]) nothing is
 //! replaced and tract's own kernels run.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicU8, Ordering};
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::binary::{BinMiniOp, TypedBinOp};
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::math::{Add, Max};
 
-static ENABLED: AtomicBool = AtomicBool::new(true);
-
-/// Whether models loaded from now on use [`PackedLinear`] (default: yes, where the CPU has the
-/// instructions). `exo-edge bench --tract-matmul` turns it off to time tract's own kernels.
-pub fn set_enabled(on: bool) {
-    ENABLED.store(on, Ordering::Relaxed);
+/// Which kernels the linear layers of models loaded from now on run on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernels {
+    /// The widest tile this CPU has (AVX-512, else AVX2 + FMA), else tract's (the default).
+    Auto,
+    /// The AVX2 tile even where AVX-512 exists (tract's where AVX2 is missing), to time it.
+    Avx2,
+    /// tract's own matrix kernels.
+    Tract,
 }
 
-/// Which kernels the linear layers of models loaded now run on: `"avx512 tiles"`,
-/// `"avx2 tiles"` or `"tract"`.
+static KERNELS: AtomicU8 = AtomicU8::new(0);
+
+/// Chooses the kernels for models loaded from now on (the agent keeps [`Kernels::Auto`];
+/// `exo-edge bench --linear-kernels` sets the others for comparison).
+pub fn set_kernels(k: Kernels) {
+    let v = match k {
+        Kernels::Auto => 0,
+        Kernels::Avx2 => 1,
+        Kernels::Tract => 2,
+    };
+    KERNELS.store(v, Ordering::Relaxed);
+}
+
+/// The tile this process uses for models loaded now, or `None` for tract's kernels.
+fn chosen() -> Option<Isa> {
+    let isa = Isa::detect()?;
+    match KERNELS.load(Ordering::Relaxed) {
+        0 => Some(isa),
+        1 => Some(Isa::Avx2),
+        _ => None,
+    }
+}
+
+/// What the linear layers of models loaded now run on: `"avx512 tiles"`, `"avx2 tiles"` or
+/// `"tract"`.
 pub fn kernels() -> &'static str {
-    match (ENABLED.load(Ordering::Relaxed), Isa::detect()) {
-        (true, Some(Isa::Avx512)) => "avx512 tiles",
-        (true, Some(Isa::Avx2)) => "avx2 tiles",
-        _ => "tract",
+    match chosen() {
+        Some(Isa::Avx512) => "avx512 tiles",
+        Some(Isa::Avx2) => "avx2 tiles",
+        None => "tract",
     }
 }
 
@@ -766,16 +792,13 @@ fn candidate(model: &TypedModel, id: usize, isa: Isa) -> TractResult<Option<Type
 
 /// Puts a [`PackedLinear`] in place of every product of a constant 2-D f32 weight (with the
 /// bias, ReLU or residual addition after it) in `model`, a decluttered model about to be
-/// optimised; returns how many. Nothing is replaced on a CPU without AVX2 and FMA, or after
-/// [`set_enabled`]`(false)`.
+/// optimised; returns how many. Nothing is replaced on a CPU without AVX2 and FMA, or with
+/// [`Kernels::Tract`].
 pub(crate) fn replace(model: &mut TypedModel) -> TractResult<usize> {
-    let Some(isa) = Isa::detect() else {
-        return Ok(0);
-    };
-    if !ENABLED.load(Ordering::Relaxed) {
-        return Ok(0);
+    match chosen() {
+        Some(isa) => replace_with(model, isa),
+        None => Ok(0),
     }
-    replace_with(model, isa)
 }
 
 fn replace_with(model: &mut TypedModel, isa: Isa) -> TractResult<usize> {

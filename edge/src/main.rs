@@ -95,10 +95,11 @@ enum Cmd {
         /// comparison; the agent streams whenever the model allows it).
         #[arg(long)]
         full_graph: bool,
-        /// Run the linear layers with tract's own matrix kernels instead of the edge's
-        /// packed-weight tiles (for comparison; the agent uses the tiles on CPUs with AVX2).
-        #[arg(long)]
-        tract_matmul: bool,
+        /// The kernels of the linear layers: `auto` (the agent's: the widest packed-weight tile
+        /// the CPU has, AVX-512 or AVX2), `avx2` (the AVX2 tile even with AVX-512), `tract`
+        /// (tract's own matrix kernels), for comparison.
+        #[arg(long, value_enum, default_value = "auto")]
+        linear_kernels: LinearKernels,
         /// Also write every timed tick's duration (µs, one per line, in order) to this file.
         #[arg(long, value_name = "FILE")]
         times: Option<PathBuf>,
@@ -182,6 +183,14 @@ enum Cmd {
         #[arg(long, conflicts_with = "model")]
         no_model: bool,
     },
+}
+
+/// `exo-edge bench --linear-kernels`.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum LinearKernels {
+    Auto,
+    Avx2,
+    Tract,
 }
 
 #[derive(Subcommand)]
@@ -504,10 +513,14 @@ fn main() -> Result<()> {
             json,
             profile,
             full_graph,
-            tract_matmul,
+            linear_kernels,
             times,
         } => {
-            exo_edge::linear::set_enabled(!tract_matmul);
+            exo_edge::linear::set_kernels(match linear_kernels {
+                LinearKernels::Auto => exo_edge::linear::Kernels::Auto,
+                LinearKernels::Avx2 => exo_edge::linear::Kernels::Avx2,
+                LinearKernels::Tract => exo_edge::linear::Kernels::Tract,
+            });
             cli::bench::run(
                 &model,
                 iters,
