@@ -395,6 +395,15 @@ pub struct RtSummary {
     pub ticks: u64,
     /// Ticks longer than the deadline.
     pub deadline_misses: u64,
+    /// Of those, the ticks in which the loop thread ran for less than half the deadline
+    /// (its thread CPU clock against the wall clock): the CPU was taken from it — by the
+    /// kernel or, on a virtual machine, by the host (steal time) — rather than the tick's
+    /// work being too long.
+    pub misses_not_run: u64,
+    /// The longest tick over the deadline, µs (0 without a miss).
+    pub worst_miss_us: f64,
+    /// The loop thread's CPU time during that tick, µs.
+    pub worst_miss_cpu_us: f64,
     /// Ticks started more than one period late.
     pub late_starts: u64,
     /// Ticks the I/O queue could not take.
@@ -405,6 +414,23 @@ pub struct RtSummary {
     pub last_t_s: f64,
     /// Core counters.
     pub counters: Counters,
+}
+
+/// CPU time the calling thread has run, µs (`None` where the clock is unavailable). One
+/// `clock_gettime` per call, no allocation.
+fn thread_cpu_us() -> Option<f64> {
+    #[cfg(unix)]
+    {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // SAFETY: `ts` is a valid out-pointer; the call has no other effect.
+        if unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) } == 0 {
+            return Some(ts.tv_sec as f64 * 1e6 + ts.tv_nsec as f64 * 1e-3);
+        }
+    }
+    None
 }
 
 fn rt_loop(mut p: RtParts) -> RtSummary {
@@ -448,6 +474,7 @@ fn rt_loop(mut p: RtParts) -> RtSummary {
             }
         }
         let t0 = Instant::now();
+        let cpu0 = thread_cpu_us();
         loop {
             match p.cmd.try_recv() {
                 Ok(Command::Model(m)) => {
@@ -536,6 +563,18 @@ fn rt_loop(mut p: RtParts) -> RtSummary {
         let took = t0.elapsed();
         if took > p.deadline {
             s.deadline_misses += 1;
+            let wall_us = took.as_secs_f64() * 1e6;
+            let cpu_us = match (cpu0, thread_cpu_us()) {
+                (Some(a), Some(b)) => b - a,
+                _ => wall_us,
+            };
+            if cpu_us < 0.5 * p.deadline.as_secs_f64() * 1e6 {
+                s.misses_not_run += 1;
+            }
+            if wall_us > s.worst_miss_us {
+                s.worst_miss_us = wall_us;
+                s.worst_miss_cpu_us = cpu_us;
+            }
             tick.flags = PhaseFlags(tick.flags.0 | PhaseFlags::DEADLINE_MISS);
         }
         let msg = TickMsg {

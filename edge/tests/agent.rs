@@ -493,3 +493,67 @@ fn dataset_replay_yields_every_sample_in_order_then_ends() {
         .to_string();
     assert!(e.contains("nope"), "{e}");
 }
+
+/// A simulated wearer whose driver stalls once (the thread sleeps 30 ms inside the read: the
+/// CPU is taken from the loop, as a preemption or the host's steal would) and once takes
+/// 30 ms of work (a busy read): two deadline misses, told apart by the thread's CPU clock.
+struct StallingSource {
+    inner: exo_edge::source::RecordingSource,
+    n: u64,
+}
+
+impl exo_edge::source::SampleSource for StallingSource {
+    fn layout(&self) -> &'static exo_schemas::SensorLayout {
+        self.inner.layout()
+    }
+    fn rate_hz(&self) -> f64 {
+        self.inner.rate_hz()
+    }
+    fn next_sample(
+        &mut self,
+        out: &mut [f32],
+    ) -> Result<Option<f64>, exo_edge::source::SourceError> {
+        self.n += 1;
+        if self.n == 150 {
+            std::thread::sleep(Duration::from_millis(30));
+        }
+        if self.n == 250 {
+            let t0 = Instant::now();
+            while t0.elapsed() < Duration::from_millis(30) {
+                std::hint::spin_loop();
+            }
+        }
+        self.inner.next_sample(out)
+    }
+    fn describe(&self) -> String {
+        "simulator with one stall and one slow read".into()
+    }
+}
+
+#[test]
+fn a_deadline_miss_says_whether_the_loop_thread_was_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = base_config(&dir.path().join("spool"), None);
+    cfg.speed = 1.0;
+    cfg.duration_s = Some(3.5);
+    let source = StallingSource {
+        inner: cfg.source.open().unwrap(),
+        n: 0,
+    };
+    let rep = Agent::start_with(cfg, Box::new(source), None)
+        .unwrap()
+        .wait()
+        .unwrap();
+    let rt = rep.rt;
+    eprintln!(
+        "misses {} (thread not run {}), worst {:.0} µs wall / {:.0} µs CPU",
+        rt.deadline_misses, rt.misses_not_run, rt.worst_miss_us, rt.worst_miss_cpu_us
+    );
+    assert!(rt.deadline_misses >= 2, "{rt:?}");
+    assert!(rt.misses_not_run >= 1, "the stall: {rt:?}");
+    assert!(
+        rt.deadline_misses - rt.misses_not_run >= 1,
+        "the slow read ran on the CPU: {rt:?}"
+    );
+    assert!(rt.worst_miss_us >= 30_000.0, "{rt:?}");
+}
