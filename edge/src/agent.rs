@@ -404,6 +404,10 @@ pub struct RtSummary {
     pub worst_miss_us: f64,
     /// The loop thread's CPU time during that tick, µs.
     pub worst_miss_cpu_us: f64,
+    /// That tick's number (0-based).
+    pub worst_miss_tick: u64,
+    /// Its sample's time, s.
+    pub worst_miss_t_s: f64,
     /// Ticks started more than one period late.
     pub late_starts: u64,
     /// Ticks the I/O queue could not take.
@@ -574,6 +578,8 @@ fn rt_loop(mut p: RtParts) -> RtSummary {
             if wall_us > s.worst_miss_us {
                 s.worst_miss_us = wall_us;
                 s.worst_miss_cpu_us = cpu_us;
+                s.worst_miss_tick = s.ticks - 1;
+                s.worst_miss_t_s = t;
             }
             tick.flags = PhaseFlags(tick.flags.0 | PhaseFlags::DEADLINE_MISS);
         }
