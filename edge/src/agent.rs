@@ -396,9 +396,11 @@ pub struct RtSummary {
     /// Ticks longer than the deadline.
     pub deadline_misses: u64,
     /// Of those, the ticks in which the loop thread ran for less than half the deadline
-    /// (its thread CPU clock against the wall clock): the CPU was taken from it — by the
-    /// kernel or, on a virtual machine, by the host (steal time) — rather than the tick's
-    /// work being too long.
+    /// (its thread CPU clock against the wall clock): the kernel took the CPU from it (a
+    /// preemption, a sleep in a driver) rather than the tick's work being too long. Time a
+    /// hypervisor takes from the whole virtual CPU is not seen by the guest and is charged to
+    /// the thread's CPU clock (`edge/bench/clock_gap_probe.c` measures whether it is), so such
+    /// misses are not counted here.
     pub misses_not_run: u64,
     /// The longest tick over the deadline, µs (0 without a miss).
     pub worst_miss_us: f64,
