@@ -3,16 +3,19 @@
 # committed base model, publishing everything over Zenoh to a listening, acknowledging peer
 # (`exo-edge listen --ack`). Writes out/bench/walk10/{report.json,listen.json,summary.md}.
 # Run from the repository root after `make edge-bin`. MINUTES=1 for a short run; STREAM=false
-# runs the model's whole graph every tick (no streaming embedding), for comparison.
+# runs the model's whole graph every tick (no streaming embedding), for comparison; MODEL=DIR
+# walks with another exported model folder (model.onnx + manifest.json), e.g. the `paper`
+# preset's export.
 set -euo pipefail
 exe=${EXO_EDGE:-target/debug/exo-edge}
 minutes=${MINUTES:-10}
 stream=${STREAM:-true}
+model=${MODEL:-edge/models/base-hipexo10}
 out=out/bench/walk10
 rm -rf "$out" && mkdir -p "$out"
 port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')
 "$exe" keys gen --out "$out/keys" >/dev/null
-"$exe" keys sign-model --key "$out/keys/fleet.key" --model edge/models/base-hipexo10 --out "$out/model" >/dev/null
+"$exe" keys sign-model --key "$out/keys/fleet.key" --model "$model" --out "$out/model" >/dev/null
 cat > "$out/agent.json5" <<CFG
 {
   fleet: "bench", device: "walk10",
