@@ -72,6 +72,7 @@ const MAX_ROWS: usize = 14;
 
 /// The instruction set a [`PackedLinear`] was packed for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub(crate) enum Isa {
     /// 32-column panels, tiles of up to 14 rows.
     Avx512,
@@ -228,11 +229,25 @@ impl PackedLinear {
 
     /// `out[m, n]` from `x[m, k]` (and `residual[m, n]` with [`Tail::Residual`]).
     fn compute(&self, x: &[f32], residual: &[f32], out: &mut [f32]) {
+        let job = self.job(x, residual, out);
+        match self.isa {
+            // SAFETY: an op of this ISA is only made after `Isa::detect` found it on this CPU
+            // (`replace`, and the tests check before they force one).
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { x86::run_avx512(job) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { x86::run_avx2(job) },
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => job.run_portable(self.isa.nr()),
+        }
+    }
+
+    fn job<'a>(&'a self, x: &'a [f32], residual: &'a [f32], out: &'a mut [f32]) -> Job<'a> {
         let m = x.len() / self.k;
         debug_assert_eq!(x.len(), m * self.k);
         debug_assert_eq!(out.len(), m * self.n);
         debug_assert!(self.tail != Tail::Residual || residual.len() == out.len());
-        let job = Job {
+        Job {
             x,
             residual,
             out,
@@ -243,16 +258,6 @@ impl PackedLinear {
             bias: &self.bias,
             tail: self.tail,
             max_rows: self.isa.max_rows(),
-        };
-        match self.isa {
-            // SAFETY: an op of this ISA is only made after `Isa::detect` found it on this CPU
-            // (`replace`, and the tests check before they force one).
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { x86::run_avx512(job) },
-            #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { x86::run_avx2(job) },
-            #[cfg(not(target_arch = "x86_64"))]
-            _ => job.run_portable(self.isa.nr()),
         }
     }
 }
@@ -320,8 +325,8 @@ impl Job<'_> {
     }
 
     /// Plain loops in the same order (no tile kernel for this CPU; [`replace`] does not make
-    /// the op there, this keeps `compute` total).
-    #[cfg(not(target_arch = "x86_64"))]
+    /// the op there, this keeps `compute` total; the tests run it on x86_64 too).
+    #[cfg_attr(all(target_arch = "x86_64", not(test)), allow(dead_code))]
     fn run_portable(mut self, nr: usize) {
         let npan = self.n.div_ceil(nr);
         let mut acc = [[0f32; 32]; MAX_ROWS];
@@ -329,13 +334,12 @@ impl Job<'_> {
             let col0 = p * nr;
             let cols = nr.min(self.n - col0);
             for row in 0..self.m {
-                for j in 0..cols {
-                    let mut a = 0f32;
+                for (j, a) in acc[0].iter_mut().enumerate().take(cols) {
+                    *a = 0.0;
                     for kk in 0..self.k {
                         let w = self.panels[(p * self.k + kk) * nr + j];
-                        a = self.x[row * self.k + kk].mul_add(w, a);
+                        *a = self.x[row * self.k + kk].mul_add(w, *a);
                     }
-                    acc[0][j] = a;
                 }
                 self.store::<32>(&acc, row, 1, col0, cols);
             }
@@ -877,6 +881,9 @@ mod tests {
                             PackedLinear::new(isa, &w, &p, Some(&b), tail, tvec!(m, n)).unwrap();
                         let mut out = vec![f32::NAN; m * n];
                         op.compute(&x, &r, &mut out);
+                        // The portable loops (the path of CPUs without the tiles) agree.
+                        let mut plain = vec![f32::NAN; m * n];
+                        op.job(&x, &r, &mut plain).run_portable(isa.nr());
                         for row in 0..m {
                             for col in 0..n {
                                 let mut want = b[col] as f64;
@@ -896,6 +903,11 @@ mod tests {
                                     Tail::Residual => want += r[row * n + col] as f64,
                                 }
                                 let got = out[row * n + col] as f64;
+                                let p = plain[row * n + col] as f64;
+                                assert!(
+                                    (p - want).abs() <= (k + 1) as f64 * f32::EPSILON as f64 * scale,
+                                    "portable {m}×{k}×{n} {tail:?} t={transposed} [{row},{col}]: {p} vs {want}"
+                                );
                                 assert!(
                                     // The bound of a k-term f32 sum (k · ε · Σ|terms|).
                                     (got - want).abs() <= (k + 1) as f64 * f32::EPSILON as f64 * scale,
