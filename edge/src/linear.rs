@@ -450,49 +450,42 @@ mod x86 {
         };
     }
 
-    /// Every panel, every row chunk: the panel (`k × 32` floats) is read from memory once
-    /// and from the cache for the other chunks.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn run_avx512(mut job: Job<'_>) {
-        const NR: usize = 32;
-        let npan = job.n.div_ceil(NR);
-        let mut acc = [[0f32; NR]; MAX_ROWS];
-        for p in 0..npan {
-            let col0 = p * NR;
-            let cols = NR.min(job.n - col0);
-            for (row0, rows) in job.chunks() {
-                // SAFETY: `row0 + rows ≤ m` rows of `k` floats in `x`; panel `p` holds
-                // `k × 32` floats; `rows ≤ 14` (`max_rows`).
-                unsafe {
-                    let x = job.x.as_ptr().add(row0 * job.k);
-                    let panel = job.panels.as_ptr().add(p * job.k * NR);
-                    by_rows!(tile_avx512, rows, x, job.k, job.k, panel, &mut acc);
+    /// One driver per tile: every panel, every row chunk; the panel (`k × NR` floats) is read
+    /// from memory once and from the cache for the other chunks.
+    macro_rules! driver {
+        ($(#[$doc:meta])* $name:ident, $feature:literal, $nr:literal, $tile:ident) => {
+            $(#[$doc])*
+            #[target_feature(enable = $feature)]
+            pub(super) unsafe fn $name(mut job: Job<'_>) {
+                const NR: usize = $nr;
+                let npan = job.n.div_ceil(NR);
+                let mut acc = [[0f32; NR]; MAX_ROWS];
+                for p in 0..npan {
+                    let col0 = p * NR;
+                    let cols = NR.min(job.n - col0);
+                    for (row0, rows) in job.chunks() {
+                        // SAFETY: `row0 + rows ≤ m` rows of `k` floats in `x`; panel `p`
+                        // holds `k × NR` floats; `rows ≤ max_rows` of this tile.
+                        unsafe {
+                            let x = job.x.as_ptr().add(row0 * job.k);
+                            let panel = job.panels.as_ptr().add(p * job.k * NR);
+                            by_rows!($tile, rows, x, job.k, job.k, panel, &mut acc);
+                        }
+                        job.store::<NR>(&acc, row0, rows, col0, cols);
+                    }
                 }
-                job.store::<NR>(&acc, row0, rows, col0, cols);
             }
-        }
+        };
     }
 
-    /// As [`run_avx512`] with the AVX2 tile.
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn run_avx2(mut job: Job<'_>) {
-        const NR: usize = 16;
-        let npan = job.n.div_ceil(NR);
-        let mut acc = [[0f32; NR]; MAX_ROWS];
-        for p in 0..npan {
-            let col0 = p * NR;
-            let cols = NR.min(job.n - col0);
-            for (row0, rows) in job.chunks() {
-                // SAFETY: as in `run_avx512`, with `rows ≤ 6` and 16-float panel rows.
-                unsafe {
-                    let x = job.x.as_ptr().add(row0 * job.k);
-                    let panel = job.panels.as_ptr().add(p * job.k * NR);
-                    by_rows!(tile_avx2, rows, x, job.k, job.k, panel, &mut acc);
-                }
-                job.store::<NR>(&acc, row0, rows, col0, cols);
-            }
-        }
-    }
+    driver!(
+        /// The AVX-512 driver (32-column panels, up to 14 rows per tile).
+        run_avx512, "avx512f", 32, tile_avx512
+    );
+    driver!(
+        /// The AVX2 driver (16-column panels, up to 6 rows per tile).
+        run_avx2, "avx2,fma", 16, tile_avx2
+    );
 }
 
 impl Op for PackedLinear {
