@@ -116,6 +116,28 @@ def cost_lines(cost: dict, methods: list[str], window: int) -> list[str]:
             "|---|---|---|---|---|---|"] + rows
 
 
+SIZES = [("tctst", "edge"), ("tctst-mid", "mid"), ("tctst-pre", "edge"), ("tctst-pre-mid", "mid")]
+"""The TCTST methods of the size comparison (Table II) and the preset each runs (`--budget cpu`)."""
+
+
+def size_lines(agg: dict, ws: str) -> list[str]:
+    """Table II: TCTST at the paper's model sizes, when a run has more than the default one."""
+    from .benchmark import LABELS
+    from .models import PRESETS
+
+    rows = [(m, p) for m, p in SIZES if agg.get(m, {}).get(ws)]
+    if not any(p != "edge" for _, p in rows):
+        return []
+    out = ["", "### Model size (Table II)", "", "| method | E | heads | layers | phase RMSE % | stable | transition | n |",
+           "|---|---|---|---|---|---|---|---|"]
+    for m, p in rows:
+        a, c = agg[m][ws], PRESETS[p]
+        out.append(f"| {LABELS[m]} | {c['emb_dim']} | {c['n_heads']} | {c['n_layers']} | {_fmt(a['phase_rmse_pct'])} | "
+                   f"{_fmt(a['stable_phase_rmse_pct'])} | {_fmt(a['transition_phase_rmse_pct'])} | "
+                   f"{a['phase_rmse_pct'][2]} |")
+    return out
+
+
 def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, reference: str = "tbe-oracle",
               results: dict | None = None) -> list[str]:
     """The acceptance bar of the real data: the proposed method against the oracle time-based
@@ -354,6 +376,7 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
                 a = agg[m][ws]
                 lines.append(f"| {LABELS[m]} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['rate_mae_pct'], 3)} | "
                              f"{a['phase_rmse_pct'][2]} |")
+        lines += size_lines(agg, ws)
         lines += bar_lines(agg, ws, proposed, bar_pct, results=results)
         lines += cost_lines(cost, methods, w)
         tt = sm["t_tests"].get(ws, {})

@@ -28,6 +28,9 @@ PROPOSED = "tctst-pre"
 METHODS: dict[str, tuple[str, dict]] = {
     "tctst-pre": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True}),
     "tctst": ("learned", {"arch": "tctst", "embedding": "tcn"}),
+    # The same two at Table II's second size (E 192, 6 heads, 6 layers; `--budget cpu` runs `edge`).
+    "tctst-pre-mid": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True, "preset": "mid"}),
+    "tctst-mid": ("learned", {"arch": "tctst", "embedding": "tcn", "preset": "mid"}),
     "tctst-rnn": ("learned", {"arch": "tctst", "embedding": "rnn"}),
     "tctst-mlp": ("learned", {"arch": "tctst", "embedding": "mlp"}),
     "tctst-patch": ("learned", {"arch": "tctst", "embedding": "patch"}),
@@ -41,6 +44,8 @@ METHODS: dict[str, tuple[str, dict]] = {
 DEFAULT_METHODS = ["tctst-pre", "tctst", "bilstm", "tcn", "patchtst", "tbe", "tbe-oracle", "ao"]
 LABELS = {
     "tctst-pre": "TCTST + pre-training (proposed)", "tctst": "TCTST, no pre-training",
+    "tctst-pre-mid": "TCTST + pre-training, E 192 (Table II row 2)",
+    "tctst-mid": "TCTST, no pre-training, E 192 (Table II row 2)",
     "tctst-rnn": "TCTST, RNN embedding", "tctst-mlp": "TCTST, MLP embedding",
     "tctst-patch": "TCTST, Patch embedding", "bilstm": "biLSTM", "tcn": "TCN", "patchtst": "PatchTST",
     "tbe": "time-based (real-time detector)", "tbe-oracle": "time-based (oracle heel strikes)",
@@ -116,10 +121,11 @@ def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple,
                      test_subjects=test, threads=threads, seed=seed, progress=False, epochs=epochs)
     pre_dir = None
     if over.get("pretrain"):
-        pre_dir = root / "runs" / f"pretrain-{over.get('embedding', 'tcn')}-w{window}" / f"fold{k}"
+        size = f"-{over['preset']}" if over.get("preset") else ""
+        pre_dir = root / "runs" / f"pretrain-{over.get('embedding', 'tcn')}{size}-w{window}" / f"fold{k}"
         if not (pre_dir / "metrics.json").exists():
-            run(replace(base, out=str(pre_dir), mode="pretrain", arch="tctst", embedding=over.get("embedding", "tcn")),
-                ds)
+            run(replace(base, out=str(pre_dir), mode="pretrain", arch="tctst", embedding=over.get("embedding", "tcn"),
+                        preset=over.get("preset")), ds)
     run_dir = root / "runs" / f"{name}-w{window}" / f"fold{k}"
     if not (run_dir / "metrics.json").exists():
         kw = {k_: v for k_, v in over.items() if k_ != "pretrain"}

@@ -55,6 +55,8 @@ PRESETS = {
     "paper": dict(emb_dim=384, n_heads=8, n_layers=8),
     # The paper's Table II first row: 0.04 % RMSE from the best at a fraction of the cost.
     "edge": dict(emb_dim=96, n_heads=4, n_layers=4),
+    # Table II's second row (E 192, 6 heads, 6 layers): between the two in size and cost.
+    "mid": dict(emb_dim=192, n_heads=6, n_layers=6),
     # For tests and the `ci` budget.
     "tiny": dict(emb_dim=32, n_heads=2, n_layers=1, latent_dim=32, lstm_hidden=32,
                  lstm_layers=1, baseline_dim=64),

@@ -53,6 +53,22 @@ def test_the_bar_compares_a_method_on_the_subjects_both_have():
     assert next(line for line in lines if "absolute bar" in line) == "| absolute bar | 4.50 | 5.00 | 2 | no (short by 0.50 points) |"
 
 
+def test_the_size_table_appears_with_a_second_model_size_only():
+    from exo_train.bench_report import size_lines
+
+    def a(rmse):
+        return {"phase_rmse_pct": (rmse, 0.5, 8), "stable_phase_rmse_pct": (rmse - 1, 0.4, 8),
+                "transition_phase_rmse_pct": (rmse + 1, 0.6, 8)}
+    agg = {"tctst": {"100": a(5.3)}, "tctst-pre": {"100": a(5.2)}}
+    assert size_lines(agg, "100") == []
+    agg["tctst-mid"] = {"100": a(4.9)}
+    rows = [r for r in size_lines(agg, "100") if r.startswith("| TCTST")]
+    assert rows == ["| TCTST, no pre-training | 96 | 4 | 4 | 5.30 ± 0.50 | 4.30 ± 0.40 | 6.30 ± 0.60 | 8 |",
+                    "| TCTST, no pre-training, E 192 (Table II row 2) | 192 | 6 | 6 | 4.90 ± 0.50 | 3.90 ± 0.40 | "
+                    "5.90 ± 0.60 | 8 |",
+                    "| TCTST + pre-training (proposed) | 96 | 4 | 4 | 5.20 ± 0.50 | 4.20 ± 0.40 | 6.20 ± 0.60 | 8 |"]
+
+
 def test_summary_aggregates_over_subjects_and_tests_against_the_proposed():
     res = {
         "tctst-pre": {100: {"A": {"phase_rmse_pct": 2.0, "rate_mae_pct": 0.1},

@@ -36,6 +36,8 @@ def test_paper_preset_is_the_papers_size():
     assert (c.emb_dim, c.n_heads, c.n_layers, c.latent_dim, c.mlp_ratio) == (384, 8, 8, 128, 4.0)
     e = preset("edge")
     assert (e.emb_dim, e.n_heads, e.n_layers) == (96, 4, 4)
+    m = preset("mid")  # Table II's second row
+    assert (m.emb_dim, m.n_heads, m.n_layers) == (192, 6, 6)
 
 
 @pytest.mark.parametrize("ratio", [0.1, 0.3, 0.5])
