@@ -114,7 +114,12 @@ class ChannelTCN(nn.Module):
 
 
 class ChannelRNN(nn.Module):
-    """Table I `RNN` embedding: a GRU over time per channel, last hidden state."""
+    """Table I `RNN` embedding: a GRU over time per channel, last hidden state as the token.
+
+    Smaller than the paper's (two recurrent layers of 192 and a linear map to E = 384): one
+    layer of E units, which at the `edge` preset's E = 96 costs about a sixteenth of the
+    paper's form per step; over 24 channel sequences per window the recurrent embedding is
+    already the slowest of the four on a CPU."""
 
     def __init__(self, window: int, emb: int):
         super().__init__()
@@ -126,7 +131,8 @@ class ChannelRNN(nn.Module):
 
 
 class ChannelMLP(nn.Module):
-    """Table I `MLP` embedding: two linear maps with a ReLU."""
+    """Table I `MLP` embedding: two linear maps with a ReLU, L → E → E (the paper's, at
+    E = 384: 100 → 192 → 384)."""
 
     def __init__(self, window: int, emb: int):
         super().__init__()
