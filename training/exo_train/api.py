@@ -172,10 +172,18 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
             "steps": steps, "seconds": time.time() - t0, "selected": selected}
 
 
-def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: float) -> dict:
-    """`exo-train finetune`: the user's dataset folder(s) → out/ckpt/best.pt, metrics.json."""
+def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: float,
+                   subjects: list[str] | None = None) -> dict:
+    """`exo-train finetune`: the user's dataset folder(s) (only `subjects` of them when given) →
+    out/ckpt/best.pt, metrics.json."""
     ck = load_checkpoint(init)
     ds = D.load(data_dirs)
+    if subjects:
+        missing = sorted(set(subjects) - set(ds.subjects))
+        if missing:
+            raise D.DataError(f"no subject {', '.join(missing)} in {', '.join(map(str, data_dirs))} "
+                              f"(it has {', '.join(ds.subjects)})")
+        ds = ds.select(subjects)
     tables = []
     for s in ds.sessions:
         cols = {c: s.x[i] for i, c in enumerate(ds.channels)}

@@ -141,6 +141,7 @@ def main(argv=None) -> int:
     ft.add_argument("--out", required=True)
     ft.add_argument("--seconds", type=float, default=60.0, help="training time budget")
     ft.add_argument("--holdout", type=float, default=0.25, help="most recent fraction held out for metrics")
+    ft.add_argument("--subjects", nargs="+", help="fine-tune on these subjects of the folder(s) only (default: all)")
 
     a = p.parse_args(argv)
     try:
@@ -186,7 +187,7 @@ def main(argv=None) -> int:
         elif a.cmd == "finetune":
             from .api import fine_tune_dirs
 
-            r = fine_tune_dirs(Path(a.init), a.data, Path(a.out), a.seconds, a.holdout)
+            r = fine_tune_dirs(Path(a.init), a.data, Path(a.out), a.seconds, a.holdout, a.subjects)
             print(f"held-out phase RMSE {r['before']['phase_rmse_pct']:.2f} % → {r['after']['phase_rmse_pct']:.2f} %"
                   f" ({r['windows_train']} training windows, {r['seconds']:.0f} s); model in {a.out}")
     except (D.DataError, ValueError, FileNotFoundError) as err:

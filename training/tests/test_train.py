@@ -182,3 +182,27 @@ def test_time_warp_resamples_windows_inside_their_session_and_scales_the_rate():
     assert torch.allclose(ramp[:, -1], end_t)  # the window still ends at its sample
     assert torch.allclose(g[:, 2].double(), 0.9 * s, atol=1e-5)  # rate in window samples
     assert torch.equal(g[:, :2], torch.from_numpy(w.g[:2, w.ends].T.copy()))  # phase unchanged
+
+
+def test_finetune_on_one_held_out_subject_of_a_folder(fitted, sim_hipexo, tmp_path, capsys):
+    """`exo-train finetune --subjects`: one wearer of a multi-subject folder (a test subject
+    of the run), its before/after figures on that wearer's most recent walking only."""
+    from exo_train.cli import main
+
+    out, _ = fitted
+    rc = main(["finetune", "--init", str(out / "ckpt" / "best.pt"), "--data", str(sim_hipexo),
+               "--out", str(tmp_path / "ft"), "--seconds", "3", "--subjects", "SIM005"])
+    assert rc == 0
+    m = json.loads((tmp_path / "ft" / "metrics.json").read_text())
+    one = json.loads((tmp_path / "ft" / "config.json").read_text())["splits"]["train"]
+    assert one == ["SIM005"]
+    ds = D.load([str(sim_hipexo)]).select(["SIM005"])
+    # 3 of every 4 samples of each session before the inner split, stride-2 windows of 50.
+    n = sum(len(s) for s in ds.sessions)
+    assert 0 < m["windows_train"] < n * 0.75 / 2
+    assert np.isfinite(m["before"]["phase_rmse_pct"]) and np.isfinite(m["after"]["phase_rmse_pct"])
+    assert "held-out phase RMSE" in capsys.readouterr().out
+    rc = main(["finetune", "--init", str(out / "ckpt" / "best.pt"), "--data", str(sim_hipexo),
+               "--out", str(tmp_path / "ft2"), "--seconds", "1", "--subjects", "AB99"])
+    assert rc == 2
+    assert "no subject AB99" in capsys.readouterr().err
