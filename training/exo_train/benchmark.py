@@ -111,6 +111,13 @@ def _non_learned(kind: str, ds: D.Dataset, train: list[str], test: list[str], wi
     return out
 
 
+def pretrain_dir(root: Path, over: dict, window: int, k: int) -> Path:
+    """The pre-training run of fold `k` shared by the methods with these overrides (one per
+    embedding and model size)."""
+    size = f"-{over['preset']}" if over.get("preset") else ""
+    return root / "runs" / f"pretrain-{over.get('embedding', 'tcn')}{size}-w{window}" / f"fold{k}"
+
+
 def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple, k: int, window: int,
              budget: str, root: Path, threads: int, seed: int, epochs: int | None = None) -> dict:
     from .api import evaluate_run
@@ -121,8 +128,7 @@ def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple,
                      test_subjects=test, threads=threads, seed=seed, progress=False, epochs=epochs)
     pre_dir = None
     if over.get("pretrain"):
-        size = f"-{over['preset']}" if over.get("preset") else ""
-        pre_dir = root / "runs" / f"pretrain-{over.get('embedding', 'tcn')}{size}-w{window}" / f"fold{k}"
+        pre_dir = pretrain_dir(root, over, window, k)
         if not (pre_dir / "metrics.json").exists():
             run(replace(base, out=str(pre_dir), mode="pretrain", arch="tctst", embedding=over.get("embedding", "tcn"),
                         preset=over.get("preset")), ds)
@@ -206,9 +212,8 @@ def run_cost(out: Path, m: str, w: int, k: int) -> dict | None:
     cost = {"params": mt.get("params"), "epochs": mt.get("epochs"),
             "train_seconds": mt.get("train_seconds")}
     if METHODS.get(m, ("", {}))[1].get("pretrain"):
-        emb = METHODS[m][1].get("embedding", "tcn")
         try:
-            pre = json.loads((Path(out) / "runs" / f"pretrain-{emb}-w{w}" / f"fold{k}" / "metrics.json").read_text())
+            pre = json.loads((pretrain_dir(Path(out), METHODS[m][1], w, k) / "metrics.json").read_text())
             cost["pretrain_seconds"] = pre.get("train_seconds")
         except (OSError, ValueError):
             pass

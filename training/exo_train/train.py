@@ -101,6 +101,18 @@ class RunConfig:
         return replace(b, epochs=self.epochs) if self.epochs else b
 
 
+def train_seconds(history: list[dict]) -> float:
+    """Wall time of the epochs in a run's `history`, summed over the sessions that ran them (in
+    histories written before `seconds` went on across a resume, each resumed part starts again
+    from 0; an epoch whose figure is below the one before it is counted from 0)."""
+    total, prev = 0.0, 0.0
+    for h in history:
+        s = float(h.get("seconds", 0.0))
+        total += s - prev if s >= prev else s
+        prev = s
+    return total
+
+
 def lr_scale_warmup(epoch: int, warmup: int) -> float:
     """Cosine warm-up of the lr scale from 0.2 to 1.0 over the first `warmup` epochs."""
     if epoch >= warmup:
@@ -368,7 +380,9 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
     tw = cfg.terrain_weight if mcfg.terrain_head else 0.0
     mse = nn.MSELoss()
     ce = nn.CrossEntropyLoss()
-    t_start = time.time()
+    # `seconds` in the history is the wall time since the run started, over every session that
+    # ran a part of it (a resumed run goes on from its last epoch's figure).
+    t_start = time.time() - (float(history[-1].get("seconds", 0.0)) if history else 0.0)
     stopped = sched.since_best >= sched.patience
     epoch = start_epoch - 1
     n_epochs = (b.pre_epochs or b.epochs) if pre and not cfg.epochs else b.epochs
@@ -459,7 +473,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         plot_curves(history, out / "curves.png", f"{cfg.mode} {mcfg.arch}/{mcfg.embedding} {cfg.budget}")
     metrics = {"mode": cfg.mode, "epochs": len(history), "best_epoch": sched.best_epoch + 1,
                "best_val_loss": sched.best, "params": n_params(model), "train_windows": int(len(wt.ends)),
-               "train_seconds": history[-1]["seconds"] if history else 0.0}
+               "train_seconds": train_seconds(history)}
     if not pre:
         best = model_from_checkpoint(load_checkpoint(out / "ckpt" / "best.pt"))
         metrics["val"] = evaluate_model(best, wv, val_ends)[0]

@@ -206,3 +206,14 @@ def test_finetune_on_one_held_out_subject_of_a_folder(fitted, sim_hipexo, tmp_pa
                "--out", str(tmp_path / "ft2"), "--seconds", "1", "--subjects", "AB99"])
     assert rc == 2
     assert "no subject AB99" in capsys.readouterr().err
+
+
+def test_train_seconds_sum_over_the_sessions_of_a_resumed_run():
+    from exo_train.train import train_seconds
+
+    assert train_seconds([]) == 0.0
+    assert train_seconds([{"seconds": 10.0}, {"seconds": 25.0}]) == 25.0  # one session
+    # Written before resumes went on counting: the third epoch's session started again from 0.
+    assert train_seconds([{"seconds": 10.0}, {"seconds": 25.0}, {"seconds": 12.0}, {"seconds": 30.0}]) == 55.0
+    # Written since: a resumed session goes on from the last figure.
+    assert train_seconds([{"seconds": 10.0}, {"seconds": 25.0}, {"seconds": 37.0}]) == 37.0
