@@ -116,16 +116,17 @@ def cost_lines(cost: dict, methods: list[str], window: int) -> list[str]:
             "|---|---|---|---|---|---|"] + rows
 
 
-SIZES = [("tctst", "edge"), ("tctst-mid", "mid"), ("tctst-pre", "edge"), ("tctst-pre-mid", "mid")]
-"""The TCTST methods of the size comparison (Table II) and the preset each runs (`--budget cpu`)."""
+SIZES = ["tctst", "tctst-mid", "tctst-pre", "tctst-pre-mid"]
+"""The TCTST methods of the size comparison (Table II)."""
 
 
 def size_lines(agg: dict, ws: str) -> list[str]:
-    """Table II: TCTST at the paper's model sizes, when a run has more than the default one."""
-    from .benchmark import LABELS
+    """Table II: TCTST at the paper's model sizes, when a run has more than the default one
+    (`edge`, the `cpu` budget's; a method's own `preset` override otherwise)."""
+    from .benchmark import LABELS, METHODS
     from .models import PRESETS
 
-    rows = [(m, p) for m, p in SIZES if agg.get(m, {}).get(ws)]
+    rows = [(m, METHODS[m][1].get("preset", "edge")) for m in SIZES if agg.get(m, {}).get(ws)]
     if not any(p != "edge" for _, p in rows):
         return []
     out = ["", "### Model size (Table II)", "", "| method | E | heads | layers | phase RMSE % | stable | transition | n |",

@@ -380,9 +380,11 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
     tw = cfg.terrain_weight if mcfg.terrain_head else 0.0
     mse = nn.MSELoss()
     ce = nn.CrossEntropyLoss()
-    # `seconds` in the history is the wall time since the run started, over every session that
-    # ran a part of it (a resumed run goes on from its last epoch's figure).
-    t_start = time.time() - (float(history[-1].get("seconds", 0.0)) if history else 0.0)
+    # `--max-seconds` caps this invocation; `seconds` in the history is the wall time since the
+    # run started, over every session that ran a part of it (a resumed run goes on from its last
+    # epoch's figure).
+    t_start = time.time()
+    t_run0 = t_start - (float(history[-1].get("seconds", 0.0)) if history else 0.0)
     stopped = sched.since_best >= sched.patience
     epoch = start_epoch - 1
     n_epochs = (b.pre_epochs or b.epochs) if pre and not cfg.epochs else b.epochs
@@ -453,7 +455,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
             h["val_rate_mae_pct"] = m.get("rate_mae_pct", float("nan"))
             if "terrain_accuracy" in m:
                 h["val_terrain_accuracy"] = m["terrain_accuracy"]
-        h["seconds"] = time.time() - t_start
+        h["seconds"] = time.time() - t_run0
         history.append(h)
         stopped = sched.step(epoch, h["val_loss"])
         state = {"model": model.state_dict(), "model_config": mcfg.to_dict(), "mode": cfg.mode,
