@@ -17,25 +17,22 @@ from . import data as D
 from .train import batches, evaluate_model, load_checkpoint, model_from_checkpoint
 
 
-def evaluate_run(run: Path, data_dirs, subjects=None) -> dict:
+def _run_predictions(run: Path, ds: D.Dataset) -> tuple[D.Windows, np.ndarray, np.ndarray | None]:
     ck = load_checkpoint(Path(run) / "ckpt" / "best.pt")
-    ds = D.load(data_dirs, subjects)
     if (ds.layout, ds.rate_hz) != (ck["layout"], float(ck["rate_hz"])):
         raise D.DataError(f"model is {ck['layout']} at {ck['rate_hz']} Hz; data are {ds.layout} at {ds.rate_hz} Hz")
     w = D.windows(ds, ck["window"], 1)
-    return evaluate_model(model_from_checkpoint(ck), w)[0]
+    _, g, terrain = evaluate_model(model_from_checkpoint(ck), w)
+    return w, g, terrain
 
 
-def evaluate_exported(model_dir: Path, data_dirs, subjects=None) -> dict:
-    """Metrics of an exported model (`model.onnx` + `manifest.json`) run by onnxruntime on
-    every window of the data, as a device would run it: one window at a time, raw units."""
+def _exported_predictions(model_dir: Path, ds: D.Dataset,
+                          progress: bool = False) -> tuple[D.Windows, np.ndarray, None]:
     import onnxruntime as ort
-
-    from .metrics import summarise
+    from tqdm import tqdm
 
     model_dir = Path(model_dir)
     man = json.loads((model_dir / "manifest.json").read_text())
-    ds = D.load(data_dirs, subjects)
     if (ds.layout, ds.rate_hz) != (man["layout"], float(man["sample_rate_hz"])):
         raise D.DataError(f"{model_dir}: model is {man['layout']} at {man['sample_rate_hz']} Hz; "
                           f"data are {ds.layout} at {ds.rate_hz} Hz")
@@ -46,9 +43,47 @@ def evaluate_exported(model_dir: Path, data_dirs, subjects=None) -> dict:
     L = int(man["window"])
     w = D.windows(ds, L, 1)
     g = np.empty((len(w.ends), 3), np.float32)
-    for i, e in enumerate(w.ends):
+    for i, e in enumerate(tqdm(w.ends, desc="windows", unit="win", disable=not progress, leave=False,
+                               mininterval=1.0)):
         g[i] = sess.run(None, {name: np.ascontiguousarray(w.x[None, :, e - L + 1:e + 1])})[0][0]
-    return summarise(g, w.g[:, w.ends].T, w.terrain[w.ends], w.transition[w.ends], w.walking[w.ends])
+    return w, g, None
+
+
+def metrics_of(w: D.Windows, g: np.ndarray, terrain: np.ndarray | None = None, by_subject: bool = False) -> dict:
+    """The metrics of predictions `g` [N, 3] (and terrain classes, when the model has the head)
+    at the window ends of `w`: pooled over every window, or with `by_subject` as
+    {"pooled", "by_subject": {subject: metrics}, "mean", "std"} where mean and std (ddof 1) are
+    over subjects, the benchmark's aggregation."""
+    from .metrics import summarise
+
+    def over(sel):
+        e = w.ends[sel]
+        return summarise(g[sel], w.g[:, e].T, w.terrain[e], w.transition[e], w.walking[e],
+                         None if terrain is None else terrain[sel])
+
+    pooled = over(np.ones(len(w.ends), bool))
+    if not by_subject:
+        return pooled
+    si = w.subject_idx[w.ends]
+    per = {s: over(si == i) for i, s in enumerate(w.subjects) if (si == i).any()}
+    keys = [k for k, v in pooled.items() if isinstance(v, float)]
+    agg = {k: np.array([m[k] for m in per.values() if k in m]) for k in keys}
+    return {"pooled": pooled, "by_subject": per,
+            "mean": {k: float(v.mean()) for k, v in agg.items() if len(v)},
+            "std": {k: float(v.std(ddof=1)) if len(v) > 1 else 0.0 for k, v in agg.items() if len(v)}}
+
+
+def evaluate_run(run: Path, data_dirs, subjects=None, by_subject: bool = False) -> dict:
+    """Metrics of a fit run's best checkpoint (torch) on every window of the data."""
+    return metrics_of(*_run_predictions(run, D.load(data_dirs, subjects)), by_subject=by_subject)
+
+
+def evaluate_exported(model_dir: Path, data_dirs, subjects=None, by_subject: bool = False,
+                      progress: bool = False) -> dict:
+    """Metrics of an exported model (`model.onnx` + `manifest.json`) run by onnxruntime on
+    every window of the data, as a device would run it: one window at a time, raw units."""
+    ds = D.load(data_dirs, subjects)
+    return metrics_of(*_exported_predictions(model_dir, ds, progress), by_subject=by_subject)
 
 
 def sessions_from_table(table: pa.Table, layout: str) -> list[D.Session]:

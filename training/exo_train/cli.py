@@ -62,6 +62,29 @@ def _print_metrics(m: dict):
         print(line)
 
 
+SUBJECT_COLUMNS = [("phase RMSE %", "phase_rmse_pct"), ("stable", "stable_phase_rmse_pct"),
+                   ("transition", "transition_phase_rmse_pct"), ("stair descent", "SD_phase_rmse_pct"),
+                   ("rate MAE %/sample", "rate_mae_pct"), ("samples", "samples")]
+
+
+def subject_table(m: dict) -> str:
+    """`evaluate --by-subject` as a Markdown table: a row per subject, mean ± std, pooled."""
+    def cell(d, k):
+        v = d.get(k)
+        return "—" if v is None else (f"{v}" if isinstance(v, int) else f"{v:.3f}" if "rate" in k else f"{v:.2f}")
+
+    rows = ["| subject | " + " | ".join(c for c, _ in SUBJECT_COLUMNS) + " |",
+            "|---" * (len(SUBJECT_COLUMNS) + 1) + "|"]
+    for s, d in m["by_subject"].items():
+        rows.append(f"| {s} | " + " | ".join(cell(d, k) for _, k in SUBJECT_COLUMNS) + " |")
+    fmt = lambda k: "—" if k not in m["mean"] else (
+        f"{m['mean'][k]:.3f} ± {m['std'][k]:.3f}" if "rate" in k else f"{m['mean'][k]:.2f} ± {m['std'][k]:.2f}")
+    rows.append(f"| mean ± std ({len(m['by_subject'])}) | " + " | ".join(
+        fmt(k) if k != "samples" else "" for _, k in SUBJECT_COLUMNS) + " |")
+    rows.append("| pooled | " + " | ".join(cell(m["pooled"], k) for _, k in SUBJECT_COLUMNS) + " |")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="exo-train", description="Gait-phase estimation: TCTST, channel-wise "
                                 "masked pre-training, baselines, evaluation and ONNX export.")
@@ -111,7 +134,11 @@ def main(argv=None) -> int:
     which.add_argument("--model", help="an exported model folder (model.onnx + manifest.json, onnxruntime)")
     ev.add_argument("--data", nargs="+", required=True)
     ev.add_argument("--subjects", nargs="+", help="only these subjects")
+    ev.add_argument("--by-subject", action="store_true",
+                    help="a row per subject and their mean ± std (the benchmark's aggregation) besides the "
+                         "pooled figures")
     ev.add_argument("--json", action="store_true", help="print JSON")
+    ev.add_argument("--no-progress", action="store_true", help="no progress bar (exported models)")
 
     bm = sub.add_parser("benchmark", help="the paper's protocol: every method on the same subject-wise folds, "
                                            "tables, t-tests and figures (resumable)")
@@ -180,10 +207,15 @@ def main(argv=None) -> int:
         elif a.cmd == "evaluate":
             from .api import evaluate_exported, evaluate_run
 
-            m = evaluate_run(Path(a.run), a.data, a.subjects) if a.run else \
-                evaluate_exported(Path(a.model), a.data, a.subjects)
-            print(json.dumps(m, indent=2) if a.json else "\n".join(
-                f"{k}: {v:.4f}" for k, v in m.items() if isinstance(v, float)))
+            m = evaluate_run(Path(a.run), a.data, a.subjects, a.by_subject) if a.run else \
+                evaluate_exported(Path(a.model), a.data, a.subjects, a.by_subject,
+                                  progress=not a.no_progress and sys.stderr.isatty())
+            if a.json:
+                print(json.dumps(m, indent=2))
+            elif a.by_subject:
+                print(subject_table(m))
+            else:
+                print("\n".join(f"{k}: {v:.4f}" for k, v in m.items() if isinstance(v, float)))
         elif a.cmd == "finetune":
             from .api import fine_tune_dirs
 

@@ -35,6 +35,31 @@ def test_ci_fit_validation_loss_falls(fitted):
     assert np.isclose(metrics["test"]["phase_rmse_pct"], pooled ** 0.5, rtol=1e-5)
 
 
+def test_evaluate_by_subject_matches_one_subject_at_a_time(fitted, sim_hipexo, capsys):
+    from exo_train.api import evaluate_run
+    from exo_train.cli import main
+
+    out, _ = fitted
+    subjects = ["SIM005", "SIM006"]
+    m = evaluate_run(out, [str(sim_hipexo)], subjects, by_subject=True)
+    assert list(m["by_subject"]) == subjects
+    alone = {s: evaluate_run(out, [str(sim_hipexo)], [s]) for s in subjects}
+    for s in subjects:
+        assert m["by_subject"][s]["samples"] == alone[s]["samples"] > 0
+        assert np.isclose(m["by_subject"][s]["phase_rmse_pct"], alone[s]["phase_rmse_pct"], rtol=1e-5)
+    rmse = [alone[s]["phase_rmse_pct"] for s in subjects]
+    assert np.isclose(m["mean"]["phase_rmse_pct"], np.mean(rmse), rtol=1e-5)
+    assert np.isclose(m["std"]["phase_rmse_pct"], np.std(rmse, ddof=1), rtol=1e-5)
+    assert m["pooled"] == evaluate_run(out, [str(sim_hipexo)], subjects)
+    assert "terrain_accuracy" in m["pooled"]  # the run has the terrain head
+    assert main(["evaluate", "--run", str(out), "--data", str(sim_hipexo), "--subjects", *subjects,
+                 "--by-subject"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].startswith("| subject | phase RMSE % |")
+    assert [r.split(" | ")[0] for r in table[2:]] == ["| SIM005", "| SIM006", "| mean ± std (2)", "| pooled"]
+    assert f"{m['mean']['phase_rmse_pct']:.2f} ± {m['std']['phase_rmse_pct']:.2f}" in table[4]
+
+
 def test_normalisation_is_fitted_on_training_subjects_only(fitted, sim_hipexo):
     out, _ = fitted
     ck = load_checkpoint(out / "ckpt" / "best.pt")
