@@ -31,6 +31,10 @@ METHODS: dict[str, tuple[str, dict]] = {
     # The same two at Table II's second size (E 192, 6 heads, 6 layers; `--budget cpu` runs `edge`).
     "tctst-pre-mid": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True, "preset": "mid"}),
     "tctst-mid": ("learned", {"arch": "tctst", "embedding": "tcn", "preset": "mid"}),
+    # The same two with an E-vector per channel token as the positional encoding instead of the
+    # paper's one value per token broadcast over E (`ModelConfig.channel_pos`).
+    "tctst-pre-vpos": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True, "channel_pos": "vector"}),
+    "tctst-vpos": ("learned", {"arch": "tctst", "embedding": "tcn", "channel_pos": "vector"}),
     "tctst-rnn": ("learned", {"arch": "tctst", "embedding": "rnn"}),
     "tctst-mlp": ("learned", {"arch": "tctst", "embedding": "mlp"}),
     "tctst-patch": ("learned", {"arch": "tctst", "embedding": "patch"}),
@@ -46,6 +50,8 @@ LABELS = {
     "tctst-pre": "TCTST + pre-training (proposed)", "tctst": "TCTST, no pre-training",
     "tctst-pre-mid": "TCTST + pre-training, E 192 (Table II row 2)",
     "tctst-mid": "TCTST, no pre-training, E 192 (Table II row 2)",
+    "tctst-pre-vpos": "TCTST + pre-training, a vector per channel token",
+    "tctst-vpos": "TCTST, no pre-training, a vector per channel token",
     "tctst-rnn": "TCTST, RNN embedding", "tctst-mlp": "TCTST, MLP embedding",
     "tctst-patch": "TCTST, Patch embedding", "bilstm": "biLSTM", "tcn": "TCN", "patchtst": "PatchTST",
     "tbe": "time-based (real-time detector)", "tbe-oracle": "time-based (oracle heel strikes)",
@@ -113,9 +119,10 @@ def _non_learned(kind: str, ds: D.Dataset, train: list[str], test: list[str], wi
 
 def pretrain_dir(root: Path, over: dict, window: int, k: int) -> Path:
     """The pre-training run of fold `k` shared by the methods with these overrides (one per
-    embedding and model size)."""
+    embedding, model size and channel positional encoding)."""
     size = f"-{over['preset']}" if over.get("preset") else ""
-    return root / "runs" / f"pretrain-{over.get('embedding', 'tcn')}{size}-w{window}" / f"fold{k}"
+    pos = "-vpos" if over.get("channel_pos", "scalar") != "scalar" else ""
+    return root / "runs" / f"pretrain-{over.get('embedding', 'tcn')}{size}{pos}-w{window}" / f"fold{k}"
 
 
 def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple, k: int, window: int,
@@ -131,7 +138,7 @@ def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple,
         pre_dir = pretrain_dir(root, over, window, k)
         if not (pre_dir / "metrics.json").exists():
             run(replace(base, out=str(pre_dir), mode="pretrain", arch="tctst", embedding=over.get("embedding", "tcn"),
-                        preset=over.get("preset")), ds)
+                        preset=over.get("preset"), channel_pos=over.get("channel_pos", "scalar")), ds)
     run_dir = root / "runs" / f"{name}-w{window}" / f"fold{k}"
     if not (run_dir / "metrics.json").exists():
         kw = {k_: v for k_, v in over.items() if k_ != "pretrain"}

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from . import data as D
-from .models import ARCHS, EMBEDDINGS, PRESETS
+from .models import ARCHS, CHANNEL_POS, EMBEDDINGS, PRESETS
 
 
 def _common(p: argparse.ArgumentParser, mode: str):
@@ -22,6 +22,10 @@ def _common(p: argparse.ArgumentParser, mode: str):
     p.add_argument("--window", type=int, default=100, help="look-back window L_B in samples (default 100)")
     p.add_argument("--embedding", choices=sorted(EMBEDDINGS), default="tcn", help="TCTST channel embedding")
     p.add_argument("--no-phase-channels", action="store_true", help="without the 3 phase-state channels")
+    p.add_argument("--channel-pos", choices=CHANNEL_POS, default="scalar",
+                   help="TCTST's channel positional encoding: scalar (the paper's: one learnable value per "
+                        "channel token, broadcast over E) or vector (one learnable E-vector per token); a "
+                        "fit from a pre-training run takes the same")
     p.add_argument("--train-subjects", nargs="+", metavar="ID")
     p.add_argument("--val-subjects", nargs="+", metavar="ID")
     p.add_argument("--test-subjects", nargs="+", metavar="ID")
@@ -37,7 +41,7 @@ def _run_config(a, mode: str):
 
     return RunConfig(
         data=a.data, out=a.out, mode=mode, budget=a.budget, preset=a.preset, window=a.window,
-        embedding=a.embedding, phase_channels=not a.no_phase_channels,
+        embedding=a.embedding, phase_channels=not a.no_phase_channels, channel_pos=a.channel_pos,
         train_subjects=a.train_subjects, val_subjects=a.val_subjects, test_subjects=a.test_subjects,
         seed=a.seed, epochs=a.epochs, max_seconds=a.max_seconds, threads=a.threads, progress=not a.quiet,
         **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,

@@ -26,6 +26,9 @@ class ModelConfig:
     window: int = 100  # L_B, samples
     phase_channels: bool = True  # append the 3 G channels (zeros outside pre-training)
     emb_dim: int = 96  # E
+    # TCTST's channel positional encoding: "scalar" is the paper's (Section II-B: one learnable
+    # value per token, broadcast over the E features); "vector" learns an E-vector per token.
+    channel_pos: str = "scalar"
     n_heads: int = 4
     n_layers: int = 4  # N encoder layers (and N decoder layers when pre-training)
     mlp_ratio: float = 4.0
@@ -157,6 +160,7 @@ class ChannelPatch(nn.Module):
         return self.out(torch.relu(self.proj(p)).flatten(1))
 
 
+CHANNEL_POS = ["scalar", "vector"]
 EMBEDDINGS = {"tcn": ChannelTCN, "rnn": ChannelRNN, "mlp": ChannelMLP, "patch": ChannelPatch}
 
 
@@ -183,8 +187,11 @@ class TCTSTBackbone(nn.Module):
         self.cfg = cfg
         self.norm = Normalise(cfg.n_channels)
         self.embed = EMBEDDINGS[cfg.embedding](cfg.window, cfg.emb_dim)
-        # The paper: a 1-D learnable parameter of size C', broadcast to [C', E].
-        self.pos = nn.Parameter(torch.zeros(cfg.tokens, 1))
+        # The paper: a 1-D learnable parameter of size C', broadcast to [C', E] ("scalar"); or
+        # one learnable E-vector per token ("vector").
+        if cfg.channel_pos not in CHANNEL_POS:
+            raise ValueError(f"unknown channel_pos {cfg.channel_pos!r}; choose one of {CHANNEL_POS}")
+        self.pos = nn.Parameter(torch.zeros(cfg.tokens, 1 if cfg.channel_pos == "scalar" else cfg.emb_dim))
         self.encoder = encoder_layers(cfg, cfg.n_layers)
         if cfg.phase_channels:
             self.register_buffer("g_zeros", torch.zeros(1, N_PHASE_STATE, cfg.window), persistent=False)

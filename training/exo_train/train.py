@@ -66,6 +66,7 @@ class RunConfig:
     preset: str | None = None  # default: the budget's
     arch: str = "tctst"
     embedding: str = "tcn"
+    channel_pos: str = "scalar"  # TCTST's channel positional encoding (models.CHANNEL_POS)
     window: int = 100
     phase_channels: bool = True
     terrain_head: bool = False
@@ -284,7 +285,7 @@ def _model_config(cfg: RunConfig, ds: D.Dataset) -> ModelConfig:
     return preset(cfg.preset or b.preset, arch=cfg.arch, embedding=cfg.embedding,
                   n_channels=len(ds.channels), window=cfg.window, phase_channels=cfg.phase_channels,
                   terrain_head=cfg.terrain_head and cfg.arch == "tctst",
-                  terrain_detach=cfg.terrain_detach)
+                  terrain_detach=cfg.terrain_detach, channel_pos=cfg.channel_pos)
 
 
 def load_checkpoint(path) -> dict:
@@ -316,7 +317,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
                               f"the data are {ds.layout} at {ds.rate_hz} Hz")
         mcfg = ModelConfig(**init_ck["model_config"])
         cfg = replace(cfg, window=mcfg.window, arch=mcfg.arch, embedding=mcfg.embedding,
-                      terrain_head=mcfg.terrain_head)
+                      terrain_head=mcfg.terrain_head, channel_pos=mcfg.channel_pos)
     resolved = {"run": asdict(cfg), "budget": asdict(b), "model": mcfg.to_dict(), "layout": ds.layout,
                 "rate_hz": ds.rate_hz, "splits": {"train": train_s, "val": val_s, "test": test_s}}
     cfg_p = out / "config.json"
@@ -327,7 +328,9 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         # Options added after a run was made hold their defaults in it.
         defaults = {f.name: f.default for f in fields(RunConfig) if f.default is not MISSING}
         old_run = {**{k: defaults[k] for k in resolved["run"] if k not in old["run"] and k in defaults}, **old["run"]}
-        if keep(old_run) != keep(resolved["run"]) or old["model"] != resolved["model"]:
+        model_defaults = asdict(ModelConfig())
+        old_model = {**{k: model_defaults[k] for k in resolved["model"] if k not in old["model"]}, **old["model"]}
+        if keep(old_run) != keep(resolved["run"]) or old_model != resolved["model"]:
             raise ValueError(f"{out} holds a run with another configuration; use a new --out")
     save_json(cfg_p, resolved)
 

@@ -53,6 +53,18 @@ def test_the_bar_compares_a_method_on_the_subjects_both_have():
     assert next(line for line in lines if "absolute bar" in line) == "| absolute bar | 4.50 | 5.00 | 2 | no (short by 0.50 points) |"
 
 
+def test_each_pretraining_variant_has_its_own_folder():
+    from pathlib import Path
+
+    from exo_train.benchmark import METHODS, pretrain_dir
+
+    pre = {m: pretrain_dir(Path("R"), over, 100, 2) for m, (_, over) in METHODS.items() if over.get("pretrain")}
+    assert pre["tctst-pre"] == Path("R/runs/pretrain-tcn-w100/fold2")
+    assert pre["tctst-pre-mid"] == Path("R/runs/pretrain-tcn-mid-w100/fold2")
+    assert pre["tctst-pre-vpos"] == Path("R/runs/pretrain-tcn-vpos-w100/fold2")
+    assert len(set(pre.values())) == len(pre)
+
+
 def test_the_size_table_appears_with_a_second_model_size_only():
     from exo_train.bench_report import size_lines
 

@@ -31,6 +31,24 @@ def test_tctst_embeddings_map_each_channel_to_a_token(emb):
     assert tokens.shape == (3, 13, cfg.emb_dim)  # 10 sensors + 3 phase-state channels
 
 
+def test_channel_positional_encoding_scalar_is_the_papers_and_vector_gives_each_token_its_own():
+    from exo_train.models import n_params
+
+    sc = build(preset("tiny", n_channels=10, window=50))
+    ve = build(preset("tiny", n_channels=10, window=50, channel_pos="vector"))
+    e = sc.cfg.emb_dim
+    assert sc.backbone.pos.shape == (13, 1) and ve.backbone.pos.shape == (13, e)
+    assert n_params(ve) - n_params(sc) == 13 * (e - 1)
+    with torch.no_grad():  # distinct vectors per token reach the encoder as they are
+        ve.backbone.pos.copy_(torch.randn(13, e))
+    x = torch.randn(2, 10, 50)
+    bb = ve.backbone.eval()
+    want = bb.encoder(bb.embed_tokens(bb.tokens_input(x)))
+    torch.testing.assert_close(bb(x), want, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="channel_pos"):
+        build(preset("tiny", channel_pos="per-channel"))
+
+
 def test_paper_preset_is_the_papers_size():
     c = preset("paper")
     assert (c.emb_dim, c.n_heads, c.n_layers, c.latent_dim, c.mlp_ratio) == (384, 8, 8, 128, 4.0)

@@ -150,7 +150,9 @@ def test_a_run_made_before_an_option_existed_resumes(fitted, sim_hipexo):
     out, metrics = fitted
     cfg_p = out / "config.json"
     c = json.loads(cfg_p.read_text())
-    c["run"].pop("augment")  # as written before the option existed
+    c["run"].pop("augment")  # as written before the options existed
+    c["run"].pop("channel_pos")
+    c["model"].pop("channel_pos")
     cfg_p.write_text(json.dumps(c))
     again = run(RunConfig(data=[str(sim_hipexo)], out=str(out), budget="ci", window=50, terrain_head=True,
                           train_subjects=["SIM001", "SIM002", "SIM003"], val_subjects=["SIM004"],
@@ -160,6 +162,10 @@ def test_a_run_made_before_an_option_existed_resumes(fitted, sim_hipexo):
         run(RunConfig(data=[str(sim_hipexo)], out=str(out), budget="ci", window=50, terrain_head=True,
                       augment=0.1, train_subjects=["SIM001", "SIM002", "SIM003"], val_subjects=["SIM004"],
                       test_subjects=["SIM005", "SIM006"], progress=False))
+    with pytest.raises(ValueError, match="another configuration"):
+        run(RunConfig(data=[str(sim_hipexo)], out=str(out), budget="ci", window=50, terrain_head=True,
+                      channel_pos="vector", train_subjects=["SIM001", "SIM002", "SIM003"],
+                      val_subjects=["SIM004"], test_subjects=["SIM005", "SIM006"], progress=False))
 
 
 def test_augmentation_changes_training_but_not_the_data(sim_hipexo, tmp_path):
