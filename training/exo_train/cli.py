@@ -150,7 +150,8 @@ def main(argv=None) -> int:
     bm.add_argument("--out", required=True, help="benchmark folder (results/, runs/, report.md)")
     bm.add_argument("--budget", default="cpu", choices=["ci", "cpu", "paper"])
     bm.add_argument("--methods", nargs="+", help="default: tctst-pre tctst bilstm tcn patchtst tbe tbe-oracle ao; "
-                                                 "also tctst-rnn tctst-mlp tctst-patch (Table I)")
+                                                 "also tctst-rnn tctst-mlp tctst-patch (Table I), tctst-mid "
+                                                 "tctst-pre-mid (Table II), tctst-vpos tctst-pre-vpos")
     bm.add_argument("--windows", nargs="+", type=int, default=[100], help="look-back windows in samples")
     bm.add_argument("--folds", type=int, help="number of folds (default: 5 for 10 subjects, 4 for 8)")
     bm.add_argument("--only-folds", nargs="+", type=int, metavar="K",

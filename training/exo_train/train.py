@@ -363,6 +363,10 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
             if mcfg.arch != "tctst":
                 raise ValueError("--pretrain needs --arch tctst")
             ck = load_checkpoint(Path(cfg.pretrain) / "ckpt" / "best.pt")
+            pre_pos = ck.get("model_config", {}).get("channel_pos", "scalar")
+            if pre_pos != mcfg.channel_pos:
+                raise ValueError(f"--pretrain {cfg.pretrain} was made with --channel-pos {pre_pos}; "
+                                 f"this fit has --channel-pos {mcfg.channel_pos}")
             bb = {k[len("backbone."):]: v for k, v in ck["model"].items()
                   if k.startswith("backbone.") and not k.startswith("backbone.norm.")}
             missing, unexpected = model.backbone.load_state_dict(bb, strict=False)

@@ -132,6 +132,10 @@ def test_pretrain_then_finetune_loads_the_backbone(sim_hipexo, tmp_path):
     torch.manual_seed(123)
     fresh = torch.nn.Linear(a[k].shape[1], a[k].shape[0]).weight.detach()
     assert float((a[k] - b[k]).norm()) < float((fresh - b[k]).norm())
+    # A fit with another channel positional encoding than its pre-training is a clear error.
+    with pytest.raises(ValueError, match="--channel-pos scalar"):
+        run(RunConfig(out=str(tmp_path / "ft-vector"), pretrain=str(pre), epochs=1, channel_pos="vector",
+                      **{k: v for k, v in common.items() if k != "epochs"}))
 
 
 def test_resuming_a_finished_run_does_not_retrain(fitted):
