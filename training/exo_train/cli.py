@@ -25,7 +25,7 @@ def _common(p: argparse.ArgumentParser, mode: str):
     p.add_argument("--channel-pos", choices=CHANNEL_POS, default="scalar",
                    help="TCTST's channel positional encoding: scalar (the paper's: one learnable value per "
                         "channel token, broadcast over E) or vector (one learnable E-vector per token); a "
-                        "fit from a pre-training run takes the same")
+                        "fit from a pre-training run must use the pre-training's")
     p.add_argument("--train-subjects", nargs="+", metavar="ID")
     p.add_argument("--val-subjects", nargs="+", metavar="ID")
     p.add_argument("--test-subjects", nargs="+", metavar="ID")
@@ -73,18 +73,22 @@ SUBJECT_COLUMNS = [("phase RMSE %", "phase_rmse_pct"), ("stable", "stable_phase_
 
 def subject_table(m: dict) -> str:
     """`evaluate --by-subject` as a Markdown table: a row per subject, mean ± std, pooled."""
+    def num(k, v):
+        return f"{v}" if isinstance(v, int) else f"{v:.3f}" if "rate" in k else f"{v:.2f}"
+
     def cell(d, k):
-        v = d.get(k)
-        return "—" if v is None else (f"{v}" if isinstance(v, int) else f"{v:.3f}" if "rate" in k else f"{v:.2f}")
+        return "—" if d.get(k) is None else num(k, d[k])
 
     rows = ["| subject | " + " | ".join(c for c, _ in SUBJECT_COLUMNS) + " |",
             "|---" * (len(SUBJECT_COLUMNS) + 1) + "|"]
     for s, d in m["by_subject"].items():
         rows.append(f"| {s} | " + " | ".join(cell(d, k) for _, k in SUBJECT_COLUMNS) + " |")
-    fmt = lambda k: "—" if k not in m["mean"] else (
-        f"{m['mean'][k]:.3f} ± {m['std'][k]:.3f}" if "rate" in k else f"{m['mean'][k]:.2f} ± {m['std'][k]:.2f}")
+    def mean_std(k):
+        return "" if k == "samples" else "—" if k not in m["mean"] else \
+            f"{num(k, m['mean'][k])} ± {num(k, m['std'][k])}"
+
     rows.append(f"| mean ± std ({len(m['by_subject'])}) | " + " | ".join(
-        fmt(k) if k != "samples" else "" for _, k in SUBJECT_COLUMNS) + " |")
+        mean_std(k) for _, k in SUBJECT_COLUMNS) + " |")
     rows.append("| pooled | " + " | ".join(cell(m["pooled"], k) for _, k in SUBJECT_COLUMNS) + " |")
     return "\n".join(rows)
 

@@ -299,6 +299,12 @@ def model_from_checkpoint(ck: dict) -> nn.Module:
     return m
 
 
+def _with_defaults(old: dict, new: dict, defaults: dict) -> dict:
+    """A stored configuration `old` with each key that `new` has and `old` lacks (an option added
+    after the run was made) at its default."""
+    return {**{k: defaults[k] for k in new if k not in old and k in defaults}, **old}
+
+
 def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
     """Trains (fit or pretrain) as configured; resumable; returns the final metrics."""
     torch.set_num_threads(max(1, cfg.threads))
@@ -326,10 +332,9 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         old = json.loads(cfg_p.read_text())
         keep = lambda r: {k: v for k, v in r.items() if k not in ("progress", "out", "threads", "max_seconds")}
         # Options added after a run was made hold their defaults in it.
-        defaults = {f.name: f.default for f in fields(RunConfig) if f.default is not MISSING}
-        old_run = {**{k: defaults[k] for k in resolved["run"] if k not in old["run"] and k in defaults}, **old["run"]}
-        model_defaults = asdict(ModelConfig())
-        old_model = {**{k: model_defaults[k] for k in resolved["model"] if k not in old["model"]}, **old["model"]}
+        run_defaults = {f.name: f.default for f in fields(RunConfig) if f.default is not MISSING}
+        old_run = _with_defaults(old["run"], resolved["run"], run_defaults)
+        old_model = _with_defaults(old["model"], resolved["model"], asdict(ModelConfig()))
         if keep(old_run) != keep(resolved["run"]) or old_model != resolved["model"]:
             raise ValueError(f"{out} holds a run with another configuration; use a new --out")
     save_json(cfg_p, resolved)
