@@ -29,6 +29,9 @@ def _common(p: argparse.ArgumentParser, mode: str):
     p.add_argument("--train-subjects", nargs="+", metavar="ID")
     p.add_argument("--val-subjects", nargs="+", metavar="ID")
     p.add_argument("--test-subjects", nargs="+", metavar="ID")
+    p.add_argument("--mirror", action="store_true",
+                   help="train also on each training session's mirror image (legs swapped, pelvis IMU "
+                        "reflected, labelled with the other leg's phase): twice the strides per wearer")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, help="override the budget's epoch count")
     p.add_argument("--max-seconds", type=float, help="wall-clock cap on training")
@@ -43,7 +46,7 @@ def _run_config(a, mode: str):
         data=a.data, out=a.out, mode=mode, budget=a.budget, preset=a.preset, window=a.window,
         embedding=a.embedding, phase_channels=not a.no_phase_channels, channel_pos=a.channel_pos,
         train_subjects=a.train_subjects, val_subjects=a.val_subjects, test_subjects=a.test_subjects,
-        seed=a.seed, epochs=a.epochs, max_seconds=a.max_seconds, threads=a.threads, progress=not a.quiet,
+        seed=a.seed, mirror=a.mirror, epochs=a.epochs, max_seconds=a.max_seconds, threads=a.threads, progress=not a.quiet,
         **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,
             "terrain_detach": a.terrain_detach, "augment": a.augment, "time_warp": a.time_warp,
             "pretrain": a.pretrain} if mode == "fit" else

@@ -25,6 +25,33 @@ LAYOUTS = {
 """Channel order of each layout (the schemas crate's `layout()`; checked by a test)."""
 
 
+def _mirror_map(layout: str, pairs: list[tuple[str, str]], negate: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    chans = LAYOUTS[layout]
+    src = list(range(len(chans)))
+    for a, b in pairs:
+        src[chans.index(a)], src[chans.index(b)] = chans.index(b), chans.index(a)
+    sign = np.array([-1.0 if c in negate else 1.0 for c in chans], dtype=np.float32)
+    return np.array(src), sign
+
+
+MIRROR = {
+    # Reflection in the sagittal plane: the legs swap, and on the pelvis IMU the acceleration
+    # along the lateral axis and the rotation rates about the two other axes change sign (an
+    # angular rate is an axial vector). The back-pack IMU's lateral axis is z (gravity is on -y;
+    # `../shared/data/gt-hipexo/README.md`). Checked on the real recordings: the left leg's mean
+    # signals over its gait cycle and the mirrored signals over the right leg's cycle correlate at
+    # 0.98-1.00 on every channel (level walking, 8 subjects), and a test checks it on simulated data.
+    "hipexo10": _mirror_map("hipexo10", [("hip_l_pos_rad", "hip_r_pos_rad"), ("hip_l_vel_rad_s", "hip_r_vel_rad_s")],
+                            ["pelvis_gyro_x", "pelvis_gyro_y", "pelvis_acc_z"]),
+    # The thigh IMUs are mounted as mirror images of each other (y mediolateral, pointing the same
+    # way relative to each leg), so their blocks swap unchanged; the pelvis IMU's lateral axis is y.
+    "paper21": _mirror_map("paper21", [(f"thigh_l_{q}", f"thigh_r_{q}") for q in
+                                       ("acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z", "pitch")],
+                           ["pelvis_acc_y", "pelvis_gyro_x", "pelvis_gyro_z"]),
+}
+"""Per layout, the channel each mirrored channel is read from and its sign (`mirrored`)."""
+
+
 class DataError(ValueError):
     """A dataset folder or table that does not have the expected format."""
 
@@ -38,6 +65,9 @@ class Session:
     rate: np.ndarray  # [N] float32, 1/L per sample (0 while standing)
     terrain: np.ndarray  # [N] int8, index into TERRAINS
     transition: np.ndarray  # [N] bool
+    # The other leg's phase and rate (NaN where the file has none): what `mirrored` labels with.
+    phase_other: np.ndarray | None = None
+    rate_other: np.ndarray | None = None
 
     def __len__(self):
         return self.x.shape[1]
@@ -92,8 +122,44 @@ def session_from_table(table: pa.Table, layout: str, subject: str, session: str,
     except KeyError as e:
         raise DataError(f"{where}: unknown terrain code {e.args[0]!r}") from None
     trans = col("transition", np.float32, 0.0)
+    phase_other = col("phase_other", np.float32, np.nan)
+    hs_other = np.flatnonzero(table.column("heel_strike_other").fill_null(False).to_numpy(zero_copy_only=False)) \
+        if "heel_strike_other" in names else np.zeros(0, dtype=np.int64)
+    rate_other = rate_from_strikes(table.num_rows, hs_other)
+    rate_other[~np.isfinite(phase_other)] = np.nan
     return Session(subject, session, x, col("phase", np.float32, np.nan), col("phase_rate", np.float32, np.nan),
-                   terrain, np.nan_to_num(trans) > 0.5)
+                   terrain, np.nan_to_num(trans) > 0.5, phase_other, rate_other)
+
+
+def rate_from_strikes(n: int, strikes: np.ndarray) -> np.ndarray:
+    """1/L per sample from heel-strike indices, L the samples of the stride the sample lies in;
+    before the first and after the last strike the nearest stride's (the importer's rule, `rate_from_wraps`
+    in edge/sim/src/import.rs); NaN with fewer than two strikes."""
+    out = np.full(n, np.nan, dtype=np.float32)
+    if len(strikes) < 2:
+        return out
+    for a, b in zip(strikes[:-1], strikes[1:]):
+        out[a:b] = 1.0 / (b - a)
+    out[:strikes[0]] = out[strikes[0]]
+    out[strikes[-1]:] = 1.0 / (strikes[-1] - strikes[-2])
+    return out
+
+
+def mirrored(ds: Dataset) -> Dataset:
+    """The dataset reflected left for right: channels through `MIRROR[layout]`, labelled with the
+    other leg's phase and rate. Each wearer's walking seen as a wearer whose legs are swapped —
+    twice the strides to learn from (`--mirror`). Sessions without the other leg's labels are
+    left out; the session names get a `~mirror` suffix, the subjects stay."""
+    if ds.layout not in MIRROR:
+        raise DataError(f"no mirror map for layout {ds.layout!r} (known: {sorted(MIRROR)})")
+    src, sign = MIRROR[ds.layout]
+    out = []
+    for s in ds.sessions:
+        if s.phase_other is None or s.rate_other is None or not np.isfinite(s.phase_other).any():
+            continue
+        out.append(Session(s.subject, s.session + "~mirror", s.x[src] * sign[:, None], s.phase_other, s.rate_other,
+                           s.terrain, s.transition, s.phase, s.rate))
+    return Dataset(ds.layout, ds.rate_hz, out, ds.sources)
 
 
 def load(dirs, subjects=None) -> Dataset:

@@ -94,6 +94,10 @@ class RunConfig:
     # Supervised training only: random time scaling of each window by s ~ U(1 − a, 1 + a), the
     # target rate scaled with it (`batches`). 0 disables it.
     time_warp: float = 0.0
+    # Training windows from each training session and from its mirror image (legs swapped, the
+    # pelvis IMU reflected, the other leg's phase as the label: `data.mirrored`): twice the
+    # strides per wearer. Validation and test data are never mirrored.
+    mirror: bool = False
 
     def budget_(self) -> Budget:
         if self.budget not in BUDGETS:
@@ -345,6 +349,8 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
     std_t = torch.as_tensor(np.asarray(std, dtype=np.float32)).reshape(1, -1, 1)
     pre = cfg.mode == "pretrain"
     stride = b.pre_stride if pre else b.train_stride
+    if cfg.mirror:
+        train_ds = D.Dataset(ds.layout, ds.rate_hz, train_ds.sessions + D.mirrored(train_ds).sessions, ds.sources)
     wt = D.windows(train_ds, cfg.window, stride)
     wv = D.windows(val_ds, cfg.window, 1)
     val_ends = subsample_eval(wv, b.eval_stride, b.max_eval_windows, cfg.seed)
@@ -487,6 +493,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         plot_curves(history, out / "curves.png", f"{cfg.mode} {mcfg.arch}/{mcfg.embedding} {cfg.budget}")
     metrics = {"mode": cfg.mode, "epochs": len(history), "best_epoch": sched.best_epoch + 1,
                "best_val_loss": sched.best, "params": n_params(model), "train_windows": int(len(wt.ends)),
+               "val_windows": int(len(val_ends)),
                "train_seconds": train_seconds(history)}
     if not pre:
         best = model_from_checkpoint(load_checkpoint(out / "ckpt" / "best.pt"))

@@ -61,3 +61,50 @@ def test_polars_reads_and_labels_are_consistent(simulated):
     wraps = np.flatnonzero(phase[1:] + 0.5 < phase[:-1]) + 1
     assert len(hs) > 10
     assert set(wraps) <= set(hs)
+
+
+@pytest.mark.parametrize("layout", ["hipexo10", "paper21"])
+def test_mirror_image_walks_like_the_other_leg(tmp_path, layout):
+    """`data.mirrored`: the mirrored channels over the other leg's gait cycle look like the
+    channels over this leg's cycle (the simulator's walking is left-right symmetric), every sign
+    in the map matters, and mirroring twice gives the data back."""
+    from conftest import simulate
+    from exo_train import data as D
+
+    d = D.load(simulate(tmp_path / layout, layout, 2, 1.0, 5))
+    m = D.mirrored(d)
+    assert [s.session for s in m.sessions] == [s.session + "~mirror" for s in d.sessions]
+    src, sign = D.MIRROR[layout]
+
+    def profile(x, phase, ok, bins=25):
+        b = (phase[ok] * bins).astype(int) % bins
+        return np.stack([x[:, ok][:, b == i].mean(axis=1) for i in range(bins)], axis=1)
+
+    x = np.concatenate([s.x for s in d.sessions], axis=1)
+    xm = np.concatenate([s.x for s in m.sessions], axis=1)
+    ph = np.concatenate([s.phase for s in d.sessions])
+    phm = np.concatenate([s.phase for s in m.sessions])
+    walk = np.concatenate([s.walking & (s.terrain == D.TERRAINS.index("LW")) for s in d.sessions])
+    walk_m = np.concatenate([s.walking & (s.terrain == D.TERRAINS.index("LW")) for s in m.sessions])
+    a, b = profile(x, ph, walk), profile(xm, phm, walk_m)
+    swapped_only = profile(x[src], phm, walk_m)
+    for c, name in enumerate(D.LAYOUTS[layout]):
+        r = np.corrcoef(a[c], b[c])[0, 1]
+        assert r > 0.8, (name, r)
+        if sign[c] < 0:  # without the sign the mirrored channel runs against the original
+            assert np.corrcoef(a[c], swapped_only[c])[0, 1] < -0.8, name
+    # The other leg's rate is the stride rate from its heel strikes, like the labelled leg's.
+    rate, rate_m = (np.concatenate([s.rate for s in e.sessions]) for e in (d, m))
+    ok = walk & walk_m
+    assert np.median(np.abs(rate_m[ok] / rate[ok] - 1)) < 0.1
+    twice = D.mirrored(m)
+    for s, t in zip(d.sessions, twice.sessions):
+        np.testing.assert_array_equal(s.x, t.x)
+        np.testing.assert_array_equal(s.phase, t.phase)
+
+
+def test_mirror_needs_a_known_layout():
+    from exo_train import data as D
+
+    with pytest.raises(D.DataError, match="no mirror map"):
+        D.mirrored(D.Dataset("other", 100.0, []))

@@ -179,6 +179,11 @@ def test_augmentation_changes_training_but_not_the_data(sim_hipexo, tmp_path):
     b = run(RunConfig(out=str(tmp_path / "b"), augment=0.1, **common))
     assert a["val"]["phase_rmse_pct"] != b["val"]["phase_rmse_pct"]
     assert a["train_windows"] == b["train_windows"]
+    # Mirror images double the training windows, never the validation data.
+    m = run(RunConfig(out=str(tmp_path / "m"), mirror=True, **common))
+    assert m["train_windows"] == 2 * a["train_windows"]
+    assert m["val_windows"] == a["val_windows"]
+    assert json.loads((tmp_path / "m" / "config.json").read_text())["run"]["mirror"] is True
 
 
 def _ramp_windows(n_per_session=(40, 60), window=10):
