@@ -123,8 +123,13 @@ def session_from_table(table: pa.Table, layout: str, subject: str, session: str,
         raise DataError(f"{where}: unknown terrain code {e.args[0]!r}") from None
     trans = col("transition", np.float32, 0.0)
     phase_other = col("phase_other", np.float32, np.nan)
-    hs_other = np.flatnonzero(table.column("heel_strike_other").fill_null(False).to_numpy(zero_copy_only=False)) \
-        if "heel_strike_other" in names else np.zeros(0, dtype=np.int64)
+    hs_other = np.zeros(0, dtype=np.int64)
+    if "heel_strike_other" in names:
+        try:
+            flags = table.column("heel_strike_other").cast(pa.bool_()).fill_null(False)
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as e:
+            raise DataError(f"{where}: column `heel_strike_other` is not boolean ({e})") from None
+        hs_other = np.flatnonzero(flags.to_numpy(zero_copy_only=False))
     rate_other = rate_from_strikes(table.num_rows, hs_other)
     rate_other[~np.isfinite(phase_other)] = np.nan
     return Session(subject, session, x, col("phase", np.float32, np.nan), col("phase_rate", np.float32, np.nan),
