@@ -1227,6 +1227,39 @@ pub fn evaluate(
     })
 }
 
+/// `rec` with its labels replaced by `cal`'s retrospective ones (what the cloud would have
+/// labelled it with): φ, φ' and the other leg's φ NaN outside strides, terrain `ST` where the
+/// labeller has none, toe-offs unknown (all false; `write_recording(.., false)` writes them as
+/// nulls). Channels and timestamps are unchanged.
+pub fn relabelled(cal: &Calibration, rec: &Recording) -> Result<Recording, CloudError> {
+    let s = Session::of(rec)?;
+    let lab = cal.label(&s)?;
+    let n = rec.len();
+    let nan = |v: &[Option<f32>]| {
+        v.iter()
+            .map(|x| x.unwrap_or(f32::NAN))
+            .collect::<Vec<f32>>()
+    };
+    let mut out = rec.clone();
+    out.labels = exo_sim::sim::Labels {
+        phase: nan(&lab.phase),
+        phase_rate: nan(&lab.phase_rate),
+        phase_other: nan(&lab.phase_other),
+        terrain: lab
+            .terrain
+            .iter()
+            .map(|t| t.unwrap_or(Terrain::ST))
+            .collect(),
+        transition: lab.transition.clone(),
+        heel_strike: lab.heel_strike.clone(),
+        toe_off: vec![false; n],
+        heel_strike_other: lab.heel_strike_other.clone(),
+        toe_off_other: vec![false; n],
+    };
+    out.strides = vec![];
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -195,6 +195,22 @@ enum LabelsCmd {
         #[arg(long)]
         calibration: Option<PathBuf>,
     },
+    /// Write a dataset folder whose labels are the retrospective ones (channels unchanged):
+    /// what the cloud would fine-tune on, for studies against the reference labels.
+    Write {
+        /// Labelled or unlabelled dataset folder.
+        #[arg(long)]
+        data: PathBuf,
+        /// Only these subjects.
+        #[arg(long, num_args = 1..)]
+        subjects: Vec<String>,
+        /// A calibration file; without it, one fitted on simulated data of the dataset's layout.
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        /// The new dataset folder (must not exist yet).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Label the stored sessions that have no labels yet (not while `serve` runs on the store).
     Apply {
         /// The store folder.
@@ -619,6 +635,69 @@ fn labels(cmd: LabelsCmd) -> Result<()> {
                     "quality": q,
                     "calibration": cal.fitted_on,
                 }))?
+            );
+            Ok(())
+        }
+        LabelsCmd::Write {
+            data,
+            subjects,
+            calibration,
+            out,
+        } => {
+            anyhow::ensure!(
+                !out.exists(),
+                "{} exists: give a new folder for the relabelled dataset",
+                out.display()
+            );
+            let info = exo_sim::dataset::DatasetInfo::read(&data)
+                .with_context(|| format!("{}", data.display()))?;
+            let recs =
+                read_dataset(&data, &subjects).with_context(|| format!("{}", data.display()))?;
+            let cal = match &calibration {
+                Some(p) => Calibration::read(p)?,
+                None => {
+                    Calibration::from_simulation(recs[0].layout, recs[0].rate_hz, 424_242, 6, 10.0)?
+                }
+            };
+            let bar = indicatif::ProgressBar::new(recs.len() as u64);
+            let (mut labelled, mut total) = (0usize, 0usize);
+            for r in &recs {
+                bar.set_message(format!("{} {}", r.subject, r.session));
+                let re = exo_cloud::labels::relabelled(&cal, r)
+                    .with_context(|| format!("label {} {}", r.subject, r.session))?;
+                labelled += re.labels.phase.iter().filter(|p| p.is_finite()).count();
+                total += re.len();
+                exo_sim::dataset::write_recording(&out, &re, false)?;
+                bar.inc(1);
+            }
+            bar.finish_and_clear();
+            let mut subjects: Vec<String> = recs.iter().map(|r| r.subject.clone()).collect();
+            subjects.dedup();
+            let mut notes = info.notes.clone();
+            if let Some(o) = notes.as_object_mut() {
+                o.insert(
+                    "labels".into(),
+                    serde_json::json!(format!(
+                        "retrospective (exo-cloud labels write), calibration: {}; channels from {}",
+                        cal.fitted_on.join("; "),
+                        data.display()
+                    )),
+                );
+                o.insert("toe_off".into(), serde_json::json!("not labelled (null)"));
+                o.remove("phase"); // how the source's own phase was derived: replaced
+            }
+            exo_sim::dataset::DatasetInfo {
+                source: format!("{} relabelled", info.source),
+                generator: format!("exo-cloud {} labels write", env!("CARGO_PKG_VERSION")),
+                subjects,
+                notes,
+                ..info
+            }
+            .write(&out)?;
+            eprintln!(
+                "{} sessions, {labelled} of {total} samples labelled → {}",
+                recs.len(),
+                out.display()
             );
             Ok(())
         }

@@ -731,6 +731,37 @@ fn retrospective_labels_time_simulated_heel_strikes() {
             );
         }
     }
+    // The recordings relabelled (`exo-cloud labels write`): channels untouched, the labels the
+    // labeller's, so their error against the reference is the one `evaluate` measured.
+    let (mut se, mut n) = (0.0, 0usize);
+    for r in &recs {
+        let re = exo_cloud::labels::relabelled(&cal, r).unwrap();
+        assert_eq!(re.channels, r.channels);
+        assert_eq!(re.t_s, r.t_s);
+        for i in 0..r.len() {
+            let (p, t) = (r.labels.phase[i], r.labels.terrain[i]);
+            if !p.is_finite() || t == exo_schemas::Terrain::ST || r.labels.phase_rate[i] <= 0.0 {
+                continue;
+            }
+            if re.labels.phase[i].is_finite() {
+                let d = exo_sim::metrics::circ_err(re.labels.phase[i] as f64, p as f64);
+                se += d * d;
+                n += 1;
+            }
+        }
+        assert_eq!(
+            re.labels.heel_strike.iter().filter(|h| **h).count()
+                + re.labels.heel_strike_other.iter().filter(|h| **h).count(),
+            cal.label(&exo_cloud::labels::Session::of(r).unwrap())
+                .unwrap()
+                .heel_strike_times
+                .iter()
+                .map(Vec::len)
+                .sum::<usize>()
+        );
+    }
+    let rmse = 100.0 * (se / n as f64).sqrt();
+    assert!((rmse - q.phase_rmse_pct).abs() < 1e-6, "{rmse} vs {q:?}");
 }
 
 #[test]
