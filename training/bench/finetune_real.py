@@ -1,15 +1,18 @@
 """Per-wearer fine-tuning on real wearers the base model has never seen.
 
 For each fold of a benchmark run and each of its test subjects: the fold's model (trained on
-other subjects only) is fine-tuned on the first 75 % of each of the subject's recordings, as the
-cloud does (`api.fine_tune`: wall-clock budget, L2-SP, best-on-inner-validation selection), once
+other subjects only) is fine-tuned on part of the subject's recordings — `--split sessions`
+(default): every fourth recording (by name) held out whole, the others to train on; `--split
+tail`: the first 75 % of every recording, the last 25 % held out — as the cloud does (`api.fine_tune`: wall-clock budget, L2-SP, best-on-inner-validation selection), once
 with the reference labels and once with the cloud's retrospective labels (`exo-cloud labels
 write`, the labeller calibrated on the fold's training subjects only). Both, and the base model,
-are scored against the reference labels on the last 25 % of every recording.
+are scored against the reference labels on the held-out part. (The recordings are circuits that
+end on level ground and ramps: their last quarters have almost no stairs, so `tail` is the easier
+test.)
 
     .venv/bin/python training/bench/finetune_real.py --data /tmp/data/gt-hipexo-100 \\
         --runs runs/bench-real/runs/tctst-vpos-w100 --folds docs/benchmark-hipexo10/folds.json \\
-        --seconds 120 --out runs/ft-real/tctst-vpos
+        --seconds 120 --out runs/ft-real/tctst-vpos-sessions
 
 Resumable: one JSON per subject in OUT; the relabelled folders and calibrations are kept in
 OUT/labels. Prints a Markdown table (and writes OUT/summary.json).
@@ -35,10 +38,12 @@ from exo_train.train import evaluate_model, load_checkpoint, model_from_checkpoi
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def subject_table(folder: Path, subject: str) -> pa.Table:
-    """Every session of `subject` in a dataset folder, with a `session` column."""
+def subject_table(folder: Path, subject: str, sessions: list[str] | None = None) -> pa.Table:
+    """The sessions of `subject` in a dataset folder (all, or those named), with a `session` column."""
     parts = []
     for ses in sorted((folder / f"subject={subject}").glob("session=*")):
+        if sessions is not None and ses.name.split("=", 1)[1] not in sessions:
+            continue
         t = pa.concat_tables([pq.read_table(f) for f in sorted(ses.glob("*.parquet"))])
         parts.append(t.append_column("session", pa.array([ses.name.split("=", 1)[1]] * t.num_rows)))
     if not parts:
@@ -71,7 +76,8 @@ def main() -> None:
     p.add_argument("--runs", type=Path, required=True, help="a benchmark method's run folder (fold0, fold1, …)")
     p.add_argument("--folds", type=Path, required=True, help="the benchmark's folds.json")
     p.add_argument("--seconds", type=float, default=120.0, help="fine-tuning wall-clock budget per model")
-    p.add_argument("--holdout", type=float, default=0.25, help="last fraction of each recording held out")
+    p.add_argument("--split", choices=["sessions", "tail"], default="sessions",
+                   help="hold out every fourth recording (sessions) or the last quarter of each (tail)")
     p.add_argument("--subjects", nargs="+", help="only these test subjects")
     p.add_argument("--exo-cloud", type=Path, default=ROOT / "target" / "debug" / "exo-cloud")
     p.add_argument("--out", type=Path, required=True)
@@ -92,14 +98,22 @@ def main() -> None:
                 continue
             t0 = time.time()
             ck = load_checkpoint(a.runs / f"fold{k}" / "ckpt" / "best.pt")
-            truth = subject_table(a.data, s)
-            _, te = _split_recent(D.load(a.data, subjects=[s]).sessions, a.holdout)
+            sessions = D.load(a.data, subjects=[s]).sessions
+            if a.split == "tail":
+                _, te = _split_recent(sessions, 0.25)
+                keep, holdout = None, 0.25
+            else:
+                names = sorted(x.session for x in sessions)
+                out_names = set(names[3::4])
+                te = [x for x in sessions if x.session in out_names]
+                keep, holdout = [n for n in names if n not in out_names], 0.0
             held = D.windows(D.Dataset(layout, rate, te), ck["window"], 1)
-            row = {"subject": s, "fold": k, "seconds": a.seconds, "held_out_windows": int(len(held.ends)),
-                   "base": score(ck, held)}
+            row = {"subject": s, "fold": k, "split": a.split, "seconds": a.seconds,
+                   "held_out_windows": int(len(held.ends)), "base": score(ck, held)}
             lab = retrospective(a.data, fold, k, a.out / "labels", a.exo_cloud)
-            for name, table in (("reference labels", truth), ("retrospective labels", subject_table(lab, s))):
-                r = fine_tune(ck, table, layout, rate, seconds=a.seconds, holdout=a.holdout, threads=1)
+            for name, folder in (("reference labels", a.data), ("retrospective labels", lab)):
+                table = subject_table(folder, s, keep)
+                r = fine_tune(ck, table, layout, rate, seconds=a.seconds, holdout=holdout, threads=1)
                 tuned = torch.load(io.BytesIO(r["checkpoint"]), map_location="cpu", weights_only=False)
                 row[name] = {**score(tuned, held), "steps": r["steps"], "selected": r.get("selected"),
                              "train_windows": r["windows_train"]}

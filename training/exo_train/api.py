@@ -127,7 +127,8 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     inner validation set scored every `eval_every_s` seconds: the best weights on it are kept,
     the base's own included, so the candidate is never worse than the base there. The held-out
     part (`holdout`, the most recent walking) is only used for the before/after figures, scored at
-    every `eval_stride`-th sample.
+    every `eval_stride`-th sample; with `holdout` 0 every sample trains and before/after are None
+    (the caller scores the model on data of its own).
 
     Returns `{"checkpoint": bytes, "before": metrics, "after": metrics, "windows_train": n,
     "seconds": s, "steps": k, "selected": "base" | "step <k>"}`.
@@ -139,20 +140,20 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     if (ck["layout"], float(ck["rate_hz"])) != (layout, float(rate_hz)):
         raise D.DataError(f"base model is {ck['layout']} at {ck['rate_hz']} Hz; data are {layout} at {rate_hz} Hz")
     sessions = sessions_from_table(table, layout)
-    tr, te = _split_recent(sessions, holdout)
+    tr, te = _split_recent(sessions, holdout) if holdout > 0 else (sessions, [])
     iv = []
     if select:
         tr, iv = _split_recent(tr, inner_val)
     L = ck["window"]
     wt = D.windows(D.Dataset(layout, rate_hz, tr), L, stride=2)
-    we = D.windows(D.Dataset(layout, rate_hz, te), L, stride=max(1, eval_stride))
-    if len(wt.ends) < 64 or len(we.ends) == 0:
+    we = D.windows(D.Dataset(layout, rate_hz, te), L, stride=max(1, eval_stride)) if te else None
+    if len(wt.ends) < 64 or (we is not None and len(we.ends) == 0):
         raise D.DataError(f"too little labelled data to fine-tune ({len(wt.ends)} training windows of {L})")
     wv = D.windows(D.Dataset(layout, rate_hz, iv), L, stride=4) if iv else None
     if wv is not None and len(wv.ends) < 32:
         wv = None
     model = model_from_checkpoint(ck)
-    before = evaluate_model(model, we)[0]
+    before = evaluate_model(model, we)[0] if we is not None else None
     base_params = [p.detach().clone() for p in model.parameters()]
     tw = float(ck.get("model_config", {}).get("terrain_weight", 0.05) or 0.05)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.0)
@@ -196,7 +197,7 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
             model.load_state_dict(model_from_checkpoint(ck).state_dict())
         else:
             model.load_state_dict(best[1])
-    after = evaluate_model(model, we)[0]
+    after = evaluate_model(model, we)[0] if we is not None else None
     state = {**{k: v for k, v in ck.items() if k not in ("optim", "sched", "history", "epoch")},
              "model": model.state_dict(), "mode": "fit",
              "finetune": {"steps": steps, "seconds": time.time() - t0, "holdout": holdout, "selected": selected,

@@ -248,6 +248,28 @@ def test_finetune_on_one_held_out_subject_of_a_folder(fitted, sim_hipexo, tmp_pa
     assert "no subject AB99" in capsys.readouterr().err
 
 
+def test_finetune_without_holdout_trains_on_everything(fitted, sim_hipexo):
+    """`api.fine_tune(holdout=0)`: every sample trains (the caller scores on data of its own),
+    no before/after figures."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from exo_train.api import fine_tune
+    out, _ = fitted
+    ck = load_checkpoint(out / "ckpt" / "best.pt")
+    files = sorted((sim_hipexo / "subject=SIM005").glob("session=*/*.parquet"))
+    table = pa.concat_tables([pq.read_table(f) for f in files])
+    r0 = fine_tune(ck, table, "hipexo10", 100.0, seconds=1, holdout=0.0, select=False)
+    r1 = fine_tune(ck, table, "hipexo10", 100.0, seconds=1, holdout=0.25, select=False)
+    assert r0["before"] is None and r0["after"] is None
+    assert r0["windows_train"] > r1["windows_train"] > 0
+    tuned = torch.load(io.BytesIO(r0["checkpoint"]), weights_only=False)["model"]
+    assert r0["steps"] > 0
+    assert any(not torch.equal(tuned[k], v) for k, v in ck["model"].items())
+
+
 def test_train_seconds_sum_over_the_sessions_of_a_resumed_run():
     from exo_train.train import train_seconds
 
