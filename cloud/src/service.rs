@@ -159,6 +159,22 @@ impl CloudConfig {
                 reason: "this build has no embedded Python (feature `trainer`)".into(),
             });
         }
+        let p = &self.finetune.policy;
+        if p.holdout.is_nan() || p.holdout <= 0.0 || p.holdout >= 1.0 {
+            return Err(CloudError::Config {
+                field: "finetune.policy.holdout".into(),
+                reason: format!(
+                    "{} is not a fraction in (0, 1): the held-out part decides deployment",
+                    p.holdout
+                ),
+            });
+        }
+        if p.seconds.is_nan() || p.seconds <= 0.0 {
+            return Err(CloudError::Config {
+                field: "finetune.policy.seconds".into(),
+                reason: format!("{} is not a positive training budget", p.seconds),
+            });
+        }
         if self.stats_period_s.is_nan() || self.stats_period_s <= 0.0 {
             return Err(CloudError::Config {
                 field: "stats_period_s".into(),

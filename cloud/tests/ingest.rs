@@ -706,6 +706,20 @@ fn the_example_config_parses_and_a_bad_one_names_the_field() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("subscribe"), "{e}");
+    for bad_policy in ["holdout: 0", "holdout: 1.5", "seconds: -1"] {
+        std::fs::write(
+            &bad,
+            format!("{{ finetune: {{ policy: {{ {bad_policy} }} }} }}"),
+        )
+        .unwrap();
+        let e = CloudConfig::from_file(&bad)
+            .unwrap()
+            .validate()
+            .unwrap_err()
+            .to_string();
+        let field = bad_policy.split(':').next().unwrap();
+        assert!(e.contains(&format!("finetune.policy.{field}")), "{e}");
+    }
 }
 
 #[test]

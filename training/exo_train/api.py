@@ -269,6 +269,8 @@ def fine_tune_onnx(base_ckpt: bytes, table: pa.Table | pa.RecordBatch, layout: s
 
     from .export import export_checkpoint
 
+    if not 0.0 < holdout < 1.0:
+        raise ValueError(f"holdout {holdout} is not a fraction in (0, 1): the held-out figures go into the manifest")
     if isinstance(table, pa.RecordBatch):
         table = pa.Table.from_batches([table])
     r = fine_tune(base_ckpt, table, layout, rate_hz, seconds, holdout, threads, seed=seed)

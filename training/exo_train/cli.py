@@ -179,7 +179,9 @@ def main(argv=None) -> int:
     ft.add_argument("--data", nargs="+", required=True, help="the user's dataset folder(s)")
     ft.add_argument("--out", required=True)
     ft.add_argument("--seconds", type=float, default=60.0, help="training time budget")
-    ft.add_argument("--holdout", type=float, default=0.25, help="most recent fraction held out for metrics")
+    ft.add_argument("--holdout", type=float, default=0.25,
+                    help="most recent fraction of each session held out for the before/after figures "
+                         "(0: train on all of it, no figures)")
     ft.add_argument("--subjects", nargs="+", help="fine-tune on these subjects of the folder(s) only (default: all)")
 
     a = p.parse_args(argv)
@@ -232,8 +234,9 @@ def main(argv=None) -> int:
             from .api import fine_tune_dirs
 
             r = fine_tune_dirs(Path(a.init), a.data, Path(a.out), a.seconds, a.holdout, a.subjects)
-            print(f"held-out phase RMSE {r['before']['phase_rmse_pct']:.2f} % → {r['after']['phase_rmse_pct']:.2f} %"
-                  f" ({r['windows_train']} training windows, {r['seconds']:.0f} s); model in {a.out}")
+            held = (f"held-out phase RMSE {r['before']['phase_rmse_pct']:.2f} % → {r['after']['phase_rmse_pct']:.2f} %"
+                    if r["before"] is not None else "no held-out part (--holdout 0)")
+            print(f"{held} ({r['windows_train']} training windows, {r['seconds']:.0f} s); model in {a.out}")
     except (D.DataError, ValueError, FileNotFoundError) as err:
         print(f"exo-train {a.cmd}: error: {err}", file=sys.stderr)
         return 2

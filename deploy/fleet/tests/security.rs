@@ -218,6 +218,22 @@ fn under_mtls_and_acl_a_device_streams_only_as_itself() {
         .wait()
         .unwrap();
     std::thread::sleep(Duration::from_secs(1));
+    // The agent's session is up (and its subscriptions with it) once its batches reach the
+    // cloud; a put before that would be lost, not refused (the mTLS handshake of a debug build
+    // on a loaded machine can take longer than the second above).
+    let t0 = std::time::Instant::now();
+    while svc
+        .counters()
+        .received
+        .load(std::sync::atomic::Ordering::SeqCst)
+        == 0
+    {
+        assert!(
+            t0.elapsed() < Duration::from_secs(15),
+            "no batch of exo-01 reached the cloud in 15 s"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
     // The cloud identity may push models; one signed with another key is refused by the edge.
     {
         use exo_schemas::messages::JsonMessage;
