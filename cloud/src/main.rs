@@ -575,6 +575,23 @@ fn bench_trajectory(data: &std::path::Path) -> Result<()> {
     Ok(())
 }
 
+/// The recordings of `data` (only `subjects`, when given) and the calibration to label them
+/// with: the file, or one fitted on simulated data of their layout (seed 424242, 6 subjects ×
+/// 10 min, never the data at hand).
+fn dataset_and_calibration(
+    data: &std::path::Path,
+    subjects: &[String],
+    calibration: Option<&std::path::Path>,
+) -> Result<(Vec<exo_sim::sim::Recording>, exo_cloud::labels::Calibration)> {
+    use exo_cloud::labels::{read_dataset, Calibration};
+    let recs = read_dataset(data, subjects).with_context(|| format!("{}", data.display()))?;
+    let cal = match calibration {
+        Some(p) => Calibration::read(p)?,
+        None => Calibration::from_simulation(recs[0].layout, recs[0].rate_hz, 424_242, 6, 10.0)?,
+    };
+    Ok((recs, cal))
+}
+
 fn labels(cmd: LabelsCmd) -> Result<()> {
     use exo_cloud::labels::{evaluate, read_dataset, Calibration};
     match cmd {
@@ -620,14 +637,7 @@ fn labels(cmd: LabelsCmd) -> Result<()> {
             subjects,
             calibration,
         } => {
-            let recs =
-                read_dataset(&data, &subjects).with_context(|| format!("{}", data.display()))?;
-            let cal = match &calibration {
-                Some(p) => Calibration::read(p)?,
-                None => {
-                    Calibration::from_simulation(recs[0].layout, recs[0].rate_hz, 424_242, 6, 10.0)?
-                }
-            };
+            let (recs, cal) = dataset_and_calibration(&data, &subjects, calibration.as_deref())?;
             let q = evaluate(&cal, &recs, &data.display().to_string())?;
             println!(
                 "{}",
@@ -651,14 +661,7 @@ fn labels(cmd: LabelsCmd) -> Result<()> {
             );
             let info = exo_sim::dataset::DatasetInfo::read(&data)
                 .with_context(|| format!("{}", data.display()))?;
-            let recs =
-                read_dataset(&data, &subjects).with_context(|| format!("{}", data.display()))?;
-            let cal = match &calibration {
-                Some(p) => Calibration::read(p)?,
-                None => {
-                    Calibration::from_simulation(recs[0].layout, recs[0].rate_hz, 424_242, 6, 10.0)?
-                }
-            };
+            let (recs, cal) = dataset_and_calibration(&data, &subjects, calibration.as_deref())?;
             let bar = indicatif::ProgressBar::new(recs.len() as u64);
             let (mut labelled, mut total) = (0usize, 0usize);
             for r in &recs {
