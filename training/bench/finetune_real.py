@@ -3,8 +3,9 @@
 For each fold of a benchmark run and each of its test subjects: the fold's model (trained on
 other subjects only) is fine-tuned on part of the subject's recordings — `--split sessions`
 (default): every fourth recording (by name) held out whole, the others to train on; `--split
-tail`: the first 75 % of every recording, the last 25 % held out — as the cloud does (`api.fine_tune`: wall-clock budget, L2-SP, best-on-inner-validation selection), once
-with the reference labels and once with the cloud's retrospective labels (`exo-cloud labels
+tail`: the first 75 % of every recording, the last 25 % held out — as the cloud does
+(`api.fine_tune`: wall-clock budget, L2-SP, best-on-inner-validation selection), once with the
+reference labels and once with the cloud's retrospective labels (`exo-cloud labels
 write`, the labeller calibrated on the fold's training subjects only). Both, and the base model,
 are scored against the reference labels on the held-out part. (The recordings are circuits that
 end on level ground and ramps: their last quarters have almost no stairs, so `tail` is the easier
@@ -26,29 +27,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from exo_train import data as D  # noqa: E402
-from exo_train.api import _split_recent, fine_tune  # noqa: E402
+from exo_train.api import _split_recent, fine_tune, table_of  # noqa: E402
 from exo_train.train import evaluate_model, load_checkpoint, model_from_checkpoint  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def subject_table(folder: Path, subject: str, sessions: list[str] | None = None) -> pa.Table:
-    """The sessions of `subject` in a dataset folder (all, or those named), with a `session` column."""
-    parts = []
-    for ses in sorted((folder / f"subject={subject}").glob("session=*")):
-        if sessions is not None and ses.name.split("=", 1)[1] not in sessions:
-            continue
-        t = pa.concat_tables([pq.read_table(f) for f in sorted(ses.glob("*.parquet"))])
-        parts.append(t.append_column("session", pa.array([ses.name.split("=", 1)[1]] * t.num_rows)))
-    if not parts:
-        raise D.DataError(f"{folder}: no sessions of {subject}")
-    return pa.concat_tables(parts, promote_options="default")
 
 
 def retrospective(data: Path, fold: dict, k: int, out: Path, exo_cloud: Path) -> Path:
@@ -101,18 +87,19 @@ def main() -> None:
             sessions = D.load(a.data, subjects=[s]).sessions
             if a.split == "tail":
                 _, te = _split_recent(sessions, 0.25)
-                keep, holdout = None, 0.25
+                keep, holdout = {x.session for x in sessions}, 0.25
             else:
                 names = sorted(x.session for x in sessions)
                 out_names = set(names[3::4])
                 te = [x for x in sessions if x.session in out_names]
-                keep, holdout = [n for n in names if n not in out_names], 0.0
+                keep, holdout = set(names) - out_names, 0.0
             held = D.windows(D.Dataset(layout, rate, te), ck["window"], 1)
             row = {"subject": s, "fold": k, "split": a.split, "seconds": a.seconds,
                    "held_out_windows": int(len(held.ends)), "base": score(ck, held)}
             lab = retrospective(a.data, fold, k, a.out / "labels", a.exo_cloud)
-            for name, folder in (("reference labels", a.data), ("retrospective labels", lab)):
-                table = subject_table(folder, s, keep)
+            retro = D.load(lab, subjects=[s]).sessions
+            for name, ss in (("reference labels", sessions), ("retrospective labels", retro)):
+                table = table_of(D.Dataset(layout, rate, [x for x in ss if x.session in keep]))
                 r = fine_tune(ck, table, layout, rate, seconds=a.seconds, holdout=holdout, threads=1)
                 tuned = torch.load(io.BytesIO(r["checkpoint"]), map_location="cpu", weights_only=False)
                 row[name] = {**score(tuned, held), "steps": r["steps"], "selected": r.get("selected"),

@@ -208,6 +208,18 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
             "steps": steps, "seconds": time.time() - t0, "selected": selected}
 
 
+def table_of(ds: D.Dataset) -> pa.Table:
+    """A dataset's sessions as one labelled table, the form `fine_tune` takes (a `session`
+    column of subject/session)."""
+    tables = []
+    for s in ds.sessions:
+        cols = {c: s.x[i] for i, c in enumerate(ds.channels)}
+        cols.update(session=np.full(len(s), s.subject + "/" + s.session), phase=s.phase, phase_rate=s.rate,
+                    terrain=np.array(D.TERRAINS)[s.terrain], transition=s.transition)
+        tables.append(pa.table(cols))
+    return pa.concat_tables(tables)
+
+
 def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: float,
                    subjects: list[str] | None = None) -> dict:
     """`exo-train finetune`: the user's dataset folder(s) (only `subjects` of them when given) →
@@ -220,13 +232,7 @@ def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: fl
             raise D.DataError(f"no subject {', '.join(missing)} in {', '.join(map(str, data_dirs))} "
                               f"(it has {', '.join(ds.subjects)})")
         ds = ds.select(subjects)
-    tables = []
-    for s in ds.sessions:
-        cols = {c: s.x[i] for i, c in enumerate(ds.channels)}
-        cols.update(session=np.full(len(s), s.subject + "/" + s.session), phase=s.phase, phase_rate=s.rate,
-                    terrain=np.array(D.TERRAINS)[s.terrain], transition=s.transition)
-        tables.append(pa.table(cols))
-    r = fine_tune(ck, pa.concat_tables(tables), ds.layout, ds.rate_hz, seconds, holdout)
+    r = fine_tune(ck, table_of(ds), ds.layout, ds.rate_hz, seconds, holdout)
     out = Path(out)
     (out / "ckpt").mkdir(parents=True, exist_ok=True)
     (out / "ckpt" / "best.pt").write_bytes(r.pop("checkpoint"))

@@ -46,7 +46,8 @@ def _run_config(a, mode: str):
         data=a.data, out=a.out, mode=mode, budget=a.budget, preset=a.preset, window=a.window,
         embedding=a.embedding, phase_channels=not a.no_phase_channels, channel_pos=a.channel_pos,
         train_subjects=a.train_subjects, val_subjects=a.val_subjects, test_subjects=a.test_subjects,
-        seed=a.seed, mirror=a.mirror, epochs=a.epochs, max_seconds=a.max_seconds, threads=a.threads, progress=not a.quiet,
+        seed=a.seed, mirror=a.mirror, epochs=a.epochs, max_seconds=a.max_seconds, threads=a.threads,
+        progress=not a.quiet,
         **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,
             "terrain_detach": a.terrain_detach, "augment": a.augment, "time_warp": a.time_warp,
             "pretrain": a.pretrain} if mode == "fit" else

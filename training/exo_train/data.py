@@ -127,7 +127,7 @@ def session_from_table(table: pa.Table, layout: str, subject: str, session: str,
     if "heel_strike_other" in names:
         try:
             flags = table.column("heel_strike_other").cast(pa.bool_()).fill_null(False)
-        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as e:
+        except pa.ArrowException as e:
             raise DataError(f"{where}: column `heel_strike_other` is not boolean ({e})") from None
         hs_other = np.flatnonzero(flags.to_numpy(zero_copy_only=False))
     rate_other = rate_from_strikes(table.num_rows, hs_other)
