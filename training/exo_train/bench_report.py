@@ -90,10 +90,12 @@ def write_parquet(out: Path, results: dict, folds: list[dict]) -> Path:
     return path
 
 
-def cost_lines(cost: dict, methods: list[str], window: int) -> list[str]:
+def cost_lines(cost: dict, methods: list[str], window: int, labels: dict | None = None) -> list[str]:
     """Parameters and training time per fold of each learned method, from `benchmark.costs`
     (the cost each learned result file carries)."""
     from .benchmark import LABELS
+
+    LABELS = labels or LABELS
 
     rows = []
     for m in methods:
@@ -120,10 +122,12 @@ SIZES = ["tctst", "tctst-mid", "tctst-pre", "tctst-pre-mid"]
 """The TCTST methods of the size comparison (Table II)."""
 
 
-def size_lines(agg: dict, ws: str) -> list[str]:
+def size_lines(agg: dict, ws: str, labels: dict | None = None) -> list[str]:
     """Table II: TCTST at the paper's model sizes, when a run has more than the default one
     (`edge`, the `cpu` budget's; a method's own `preset` override otherwise)."""
     from .benchmark import LABELS, METHODS
+
+    LABELS = labels or LABELS
     from .models import PRESETS
 
     rows = [(m, METHODS[m][1].get("preset", "edge")) for m in SIZES if agg.get(m, {}).get(ws)]
@@ -140,12 +144,14 @@ def size_lines(agg: dict, ws: str) -> list[str]:
 
 
 def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, reference: str = "tbe-oracle",
-              results: dict | None = None) -> list[str]:
+              results: dict | None = None, labels: dict | None = None) -> list[str]:
     """The acceptance bar of the real data: the proposed method against the oracle time-based
     estimator, every learned baseline and an absolute phase-RMSE figure. With the per-subject
     `results`, each method is compared on the test subjects both have (a method still running
     may have fewer)."""
     from .benchmark import LABELS, METHODS
+
+    LABELS = labels or LABELS
 
     a = agg.get(proposed, {}).get(ws)
     if not a:
@@ -276,9 +282,9 @@ def proposed_window(results: dict, windows: list[int], proposed: str) -> int:
     return next((w for w in windows if w in results.get(proposed, {})), windows[0])
 
 
-def _transition_plot(out: Path, ds: D.Dataset, proposed: str, window: int) -> str | None:
+def _transition_plot(out: Path, ds: D.Dataset, proposed: str, window: int, dest: Path | None = None) -> str | None:
     """The proposed method's estimate against the true phase around a terrain transition of a
-    test subject of fold 0."""
+    test subject of fold 0 (its run under `out`; the figure written to `dest`, default `out`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -313,33 +319,41 @@ def _transition_plot(out: Path, ds: D.Dataset, proposed: str, window: int) -> st
     ax.set_title(f"{proposed} on {folds[0]['test'][0]} ({s.session}): a terrain transition")
     ax.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
-    fig.savefig(out / "fig_transition.png", dpi=110)
+    fig.savefig((dest or out) / "fig_transition.png", dpi=110)
     plt.close(fig)
     return "fig_transition.png"
 
 
 def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], windows: list[int], budget: str,
-                 seconds: float, proposed: str = "tctst-pre", bar_pct: float | None = None) -> None:
-    from .benchmark import LABELS
+                 seconds: float, proposed: str = "tctst-pre", bar_pct: float | None = None,
+                 dest: Path | None = None) -> None:
+    """The report of the benchmark folder `out` (its folds, runs and costs), with t-tests and the
+    bar against `proposed`: `report.md`, `summary.json`, `results.parquet` and the figures, written
+    to `dest` (default `out`)."""
+    from .benchmark import labels_for
+
+    LABELS = labels_for(proposed)
 
     out = Path(out)
+    dest = Path(dest) if dest is not None else out
+    dest.mkdir(parents=True, exist_ok=True)
     sm = summary(results, proposed)
     from .benchmark import costs
 
     cost = costs(out)
-    (out / "summary.json").write_text(json.dumps({"results": results, **sm, "costs": cost}, indent=1,
+    (dest / "summary.json").write_text(json.dumps({"results": results, **sm, "costs": cost}, indent=1,
                                                  default=float))
-    files = _plots(out, results, methods, windows, proposed)
+    files = _plots(dest, results, methods, windows, proposed)
     try:
-        tp = _transition_plot(out, ds, proposed, proposed_window(results, windows, proposed))
-        if tp is None and (out / "fig_transition.png").exists():
+        tp = _transition_plot(out, ds, proposed, proposed_window(results, windows, proposed), dest)
+        if tp is None and (dest / "fig_transition.png").exists():
             tp = "fig_transition.png"  # restored with the results (the model is not on disk)
         if tp:
             files.append(tp)
     except Exception as e:  # a plot must not lose the report
         print(f"transition plot not drawn: {e}")
     folds = json.loads((out / "folds.json").read_text())
-    write_parquet(out, results, folds)
+    write_parquet(dest, results, folds)
     lines = [f"# Benchmark: {ds.layout} at {ds.rate_hz:g} Hz, {len(ds.subjects)} subjects", "",
              f"Budget `{budget}`; {len(folds)} subject-wise folds (train / validation / test = "
              f"{len(folds[0]['train'])} / {len(folds[0]['val'])} / {len(folds[0]['test'])}), each subject tested "
@@ -377,9 +391,9 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
                 a = agg[m][ws]
                 lines.append(f"| {LABELS[m]} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['rate_mae_pct'], 3)} | "
                              f"{a['phase_rmse_pct'][2]} |")
-        lines += size_lines(agg, ws)
-        lines += bar_lines(agg, ws, proposed, bar_pct, results=results)
-        lines += cost_lines(cost, methods, w)
+        lines += size_lines(agg, ws, LABELS)
+        lines += bar_lines(agg, ws, proposed, bar_pct, results=results, labels=LABELS)
+        lines += cost_lines(cost, methods, w, LABELS)
         tt = sm["t_tests"].get(ws, {})
         if tt:
             lines += ["", f"### Paired t-tests, {LABELS.get(proposed, proposed)} vs each (Table IV)", "",
@@ -396,4 +410,4 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
     lines += ["## Folds", "", "| fold | train | validation | test |", "|---|---|---|---|"]
     for k, f in enumerate(folds):
         lines.append(f"| {k} | {' '.join(f['train'])} | {' '.join(f['val'])} | {' '.join(f['test'])} |")
-    (out / "report.md").write_text("\n".join(lines) + "\n")
+    (dest / "report.md").write_text("\n".join(lines) + "\n")

@@ -59,6 +59,15 @@ LABELS = {
 }
 
 
+def labels_for(proposed: str = "tctst-pre") -> dict:
+    """The report's method names, with "(proposed)" on the method the report is against."""
+    out = dict(LABELS)
+    if proposed != "tctst-pre":
+        out["tctst-pre"] = "TCTST + pre-training (the paper's proposed method)"
+        out[proposed] = f"{out.get(proposed, proposed)} (proposed)"
+    return out
+
+
 def n_folds_for(n_subjects: int) -> int:
     return {10: 5, 8: 4}.get(n_subjects, max(2, n_subjects // 2))
 
@@ -158,18 +167,21 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
                   windows: list[int] | None = None, threads: int = 1, seed: int = 0, folds: int | None = None,
                   log=print, epochs: int | None = None, bar_pct: float | None = None,
                   report_only: bool = False, restore_from: Path | None = None,
-                  only_folds: list[int] | None = None) -> dict:
+                  only_folds: list[int] | None = None, proposed: str = "tctst-pre",
+                  report_dir: Path | None = None) -> dict:
     """Runs (or resumes) every method × window × fold; writes the results and the report.
 
     The report covers every result on disk under `out` (so runs of method subsets or of fold
     subsets, `only_folds` (0-based), in parallel processes end in one report); `report_only`
-    skips the runs. With `epochs`, each learned result records the cap (`epochs_cap`), and the
+    skips the runs. The t-tests, the bar and the per-terrain heatmap are against `proposed`;
+    the report goes to `report_dir` (default `out`), so reports against other methods can stand
+    beside the main one. With `epochs`, each learned result records the cap (`epochs_cap`), and the
     report's cost table shows it."""
     out = Path(out)
     (out / "results").mkdir(parents=True, exist_ok=True)
     methods = methods or DEFAULT_METHODS
     windows = windows or [100]
-    for m in methods:
+    for m in [*methods, proposed]:
         if m not in METHODS:
             raise ValueError(f"unknown method {m!r}; choose from {sorted(METHODS)}")
     ds = D.load(data)
@@ -205,7 +217,8 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
 
     all_methods = [m for m in METHODS if m in results]
     all_windows = sorted({w for by_w in results.values() for w in by_w}) or windows
-    write_report(out, results, ds, all_methods, all_windows, budget, time.time() - t0, bar_pct=bar_pct)
+    write_report(out, results, ds, all_methods, all_windows, budget, time.time() - t0, proposed=proposed,
+                 bar_pct=bar_pct, dest=report_dir)
     return results
 
 

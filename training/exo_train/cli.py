@@ -171,6 +171,12 @@ def main(argv=None) -> int:
                                                "the budget: the cap is recorded and shown in the report)")
     bm.add_argument("--bar", type=float, help="absolute phase-RMSE bar (%%) the proposed method is reported against")
     bm.add_argument("--report-only", action="store_true", help="rebuild the report from the results on disk")
+    bm.add_argument("--proposed", default="tctst-pre", metavar="METHOD",
+                    help="the method the t-tests, the bar and the heatmap are against (default: tctst-pre, "
+                         "the paper's proposed method)")
+    bm.add_argument("--report-dir", metavar="DIR",
+                    help="write report.md, summary.json, results.parquet and the figures here instead of --out "
+                         "(e.g. a second report with another --proposed)")
     bm.add_argument("--restore-from", metavar="REPORT_DIR",
                     help="seed results/ from an earlier report folder (summary.json + folds.json, e.g. "
                          "docs/benchmark-hipexo10) when the run folder was lost; same folds only")
@@ -217,8 +223,9 @@ def main(argv=None) -> int:
             run_benchmark(a.data, Path(a.out), a.budget, a.methods, a.windows, a.threads, a.seed, a.folds,
                           epochs=a.epochs, bar_pct=a.bar, report_only=a.report_only,
                           restore_from=a.restore_from,
-                          only_folds=[k - 1 for k in a.only_folds] if a.only_folds else None)
-            print(f"report: {a.out}/report.md (numbers in summary.json, per fold in results/)")
+                          only_folds=[k - 1 for k in a.only_folds] if a.only_folds else None,
+                          proposed=a.proposed, report_dir=Path(a.report_dir) if a.report_dir else None)
+            print(f"report: {a.report_dir or a.out}/report.md (numbers in summary.json, per fold in {a.out}/results/)")
         elif a.cmd == "evaluate":
             from .api import evaluate_exported, evaluate_run
 

@@ -163,6 +163,21 @@ def test_ci_benchmark_runs_every_method_and_writes_the_report(tmp_path, sim_hipe
                   epochs=1)
     assert {p.name: p.stat().st_mtime for p in (out / "results").glob("*.json")} == before
     assert set(METHODS) >= set(methods)
+    # A second report against another method stands beside the main one; the results are the same.
+    main_report = (out / "report.md").read_text()
+    vs = tmp_path / "vs-tctst"
+    run_benchmark([str(sim_hipexo)], out, budget="ci", methods=methods, windows=[50], folds=2, log=lambda m: None,
+                  report_only=True, proposed="tctst", report_dir=vs, bar_pct=4.0)
+    assert (out / "report.md").read_text() == main_report
+    other = (vs / "report.md").read_text()
+    assert "TCTST, no pre-training (proposed)" in other and "the paper's proposed method" in other
+    assert "Paired t-tests, TCTST, no pre-training (proposed) vs each" in other
+    t2 = json.loads((vs / "summary.json").read_text())["t_tests"]["50"]
+    assert "tctst-pre" in t2 and "tctst" not in t2
+    assert (vs / "fig8_heatmap.png").exists() and (vs / "results.parquet").exists()
+    with pytest.raises(ValueError, match="unknown method 'nope'"):
+        run_benchmark([str(sim_hipexo)], out, budget="ci", methods=methods, windows=[50], folds=2,
+                      log=lambda m: None, report_only=True, proposed="nope")
 
 
 def test_only_folds_runs_the_given_folds_and_the_report_covers_every_result(tmp_path, sim_hipexo):
