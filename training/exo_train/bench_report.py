@@ -107,15 +107,27 @@ def cost_lines(cost: dict, methods: list[str], window: int, labels: dict | None 
         caps = sorted({int(c["epochs_cap"]) for c in ms if c.get("epochs_cap") is not None})
         cap = f" (capped at {', '.join(map(str, caps))} in {sum(c.get('epochs_cap') is not None for c in ms)} " \
               f"of {len(ms)} folds)" if caps else ""
+        cpu = [c.get("train_cpu_seconds", None) for c in ms]
+        cpu_pre = [c.get("pretrain_cpu_seconds") for c in ms if c.get("pretrain_seconds") is not None]
+        cpu_s = "—"
+        if cpu and all(x is not None for x in cpu):
+            cpu_s = f"{np.median(cpu) / 60:.1f}"
+            if pre_s:
+                cpu_s += f" + {np.median(cpu_pre) / 60:.1f}" if all(x is not None for x in cpu_pre) else " + —"
+            cpu_s += f" ({len(ms)})"
         rows.append(f"| {LABELS.get(m, m)} | {ms[0]['params'] / 1e6:.2f} M | "
                     f"{np.median([c['train_seconds'] for c in ms]) / 60:.1f} | "
                     f"{np.median([c['epochs'] for c in ms]):.0f}{cap} | "
-                    f"{(f'{np.median(pre_s) / 60:.1f}' if pre_s else '—')} | {len(ms)} |")
+                    f"{(f'{np.median(pre_s) / 60:.1f}' if pre_s else '—')} | {cpu_s} | {len(ms)} |")
     if not rows:
         return []
     return ["", "### Cost (one CPU thread per run)", "",
-            "| method | parameters | training min per fold (median) | epochs | pre-training min per fold | folds |",
-            "|---|---|---|---|---|---|"] + rows
+            "Minutes are wall time of the run (a run paused, or sharing its core, counts the pause); "
+            "CPU minutes (training + pre-training) are the work itself, recorded per epoch since "
+            "the figure exists ('—' for runs older than it).", "",
+            "| method | parameters | training min per fold (median) | epochs | pre-training min per fold | "
+            "CPU min per fold (median) | folds |",
+            "|---|---|---|---|---|---|---|"] + rows
 
 
 SIZES = ["tctst", "tctst-mid", "tctst-pre", "tctst-pre-mid"]

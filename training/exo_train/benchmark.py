@@ -230,11 +230,12 @@ def run_cost(out: Path, m: str, w: int, k: int) -> dict | None:
     except (OSError, ValueError):
         return None
     cost = {"params": mt.get("params"), "epochs": mt.get("epochs"),
-            "train_seconds": mt.get("train_seconds")}
+            "train_seconds": mt.get("train_seconds"), "train_cpu_seconds": mt.get("train_cpu_seconds")}
     if METHODS.get(m, ("", {}))[1].get("pretrain"):
         try:
             pre = json.loads((pretrain_dir(Path(out), METHODS[m][1], w, k) / "metrics.json").read_text())
             cost["pretrain_seconds"] = pre.get("train_seconds")
+            cost["pretrain_cpu_seconds"] = pre.get("train_cpu_seconds")
         except (OSError, ValueError):
             pass
     return cost

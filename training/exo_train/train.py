@@ -106,6 +106,14 @@ class RunConfig:
         return replace(b, epochs=self.epochs) if self.epochs else b
 
 
+def train_cpu_seconds(history: list[dict]) -> float | None:
+    """CPU time of the epochs in a run's `history` (all the process's threads; a run paused or
+    sharing its core with others costs the same), or None when an epoch was trained before the
+    figure was recorded."""
+    cpu = [h.get("cpu_seconds") for h in history]
+    return float(sum(cpu)) if cpu and all(c is not None for c in cpu) else None
+
+
 def train_seconds(history: list[dict]) -> float:
     """Wall time of the epochs in a run's `history`, summed over the sessions that ran them (in
     histories written before `seconds` went on across a resume, each resumed part starts again
@@ -411,6 +419,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
             break
         if cfg.max_seconds is not None and time.time() - t_start > cfg.max_seconds:
             break
+        c_epoch0 = time.process_time()  # CPU time: what a paused or shared machine does not inflate
         lr = cfg.lr * sched.scale(epoch)
         for gr in opt.param_groups:
             gr["lr"] = lr
@@ -474,6 +483,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
             if "terrain_accuracy" in m:
                 h["val_terrain_accuracy"] = m["terrain_accuracy"]
         h["seconds"] = time.time() - t_run0
+        h["cpu_seconds"] = time.process_time() - c_epoch0
         history.append(h)
         stopped = sched.step(epoch, h["val_loss"])
         state = {"model": model.state_dict(), "model_config": mcfg.to_dict(), "mode": cfg.mode,
@@ -494,7 +504,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
     metrics = {"mode": cfg.mode, "epochs": len(history), "best_epoch": sched.best_epoch + 1,
                "best_val_loss": sched.best, "params": n_params(model), "train_windows": int(len(wt.ends)),
                "val_windows": int(len(val_ends)),
-               "train_seconds": train_seconds(history)}
+               "train_seconds": train_seconds(history), "train_cpu_seconds": train_cpu_seconds(history)}
     if not pre:
         best = model_from_checkpoint(load_checkpoint(out / "ckpt" / "best.pt"))
         metrics["val"] = evaluate_model(best, wv, val_ends)[0]

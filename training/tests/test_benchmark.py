@@ -143,6 +143,9 @@ def test_ci_benchmark_runs_every_method_and_writes_the_report(tmp_path, sim_hipe
     # Each learned fold's cost is kept with its result (the cost table outlives the runs).
     c = s["costs"]["tctst-pre"]["50"]["0"]
     assert c["params"] > 0 and c["epochs"] >= 1 and c["train_seconds"] > 0 and c["pretrain_seconds"] > 0
+    # CPU time as well (what a pause does not inflate), shown beside the wall time.
+    assert c["train_cpu_seconds"] > 0 and c["pretrain_cpu_seconds"] > 0
+    assert "CPU min per fold" in report
     assert "tbe" not in s["costs"] and "### Cost" in report
     # The epoch cap of this call is recorded with every learned fold and shown in the cost table.
     assert c["epochs_cap"] == 1 and "(capped at 1 in 2 of 2 folds)" in report
@@ -223,7 +226,7 @@ def test_a_lost_run_folder_is_restored_from_its_report_whole_folds_only(tmp_path
     from exo_train.benchmark import costs
 
     row = [x for x in cost_lines(costs(out), ["tcn", "tctst", "tbe"], 100) if x.startswith("| TCN")]
-    assert row == ["| TCN | 0.35 M | 1.2 | 14 | — | 2 |"]
+    assert row == ["| TCN | 0.35 M | 1.2 | 14 | — | — | 2 |"]  # results older than the CPU figure
     assert restore(src, out, cv) == 0  # never over an existing result
     with pytest.raises(ValueError, match="other folds"):
         restore(src, out, [cv[1], cv[0]])
