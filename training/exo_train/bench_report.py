@@ -95,8 +95,7 @@ def cost_lines(cost: dict, methods: list[str], window: int, labels: dict | None 
     (the cost each learned result file carries)."""
     from .benchmark import LABELS
 
-    LABELS = labels or LABELS
-
+    names = labels or LABELS
     rows = []
     for m in methods:
         by_fold = cost.get(m, {}).get(str(window), {})
@@ -107,15 +106,12 @@ def cost_lines(cost: dict, methods: list[str], window: int, labels: dict | None 
         caps = sorted({int(c["epochs_cap"]) for c in ms if c.get("epochs_cap") is not None})
         cap = f" (capped at {', '.join(map(str, caps))} in {sum(c.get('epochs_cap') is not None for c in ms)} " \
               f"of {len(ms)} folds)" if caps else ""
-        cpu = [c.get("train_cpu_seconds", None) for c in ms]
+        cpu = [c.get("train_cpu_seconds") for c in ms]
         cpu_pre = [c.get("pretrain_cpu_seconds") for c in ms if c.get("pretrain_seconds") is not None]
-        cpu_s = "—"
-        if cpu and all(x is not None for x in cpu):
-            cpu_s = f"{np.median(cpu) / 60:.1f}"
-            if pre_s:
-                cpu_s += f" + {np.median(cpu_pre) / 60:.1f}" if all(x is not None for x in cpu_pre) else " + —"
-            cpu_s += f" ({len(ms)})"
-        rows.append(f"| {LABELS.get(m, m)} | {ms[0]['params'] / 1e6:.2f} M | "
+        cpu_s = "—" if None in cpu else f"{np.median(cpu) / 60:.1f}"
+        if pre_s and None not in cpu:
+            cpu_s += " + —" if None in cpu_pre else f" + {np.median(cpu_pre) / 60:.1f}"
+        rows.append(f"| {names.get(m, m)} | {ms[0]['params'] / 1e6:.2f} M | "
                     f"{np.median([c['train_seconds'] for c in ms]) / 60:.1f} | "
                     f"{np.median([c['epochs'] for c in ms]):.0f}{cap} | "
                     f"{(f'{np.median(pre_s) / 60:.1f}' if pre_s else '—')} | {cpu_s} | {len(ms)} |")
@@ -138,9 +134,9 @@ def size_lines(agg: dict, ws: str, labels: dict | None = None) -> list[str]:
     """Table II: TCTST at the paper's model sizes, when a run has more than the default one
     (`edge`, the `cpu` budget's; a method's own `preset` override otherwise)."""
     from .benchmark import LABELS, METHODS
-
-    LABELS = labels or LABELS
     from .models import PRESETS
+
+    names = labels or LABELS
 
     rows = [(m, METHODS[m][1].get("preset", "edge")) for m in SIZES if agg.get(m, {}).get(ws)]
     if not any(p != "edge" for _, p in rows):
@@ -149,7 +145,7 @@ def size_lines(agg: dict, ws: str, labels: dict | None = None) -> list[str]:
            "|---|---|---|---|---|---|---|---|"]
     for m, p in rows:
         a, c = agg[m][ws], PRESETS[p]
-        out.append(f"| {LABELS[m]} | {c['emb_dim']} | {c['n_heads']} | {c['n_layers']} | {_fmt(a['phase_rmse_pct'])} | "
+        out.append(f"| {names[m]} | {c['emb_dim']} | {c['n_heads']} | {c['n_layers']} | {_fmt(a['phase_rmse_pct'])} | "
                    f"{_fmt(a['stable_phase_rmse_pct'])} | {_fmt(a['transition_phase_rmse_pct'])} | "
                    f"{a['phase_rmse_pct'][2]} |")
     return out
@@ -163,8 +159,7 @@ def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, referenc
     may have fewer)."""
     from .benchmark import LABELS, METHODS
 
-    LABELS = labels or LABELS
-
+    names = labels or LABELS
     a = agg.get(proposed, {}).get(ws)
     if not a:
         return []
@@ -182,7 +177,7 @@ def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, referenc
                 theirs = mean_std([results[m][w][s_]["phase_rmse_pct"] for s_ in common])[0]
                 ours = mean_std([results[proposed][w][s_]["phase_rmse_pct"] for s_ in common])[0]
                 n = len(common)
-        out.append(f"| {LABELS.get(m, m)} | {theirs:.2f} | {ours:.2f} | {n} | {'yes' if ours < theirs else 'no'} |")
+        out.append(f"| {names.get(m, m)} | {theirs:.2f} | {ours:.2f} | {n} | {'yes' if ours < theirs else 'no'} |")
     if bar_pct is not None:
         out.append(f"| absolute bar | {bar_pct:.2f} | {mine:.2f} | {a['phase_rmse_pct'][2]} | "
                    f"{'yes' if mine <= bar_pct else f'no (short by {mine - bar_pct:.2f} points)'} |")
@@ -344,7 +339,7 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
     to `dest` (default `out`)."""
     from .benchmark import labels_for
 
-    LABELS = labels_for(proposed)
+    names = labels_for(proposed)
 
     out = Path(out)
     dest = Path(dest) if dest is not None else out
@@ -384,7 +379,7 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
             a = agg.get(m, {}).get(ws)
             if not a:
                 continue
-            lines.append(f"| {LABELS.get(m, m)} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['stable_phase_rmse_pct'])} | "
+            lines.append(f"| {names.get(m, m)} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['stable_phase_rmse_pct'])} | "
                          f"{_fmt(a['transition_phase_rmse_pct'])} | {_fmt(a['rate_mae_pct'], 3)} | "
                          f"{a['phase_rmse_pct'][2]} |")
         lines += ["", "### Per terrain, phase RMSE %", "",
@@ -392,27 +387,27 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
         for m in methods:
             a = agg.get(m, {}).get(ws)
             if a:
-                lines.append(f"| {LABELS.get(m, m)} | " + " | ".join(_fmt(a[f"{t}_phase_rmse_pct"]) for t in WALK_TERRAINS)
+                lines.append(f"| {names.get(m, m)} | " + " | ".join(_fmt(a[f"{t}_phase_rmse_pct"]) for t in WALK_TERRAINS)
                              + " |")
-        lines += error_share_lines([m for m in methods if agg.get(m, {}).get(ws)], results, w, LABELS)
+        lines += error_share_lines([m for m in methods if agg.get(m, {}).get(ws)], results, w, names)
         emb = [m for m in ("tctst", "tctst-rnn", "tctst-mlp", "tctst-patch") if agg.get(m, {}).get(ws)]
         if len(emb) > 1:
             lines += ["", "### Embeddings inside TCTST (Table I)", "", "| embedding | phase RMSE % | rate MAE | n |",
                       "|---|---|---|---|"]
             for m in emb:
                 a = agg[m][ws]
-                lines.append(f"| {LABELS[m]} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['rate_mae_pct'], 3)} | "
+                lines.append(f"| {names[m]} | {_fmt(a['phase_rmse_pct'])} | {_fmt(a['rate_mae_pct'], 3)} | "
                              f"{a['phase_rmse_pct'][2]} |")
-        lines += size_lines(agg, ws, LABELS)
-        lines += bar_lines(agg, ws, proposed, bar_pct, results=results, labels=LABELS)
-        lines += cost_lines(cost, methods, w, LABELS)
+        lines += size_lines(agg, ws, names)
+        lines += bar_lines(agg, ws, proposed, bar_pct, results=results, labels=names)
+        lines += cost_lines(cost, methods, w, names)
         tt = sm["t_tests"].get(ws, {})
         if tt:
-            lines += ["", f"### Paired t-tests, {LABELS.get(proposed, proposed)} vs each (Table IV)", "",
+            lines += ["", f"### Paired t-tests, {names.get(proposed, proposed)} vs each (Table IV)", "",
                       "| method | phase RMSE: t, p | rate MAE: t, p |", "|---|---|---|"]
             for m, r in tt.items():
                 a, b = r["phase_rmse_pct"], r["rate_mae_pct"]
-                lines.append(f"| {LABELS.get(m, m)} | {a['t']:.2f}, {a['p']:.3g} {a['mark']} | "
+                lines.append(f"| {names.get(m, m)} | {a['t']:.2f}, {a['p']:.3g} {a['mark']} | "
                              f"{b['t']:.2f}, {b['p']:.3g} {b['mark']} |")
             lines += ["", "Marks: * p < 0.05, ** p < 0.01, *** p < 0.001, n.s. not significant (two-sided, paired "
                           "over test subjects)."]
