@@ -232,3 +232,45 @@ def test_a_lost_run_folder_is_restored_from_its_report_whole_folds_only(tmp_path
         restore(src, out, [cv[1], cv[0]])
     with pytest.raises(ValueError, match="not a benchmark report"):
         restore(tmp_path / "nowhere", out, cv)
+
+
+def test_training_subjects_study_averages_seeds_and_pairs_by_subject(tmp_path):
+    """`training/bench/training_subjects.py` on hand-made benchmark folders: two runs of 3
+    training subjects averaged per subject, paired against the one run of 4."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    def folder(name, n_train, rmse):
+        d = tmp_path / name
+        d.mkdir()
+        subjects = sorted(rmse)
+        train = [f"T{i}" for i in range(n_train)]
+        (d / "folds.json").write_text(json.dumps([{"train": train, "val": ["V"], "test": [s]} for s in subjects]))
+        res = {"tcn": {"100": {s: {"phase_rmse_pct": v} for s, v in rmse.items()}}}
+        (d / "summary.json").write_text(json.dumps({"results": res}))
+        return d
+
+    a = folder("f3-s0", 3, {"A": 5.0, "B": 6.0, "C": 4.0})
+    b = folder("f3-s1", 3, {"A": 6.0, "B": 6.0, "C": 5.0})
+    c = folder("f4", 4, {"A": 5.0, "B": 5.0, "C": 4.0})
+    script = Path(__file__).resolve().parents[1] / "bench" / "training_subjects.py"
+    out = tmp_path / "ts"
+    r = subprocess.run([sys.executable, str(script), str(c), str(a), str(b), "--methods", "tcn", "--out", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads((tmp_path / "ts.json").read_text())["methods"]["tcn"]
+    assert [x["train_subjects"] for x in rows] == [3, 4]
+    # 3 subjects: per subject 5.5, 6.0, 4.5 (mean of the two seeds) → mean 5.333; minus 4's 5, 5, 4.
+    assert rows[0]["by_subject"] == {"A": 5.5, "B": 6.0, "C": 4.5}
+    assert rows[0]["mean"] == pytest.approx(16 / 3)
+    assert rows[0]["minus_4_mean"] == pytest.approx((0.5 + 1.0 + 0.5) / 3)
+    assert rows[0]["t"] == pytest.approx(paired_t([5.5, 6.0, 4.5], [5.0, 5.0, 4.0])[0])
+    assert rows[1]["t"] is None and rows[1]["minus_4_mean"] == 0.0
+    assert (tmp_path / "ts.png").stat().st_size > 0
+    # Folds of different training-set sizes in one folder are refused with the folder named.
+    bad = folder("mixed", 3, {"A": 5.0})
+    (bad / "folds.json").write_text(json.dumps([{"train": ["x"], "val": [], "test": ["A"]},
+                                                {"train": ["x", "y"], "val": [], "test": ["B"]}]))
+    r = subprocess.run([sys.executable, str(script), str(bad), "--out", str(out)], capture_output=True, text=True)
+    assert r.returncode != 0 and "mixed" in r.stderr and "different training-set sizes" in r.stderr
