@@ -186,7 +186,11 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
             raise ValueError(f"unknown method {m!r}; choose from {sorted(METHODS)}")
     ds = D.load(data)
     subjects = ds.subjects
-    cv = D.cv_folds(subjects, folds or n_folds_for(len(subjects)), seed=seed)
+    n_folds = folds or n_folds_for(len(subjects))
+    if not 2 <= n_folds <= len(subjects):
+        raise ValueError(f"{n_folds} folds of {len(subjects)} subjects: choose 2–{len(subjects)} "
+                         f"(every fold needs a test subject; {len(subjects)} is leave-one-subject-out)")
+    cv = D.cv_folds(subjects, n_folds, seed=seed)
     (out / "folds.json").write_text(json.dumps([{"train": a, "val": b, "test": c} for a, b, c in cv], indent=2))
     if only_folds is not None and any(not 0 <= k < len(cv) for k in only_folds):
         raise ValueError(f"folds {[k + 1 for k in only_folds]}: this dataset has folds 1–{len(cv)}")

@@ -161,7 +161,8 @@ def main(argv=None) -> int:
                                                  "also tctst-rnn tctst-mlp tctst-patch (Table I), tctst-mid "
                                                  "tctst-pre-mid (Table II), tctst-vpos tctst-pre-vpos")
     bm.add_argument("--windows", nargs="+", type=int, default=[100], help="look-back windows in samples")
-    bm.add_argument("--folds", type=int, help="number of folds (default: 5 for 10 subjects, 4 for 8)")
+    bm.add_argument("--folds", type=int, help="number of folds, 2 to the number of subjects (default: 5 for 10 subjects, 4 for 8; "
+                         "one validation subject per fold, so 8 folds of 8 subjects train on 6)")
     bm.add_argument("--only-folds", nargs="+", type=int, metavar="K",
                     help="run only these folds, numbered as in the log (1 = first); processes running "
                          "other folds of the same --out end in one report")

@@ -198,6 +198,11 @@ def test_only_folds_runs_the_given_folds_and_the_report_covers_every_result(tmp_
     with pytest.raises(ValueError, match="folds 1–2"):
         run_benchmark([str(sim_hipexo)], out, budget="ci", methods=["tbe"], windows=[50], folds=2,
                       log=lambda m: None, only_folds=[2])
+    # More folds than subjects would leave a fold with no test subject: refused, with the range.
+    n = len(subjects)
+    with pytest.raises(ValueError, match=f"{n + 1} folds of {n} subjects: choose 2–{n}"):
+        run_benchmark([str(sim_hipexo)], out, budget="ci", methods=["tbe"], windows=[50], folds=n + 1,
+                      log=lambda m: None)
 
 
 def test_a_lost_run_folder_is_restored_from_its_report_whole_folds_only(tmp_path):
