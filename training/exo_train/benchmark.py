@@ -35,6 +35,11 @@ METHODS: dict[str, tuple[str, dict]] = {
     # paper's one value per token broadcast over E (`ModelConfig.channel_pos`).
     "tctst-pre-vpos": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True, "channel_pos": "vector"}),
     "tctst-vpos": ("learned", {"arch": "tctst", "embedding": "tcn", "channel_pos": "vector"}),
+    # The shipped recipe, and TCN, keeping an average of the weights (`RunConfig.ema`); the
+    # pre-training is the recipe's own (same folder).
+    "tctst-pre-vpos-ema": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True,
+                                       "channel_pos": "vector", "ema": 0.995}),
+    "tcn-ema": ("learned", {"arch": "tcn", "ema": 0.995}),
     "tctst-rnn": ("learned", {"arch": "tctst", "embedding": "rnn"}),
     "tctst-mlp": ("learned", {"arch": "tctst", "embedding": "mlp"}),
     "tctst-patch": ("learned", {"arch": "tctst", "embedding": "patch"}),
@@ -52,6 +57,8 @@ LABELS = {
     "tctst-mid": "TCTST, no pre-training, E 192 (Table II row 2)",
     "tctst-pre-vpos": "TCTST + pre-training, a vector per channel token",
     "tctst-vpos": "TCTST, no pre-training, a vector per channel token",
+    "tctst-pre-vpos-ema": "TCTST + pre-training, a vector per channel token, weight average",
+    "tcn-ema": "TCN, weight average",
     "tctst-rnn": "TCTST, RNN embedding", "tctst-mlp": "TCTST, MLP embedding",
     "tctst-patch": "TCTST, Patch embedding", "bilstm": "biLSTM", "tcn": "TCN", "patchtst": "PatchTST",
     "tbe": "time-based (real-time detector)", "tbe-oracle": "time-based (oracle heel strikes)",

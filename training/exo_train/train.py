@@ -98,12 +98,49 @@ class RunConfig:
     # pelvis IMU reflected, the other leg's phase as the label: `data.mirrored`): twice the
     # strides per wearer. Validation and test data are never mirrored.
     mirror: bool = False
+    # Supervised training only: validate, keep and export an exponential moving average of the
+    # weights (decay per step; 0 disables it) instead of the last step's weights — the average
+    # of the nearby weights the last epochs visit, which generalises better than any one of them.
+    ema: float = 0.0
 
     def budget_(self) -> Budget:
         if self.budget not in BUDGETS:
             raise ValueError(f"unknown budget {self.budget!r}; choose one of {sorted(BUDGETS)}")
         b = BUDGETS[self.budget]
         return replace(b, epochs=self.epochs) if self.epochs else b
+
+
+class WeightEma:
+    """An exponential moving average of a model's parameters and buffers, updated after every
+    optimiser step: decay min(`decay`, (1 + t) / (10 + t)) at step t, so the first steps are not
+    held to the initial weights. Integer buffers (counters) are copied, not averaged."""
+
+    def __init__(self, model: nn.Module, decay: float):
+        import copy
+
+        if not 0.0 < decay < 1.0:
+            raise ValueError(f"ema decay {decay}: must be in (0, 1)")
+        self.decay, self.steps = decay, 0
+        self.model = copy.deepcopy(model).eval()
+        for q in self.model.parameters():
+            q.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        self.steps += 1
+        d = min(self.decay, (1.0 + self.steps) / (10.0 + self.steps))
+        for (_, e), (_, v) in zip(self.model.state_dict().items(), model.state_dict().items()):
+            if e.is_floating_point():
+                e.mul_(d).add_(v.detach(), alpha=1.0 - d)
+            else:
+                e.copy_(v)
+
+    def state(self) -> dict:
+        return {"model": self.model.state_dict(), "steps": self.steps}
+
+    def load(self, s: dict) -> None:
+        self.model.load_state_dict(s["model"])
+        self.steps = int(s["steps"])
 
 
 def train_cpu_seconds(history: list[dict]) -> float | None:
@@ -392,6 +429,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
             if unexpected or [k for k in missing if not k.startswith("norm.")]:
                 raise ValueError(f"pre-trained backbone does not fit: missing {missing}, unexpected {unexpected}")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    ema = WeightEma(model, cfg.ema) if cfg.ema > 0 and not pre else None
     sched = Schedule(b.warmup_epochs, b.plateau, b.pre_patience if pre else b.patience)
     history: list[dict] = []
     start_epoch = 0
@@ -402,6 +440,10 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         sched.load(ck["sched"])
         history = ck["history"]
         start_epoch = ck["epoch"] + 1
+        if ema is not None:
+            if "ema" not in ck:
+                raise ValueError(f"{last_p} has no weight average to resume (a run made without --ema)")
+            ema.load(ck["ema"])
     norm_fitted_on = train_s_norm if cfg.init else train_s
     tw = cfg.terrain_weight if mcfg.terrain_head else 0.0
     mse = nn.MSELoss()
@@ -454,6 +496,8 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
             else:
                 nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
+            if ema is not None:
+                ema.update(model)
             tot += loss.item() * len(x)
             cnt += len(x)
             bar.update(len(x))
@@ -461,8 +505,9 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
             if cfg.max_seconds is not None and time.time() - t_start > cfg.max_seconds:
                 break
         bar.close()
-        # Validation.
+        # Validation, of the weights the run keeps: the average with --ema.
         model.eval()
+        kept = ema.model if ema is not None else model
         h = {"epoch": epoch + 1, "lr": lr, "train_loss": tot / max(cnt, 1)}
         if pre:
             gen = torch.Generator().manual_seed(cfg.seed + 17)
@@ -475,7 +520,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
                     vn += len(x)
             h["val_loss"] = vl / max(vn, 1)
         else:
-            m, gpred, _ = evaluate_model(model, wv, val_ends)
+            m, gpred, _ = evaluate_model(kept, wv, val_ends)
             gtrue = torch.from_numpy(wv.g[:, val_ends].T.copy())
             h["val_loss"] = float(mse(torch.from_numpy(gpred), gtrue))
             h["val_phase_rmse_pct"] = m.get("phase_rmse_pct", float("nan"))
@@ -486,15 +531,17 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         h["cpu_seconds"] = time.process_time() - c_epoch0
         history.append(h)
         stopped = sched.step(epoch, h["val_loss"])
-        state = {"model": model.state_dict(), "model_config": mcfg.to_dict(), "mode": cfg.mode,
+        state = {"model": kept.state_dict(), "model_config": mcfg.to_dict(), "mode": cfg.mode,
                  "layout": ds.layout, "rate_hz": ds.rate_hz, "window": cfg.window,
                  "norm": {"mean": mean.tolist(), "std": std.tolist(), "fitted_on": norm_fitted_on},
                  "pretrain": {"decoder": cfg.decoder, "target": cfg.recon_target, "masking": cfg.masking,
                               "mask_ratio": cfg.mask_ratio} if pre else None}
         if sched.best_epoch == epoch:
             torch.save(state, out / "ckpt" / "best.pt")
-        torch.save({**state, "optim": opt.state_dict(), "sched": sched.state(), "history": history,
-                    "epoch": epoch}, last_p)
+        # last.pt resumes the optimiser's own weights; the average rides along.
+        torch.save({**state, "model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state(),
+                    "history": history, "epoch": epoch, **({"ema": ema.state()} if ema is not None else {})},
+                   last_p)
         save_json(out / "history.json", history)
         if cfg.progress:
             extra = f" val RMSE {h['val_phase_rmse_pct']:.2f} %" if "val_phase_rmse_pct" in h else ""

@@ -279,3 +279,47 @@ def test_train_seconds_sum_over_the_sessions_of_a_resumed_run():
     assert train_seconds([{"seconds": 10.0}, {"seconds": 25.0}, {"seconds": 12.0}, {"seconds": 30.0}]) == 55.0
     # Written since: a resumed session goes on from the last figure.
     assert train_seconds([{"seconds": 10.0}, {"seconds": 25.0}, {"seconds": 37.0}]) == 37.0
+
+
+def test_weight_ema_on_hand_made_numbers():
+    from torch import nn
+
+    from exo_train.train import WeightEma
+
+    lin = nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        lin.weight.fill_(0.0)
+    ema = WeightEma(lin, 0.9)
+    with torch.no_grad():
+        lin.weight.fill_(1.0)
+    ema.update(lin)  # step 1: decay min(0.9, 2/11) → 0.1818·0 + 0.8182·1
+    assert float(ema.model.weight) == pytest.approx(9 / 11)
+    ema.update(lin)  # step 2: decay min(0.9, 3/12) = 0.25
+    assert float(ema.model.weight) == pytest.approx(0.25 * 9 / 11 + 0.75)
+    for _ in range(200):
+        ema.update(lin)
+    assert float(ema.model.weight) == pytest.approx(1.0, abs=1e-6)
+    assert not any(q.requires_grad for q in ema.model.parameters())
+    with pytest.raises(ValueError, match="ema decay 1.0"):
+        WeightEma(lin, 1.0)
+
+
+def test_fit_with_ema_keeps_and_resumes_the_average(sim_hipexo, tmp_path):
+    common = dict(data=[str(sim_hipexo)], budget="ci", window=50, progress=False, arch="tcn",
+                  train_subjects=["SIM001", "SIM002"], val_subjects=["SIM003"], ema=0.9)
+    out = tmp_path / "ema"
+    # Stopped by the wall-clock cap after the first epoch, then resumed to the budget's end.
+    run(RunConfig(out=str(out), max_seconds=0.3, **common))
+    first = torch.load(out / "ckpt" / "last.pt", weights_only=False)
+    assert first["epoch"] == 0 and first["ema"]["steps"] >= 1
+    m = run(RunConfig(out=str(out), **common))
+    last = torch.load(out / "ckpt" / "last.pt", weights_only=False)
+    assert last["ema"]["steps"] > first["ema"]["steps"]  # the average went on from where it was
+    # The kept weights are the average, not the optimiser's last step.
+    best = torch.load(out / "ckpt" / "best.pt", weights_only=False)
+    w = next(k for k, v in best["model"].items() if v.is_floating_point() and v.numel() > 1)
+    if m["best_epoch"] == m["epochs"]:
+        assert torch.equal(best["model"][w], last["ema"]["model"][w])
+    assert not torch.equal(last["ema"]["model"][w], last["model"][w])
+    # The recorded validation figure is the kept (averaged) model's.
+    assert m["val"]["phase_rmse_pct"] == pytest.approx(min(h["val_phase_rmse_pct"] for h in last["history"]), rel=1e-4)
