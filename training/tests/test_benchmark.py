@@ -62,7 +62,11 @@ def test_each_pretraining_variant_has_its_own_folder():
     assert pre["tctst-pre"] == Path("R/runs/pretrain-tcn-w100/fold2")
     assert pre["tctst-pre-mid"] == Path("R/runs/pretrain-tcn-mid-w100/fold2")
     assert pre["tctst-pre-vpos"] == Path("R/runs/pretrain-tcn-vpos-w100/fold2")
-    assert len(set(pre.values())) == len(pre)
+    # A fit-only option (the weight average) shares its recipe's pre-training; anything that
+    # changes the pre-trained model gets its own folder.
+    assert pre["tctst-pre-vpos-ema"] == pre["tctst-pre-vpos"]
+    model_keys = lambda m: tuple(METHODS[m][1].get(k) for k in ("embedding", "preset", "channel_pos"))
+    assert len(set(pre.values())) == len({model_keys(m) for m in pre})
 
 
 def test_the_size_table_appears_with_a_second_model_size_only():

@@ -1,6 +1,7 @@
 """A `ci`-budget fit on simulated data learns; normalisation comes from the training subjects
 only; the export matches torch in onnxruntime and tract; pre-training feeds fine-tuning."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -304,12 +305,25 @@ def test_weight_ema_on_hand_made_numbers():
         WeightEma(lin, 1.0)
 
 
-def test_fit_with_ema_keeps_and_resumes_the_average(sim_hipexo, tmp_path):
+def test_fit_with_ema_keeps_and_resumes_the_average(sim_hipexo, tmp_path, monkeypatch):
+    import exo_train.train as T
+
     common = dict(data=[str(sim_hipexo)], budget="ci", window=50, progress=False, arch="tcn",
                   train_subjects=["SIM001", "SIM002"], val_subjects=["SIM003"], ema=0.9)
     out = tmp_path / "ema"
-    # Stopped by the wall-clock cap after the first epoch, then resumed to the budget's end.
-    run(RunConfig(out=str(out), max_seconds=0.3, **common))
+    # A simulated kill (a fault no timing can place reliably): the process dies right after
+    # the first epoch's checkpoint, when the run writes its history; then the run is resumed.
+    real_save = T.save_json
+
+    def killed_after_first_epoch(p, obj):
+        real_save(p, obj)
+        if Path(p).name == "history.json":
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(T, "save_json", killed_after_first_epoch)
+    with pytest.raises(KeyboardInterrupt):
+        run(RunConfig(out=str(out), **common))
+    monkeypatch.setattr(T, "save_json", real_save)
     first = torch.load(out / "ckpt" / "last.pt", weights_only=False)
     assert first["epoch"] == 0 and first["ema"]["steps"] >= 1
     m = run(RunConfig(out=str(out), **common))
