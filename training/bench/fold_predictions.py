@@ -1,0 +1,165 @@
+"""Studies on the benchmark's fold models through their per-sample predictions: each fold's model
+run on its own test subjects once (cached), then ensembles, a gated output filter and a per-wearer
+offset scored on the cache in seconds.
+
+    P=training/bench/fold_predictions.py; R=runs/bench-real/runs; C=runs/fold-predictions
+    .venv/bin/python $P cache --data /tmp/data/gt-hipexo-100 --folds docs/benchmark-hipexo10/folds.json \\
+        --run $R/tctst-pre-vpos-w100 --out $C            # add --average-last: best + last weights averaged
+    .venv/bin/python $P ensemble $C/tctst-pre-vpos-w100 $C/tctst-vpos-w100
+    .venv/bin/python $P filter $C/tctst-pre-vpos-w100 --k 0.2 --gate 0.2 --hold 3
+    .venv/bin/python $P offset $C/tctst-pre-vpos-w100
+
+Phase RMSE in % of the cycle over walking samples, per subject and the mean over subjects.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from exo_train.metrics import circ_err, g_to_phase  # noqa: E402
+
+
+def cache(a) -> None:
+    import torch
+
+    from exo_train import data as D
+    from exo_train.train import evaluate_model, load_checkpoint, model_from_checkpoint
+
+    torch.set_num_threads(1)
+    folds = json.loads(Path(a.folds).read_text())
+    out = Path(a.out) / (Path(a.run).name + ("-avg" if a.average_last else ""))
+    out.mkdir(parents=True, exist_ok=True)
+    for k, f in enumerate(folds):
+        d = Path(a.run) / f"fold{k}" / "ckpt"
+        if not (d / "best.pt").exists():
+            print(f"fold {k + 1}: no model in {d}, skipped")
+            continue
+        ck = load_checkpoint(d / "best.pt")
+        if a.average_last:
+            last = load_checkpoint(d / "last.pt")["model"]
+            ck = {**ck, "model": {n: (v + last[n]) / 2 if v.is_floating_point() else v for n, v in ck["model"].items()}}
+        for s in f["test"]:
+            dst = out / f"{s}.npz"
+            if dst.exists():
+                continue
+            t0 = time.time()
+            w = D.windows(D.load([a.data], [s]), ck["window"], 1)
+            _, g, _ = evaluate_model(model_from_checkpoint(ck), w)
+            e = w.ends
+            np.savez(dst, g=g, tg=w.g[:, e].T, walking=w.walking[e], ends=e)
+            print(f"fold {k + 1} {s}: {len(e)} windows, {time.time() - t0:.0f} s", flush=True)
+    print(f"cached in {out}")
+
+
+def _load(folder: Path) -> dict[str, dict]:
+    return {p.stem: dict(np.load(p)) for p in sorted(Path(folder).glob("*.npz"))}
+
+
+def rmse(g: np.ndarray, z: dict) -> float:
+    phi, _ = g_to_phase(g)
+    tphi, _ = g_to_phase(z["tg"])
+    m = z["walking"].astype(bool)
+    e = circ_err(phi[m], tphi[m])
+    return float(100 * np.sqrt(np.mean(e * e)))
+
+
+def _print(name: str, by: dict[str, float]) -> None:
+    print(f"{name:50s}", " ".join(f"{s} {v:.2f}" for s, v in by.items()), f"| mean {np.mean(list(by.values())):.3f}")
+
+
+def ensemble(a) -> None:
+    caches = [_load(f) for f in a.folders]
+    subjects = sorted(set.intersection(*(set(c) for c in caches)))
+    if not subjects:
+        raise SystemExit("no subject is in every cache")
+    names = [Path(f).name for f in a.folders]
+    for k in range(1, len(caches) + 1):
+        for idx in itertools.combinations(range(len(caches)), k):
+            by = {}
+            for s in subjects:
+                if any(len(caches[i][s]["ends"]) != len(caches[idx[0]][s]["ends"]) or
+                       (caches[i][s]["ends"] != caches[idx[0]][s]["ends"]).any() for i in idx):
+                    raise SystemExit(f"{s}: the caches hold other windows (another look-back?)")
+                by[s] = rmse(np.mean([caches[i][s]["g"] for i in idx], axis=0), caches[idx[0]][s])
+            _print(" + ".join(names[i] for i in idx), by)
+
+
+def gated(phi: np.ndarray, rate_pct: np.ndarray, ends: np.ndarray, k: float, gate: float, hold: int) -> np.ndarray:
+    """Causal: the phase carried forward by the model's rate (% per sample), corrected by k × the
+    innovation; innovations over `gate` (cycles) ignored until they persist `hold` samples; restarted
+    at every gap between windows (a new recording)."""
+    out = np.empty_like(phi)
+    psi, streak = 0.0, 0
+    for i in range(len(phi)):
+        if i == 0 or ends[i] != ends[i - 1] + 1:
+            psi, streak = phi[i], 0
+        else:
+            pred = psi + rate_pct[i] / 100.0
+            d = (phi[i] - pred + 0.5) % 1.0 - 0.5
+            if abs(d) < gate:
+                psi, streak = pred + k * d, 0
+            else:
+                streak += 1
+                psi, streak = (phi[i], 0) if streak >= hold else (pred, streak)
+            psi %= 1.0
+        out[i] = psi
+    return out
+
+
+def filt(a) -> None:
+    c = _load(a.folder)
+    _print("model", {s: rmse(z["g"], z) for s, z in c.items()})
+    by = {}
+    for s, z in c.items():
+        phi, rate = g_to_phase(z["g"])
+        p = gated(phi, rate, z["ends"], a.k, a.gate, a.hold)
+        by[s] = rmse(np.stack([np.cos(2 * np.pi * p), np.sin(2 * np.pi * p), rate], axis=1), z)
+    _print(f"gated k {a.k} gate {a.gate} hold {a.hold}", by)
+
+
+def offset(a) -> None:
+    c = _load(a.folder)
+    base, fixed = {}, {}
+    for s, z in c.items():
+        phi, _ = g_to_phase(z["g"])
+        tphi, _ = g_to_phase(z["tg"])
+        m = z["walking"].astype(bool)
+        e = circ_err(phi[m], tphi[m])
+        base[s] = float(100 * np.sqrt(np.mean(e * e)))
+        fixed[s] = float(100 * np.sqrt(np.mean((e - e.mean()) ** 2)))
+        print(f"{s}: mean error {100 * e.mean():+.2f} % of the cycle")
+    _print("model", base)
+    _print("each subject's own mean error removed (oracle)", fixed)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("cache", help="run each fold's model on its test subjects; one .npz per subject")
+    c.add_argument("--data", required=True)
+    c.add_argument("--folds", required=True, help="the benchmark's folds.json")
+    c.add_argument("--run", required=True, help="a method's run folder (with fold0/, fold1/, ...)")
+    c.add_argument("--out", required=True)
+    c.add_argument("--average-last", action="store_true", help="the best and last checkpoints' weights averaged")
+    e = sub.add_parser("ensemble", help="every combination of the caches, G averaged")
+    e.add_argument("folders", nargs="+")
+    f = sub.add_parser("filter", help="the gated phase filter on one cache")
+    f.add_argument("folder")
+    f.add_argument("--k", type=float, default=0.2)
+    f.add_argument("--gate", type=float, default=0.2)
+    f.add_argument("--hold", type=int, default=3)
+    o = sub.add_parser("offset", help="each subject's constant phase error, and the error without it")
+    o.add_argument("folder")
+    a = p.parse_args()
+    {"cache": cache, "ensemble": ensemble, "filter": filt, "offset": offset}[a.cmd](a)
+
+
+if __name__ == "__main__":
+    main()
