@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from exo_train.metrics import circ_err, g_to_phase  # noqa: E402
+from exo_train.metrics import circ_err, g_to_phase, phase_rmse_pct  # noqa: E402
 
 
 def cache(a) -> None:
@@ -63,11 +63,8 @@ def _load(folder: Path) -> dict[str, dict]:
 
 
 def rmse(g: np.ndarray, z: dict) -> float:
-    phi, _ = g_to_phase(g)
-    tphi, _ = g_to_phase(z["tg"])
     m = z["walking"].astype(bool)
-    e = circ_err(phi[m], tphi[m])
-    return float(100 * np.sqrt(np.mean(e * e)))
+    return phase_rmse_pct(g_to_phase(g)[0][m], g_to_phase(z["tg"])[0][m])
 
 
 def _print(name: str, by: dict[str, float]) -> None:
@@ -128,11 +125,9 @@ def offset(a) -> None:
     c = _load(a.folder)
     base, fixed = {}, {}
     for s, z in c.items():
-        phi, _ = g_to_phase(z["g"])
-        tphi, _ = g_to_phase(z["tg"])
         m = z["walking"].astype(bool)
-        e = circ_err(phi[m], tphi[m])
-        base[s] = float(100 * np.sqrt(np.mean(e * e)))
+        e = circ_err(g_to_phase(z["g"])[0][m], g_to_phase(z["tg"])[0][m])
+        base[s] = rmse(z["g"], z)
         fixed[s] = float(100 * np.sqrt(np.mean((e - e.mean()) ** 2)))
         print(f"{s}: mean error {100 * e.mean():+.2f} % of the cycle")
     _print("model", base)

@@ -124,12 +124,15 @@ class WeightEma:
         self.model = copy.deepcopy(model).eval()
         for q in self.model.parameters():
             q.requires_grad_(False)
+        # The two models' tensors, paired once: optimiser steps and load_state_dict work in place.
+        self._pairs = list(zip(self.model.state_dict().values(), model.state_dict().values()))
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
+        """One step; `model` is the model this average was made from."""
         self.steps += 1
         d = min(self.decay, (1.0 + self.steps) / (10.0 + self.steps))
-        for (_, e), (_, v) in zip(self.model.state_dict().items(), model.state_dict().items()):
+        for e, v in self._pairs:
             if e.is_floating_point():
                 e.mul_(d).add_(v.detach(), alpha=1.0 - d)
             else:
