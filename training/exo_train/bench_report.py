@@ -284,9 +284,11 @@ def error_share_lines(agg_methods: list[str], results: dict, w: int, labels: dic
 
 
 def proposed_window(results: dict, windows: list[int], proposed: str) -> int:
-    """The look-back the per-subject figures show: the first with results of the proposed
-    method (other methods may have run at more windows), else the first."""
-    return next((w for w in windows if w in results.get(proposed, {})), windows[0])
+    """The look-back the per-subject figures show: the one where the proposed method has the
+    most test subjects (the first of those; other methods may have run at more windows), else
+    the first."""
+    have = [w for w in windows if w in results.get(proposed, {})]
+    return max(have, key=lambda w: len(results[proposed][w])) if have else windows[0]
 
 
 def _transition_plot(out: Path, ds: D.Dataset, proposed: str, window: int, dest: Path | None = None) -> str | None:
