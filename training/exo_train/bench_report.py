@@ -188,32 +188,100 @@ def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, referenc
     return out
 
 
+def reference_window(results: dict, methods: list[str]) -> int | None:
+    """The look-back Fig. 7's paired panel compares against: the one with the most (method, test
+    subject) results among the methods run at more than one look-back (the smallest of ties)."""
+    count: dict[int, int] = {}
+    for m in methods:
+        if len(results.get(m, {})) > 1:
+            for w, by_s in results[m].items():
+                count[w] = count.get(w, 0) + len(by_s)
+    return min(count, key=lambda w: (-count[w], w)) if count else None
+
+
+def lookback_deltas(results: dict, method: str, ref: int, key: str = "phase_rmse_pct") -> dict[int, list[float]]:
+    """Per look-back, the method's per-subject change of `key` against its own result at look-back
+    `ref` on the same subject, over the subjects both have (a look-back run on two subjects is
+    then compared on those two, not with the mean of all)."""
+    by_w = results.get(method, {})
+    base = by_w.get(ref, {})
+    return {w: [by_w[w][s][key] - base[s][key] for s in sorted(by_w[w]) if s in base]
+            for w in sorted(by_w)}
+
+
+def _lookback_plot(path: Path, results: dict, methods: list[str], plt, names: dict | None = None) -> bool:
+    """Fig. 7: phase RMSE, its change against the reference look-back on the same subjects, and
+    phase-rate MAE, versus look-back, for the methods run at more than one look-back. A hollow
+    marker is a mean over fewer test subjects than the fullest point (its n written beside it)."""
+    from .benchmark import LABELS, METHODS
+
+    names = names or LABELS
+    multi = [m for m in methods if len(results.get(m, {})) > 1]
+    # The learned methods first (coloured, solid), then the non-learned (grey, dashed).
+    multi.sort(key=lambda m: METHODS.get(m, ("learned",))[0] != "learned")
+    ref = reference_window(results, multi)
+    if not multi or ref is None:
+        return False
+    n_full = max(len(by_s) for m in multi for by_s in results[m].values())
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    colours = plt.get_cmap("tab10").colors
+    learned = [m for m in multi if METHODS.get(m, ("learned",))[0] == "learned"]
+    span = max(w for m in multi for w in results[m]) - min(w for m in multi for w in results[m])
+    step = 0.012 * max(span, 1)
+    for i, m in enumerate(multi):
+        is_learned = m in learned
+        colour = colours[learned.index(m) % len(colours)] if is_learned else ("0.35", "0.55", "0.7")[i % 3]
+        style = dict(color=colour, linestyle="-" if is_learned else "--", marker="os^Dv<>p"[i % 8],
+                     capsize=3, markersize=6, linewidth=1.4)
+        dx = (i - (len(multi) - 1) / 2) * step
+        ws = sorted(results[m])
+        ns = [len(results[m][w]) for w in ws]
+        panels = [
+            [mean_std([results[m][w][s]["phase_rmse_pct"] for s in results[m][w]]) for w in ws],
+            [mean_std(d) if d else (np.nan, np.nan, 0) for d in lookback_deltas(results, m, ref).values()],
+            [mean_std([results[m][w][s]["rate_mae_pct"] for s in results[m][w]]) for w in ws],
+        ]
+        for ax, stats in zip(axes, panels):
+            x = [w + dx for w in ws]
+            y = [a[0] for a in stats]
+            ax.errorbar(x, y, yerr=[a[1] for a in stats], label=names.get(m, m), **style)
+            # Means over fewer subjects than the fullest point: hollow, with their n.
+            part = [(xi, yi, n) for xi, yi, n in zip(x, y, ns) if n < n_full and np.isfinite(yi)]
+            if part:
+                ax.plot([p[0] for p in part], [p[1] for p in part], linestyle="none", marker=style["marker"],
+                        markersize=7, markerfacecolor="white", markeredgecolor=colour)
+                for xi, yi, n in part:
+                    ax.annotate(f"n={n}", (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7,
+                                color=colour)
+    axes[0].set_ylabel("phase RMSE, % of cycle")
+    axes[1].set_ylabel(f"Δ phase RMSE vs look-back {ref},\nsame method and subjects (points)")
+    axes[1].axhline(0.0, color="k", linewidth=0.8)
+    axes[2].set_ylabel("phase-rate MAE, % per sample")
+    for ax in axes:
+        ax.set_xlabel("look-back window, samples")
+        ax.set_xticks(sorted({w for m in multi for w in results[m]}))
+        ax.grid(alpha=0.3)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), fontsize=8, frameon=False)
+    fig.suptitle(f"Look-back (the methods run at more than one): mean ± std over test subjects; hollow: "
+                 f"fewer than {n_full} subjects", fontsize=10)
+    fig.tight_layout(rect=(0, 0.06 + 0.035 * ((len(labels) - 1) // 4), 1, 0.94))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 def _plots(out: Path, results: dict, methods: list[str], windows: list[int], proposed: str) -> list[str]:
     import matplotlib
 
+    from .benchmark import labels_for
+
+    names = labels_for(proposed)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     files = []
-    if len(windows) > 1:
-        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-        for m in methods:
-            if m not in results:
-                continue
-            ws = sorted(w for w in results[m])
-            for ax, k in zip(axes, ("phase_rmse_pct", "rate_mae_pct")):
-                ax.errorbar([w for w in ws], [mean_std([results[m][w][s][k] for s in results[m][w]])[0] for w in ws],
-                            yerr=[mean_std([results[m][w][s][k] for s in results[m][w]])[1] for w in ws],
-                            marker="o", capsize=3, label=m)
-        axes[0].set_ylabel("phase RMSE, % of cycle")
-        axes[1].set_ylabel("phase-rate MAE, % per sample")
-        for ax in axes:
-            ax.set_xlabel("look-back window, samples")
-            ax.grid(alpha=0.3)
-        axes[0].legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / "fig7_lookback.png", dpi=110)
-        plt.close(fig)
+    if len(windows) > 1 and _lookback_plot(out / "fig7_lookback.png", results, methods, plt, names):
         files.append("fig7_lookback.png")
     w0 = proposed_window(results, windows, proposed)
     if proposed in results and w0 in results[proposed]:
@@ -415,7 +483,16 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
                           "over test subjects)."]
         lines.append("")
     if files:
-        lines += ["## Figures", ""] + [f"![{f}]({f})" for f in files] + [""]
+        lines += ["## Figures", ""]
+        for f in files:
+            lines += [f"![{f}]({f})", ""]
+            if f == "fig7_lookback.png":
+                multi = [m for m in methods if len(results.get(m, {})) > 1]
+                lines += [f"Fig. 7 has the methods run at more than one look-back ({', '.join(multi)}); the "
+                          "others are in the tables. Its middle panel is each method's change in phase RMSE "
+                          f"against its own look-back {reference_window(results, multi)} on the same test "
+                          "subjects, so that a look-back run on fewer folds is compared on those folds' "
+                          "subjects, not with the mean of all.", ""]
     lines += ["## Folds", "", "| fold | train | validation | test |", "|---|---|---|---|"]
     for k, f in enumerate(folds):
         lines.append(f"| {k} | {' '.join(f['train'])} | {' '.join(f['val'])} | {' '.join(f['test'])} |")

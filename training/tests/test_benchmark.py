@@ -53,6 +53,31 @@ def test_the_bar_compares_a_method_on_the_subjects_both_have():
     assert next(line for line in lines if "absolute bar" in line) == "| absolute bar | 4.50 | 5.00 | 2 | no (short by 0.50 points) |"
 
 
+def test_lookback_figure_pairs_each_look_back_with_the_reference_on_the_same_subjects(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from exo_train.bench_report import _lookback_plot, lookback_deltas, reference_window
+
+    def r(x):
+        return {"phase_rmse_pct": x, "rate_mae_pct": 0.05}
+
+    res = {"tcn": {100: {"A": r(4.0), "B": r(6.0), "C": r(5.0)}, 50: {"B": r(6.5)}, 200: {"A": r(3.5), "C": r(5.0)}},
+           "tbe": {100: {"A": r(9.0), "B": r(9.0)}, 150: {"A": r(8.0), "B": r(10.0)}},
+           "patchtst": {100: {"A": r(1.0)}}}  # one look-back only: not in the figure nor the count
+    assert reference_window(res, list(res)) == 100  # 5 results at 100 against 2 at 150 and 200
+    d = lookback_deltas(res, "tcn", 100)
+    assert d[50] == pytest.approx([0.5]) and d[200] == pytest.approx([-0.5, 0.0]) and d[100] == [0.0] * 3
+    # 6.5 at 50 is 1.5 above the mean at 100, but only 0.5 above the same subject at 100.
+    assert lookback_deltas(res, "tbe", 100)[150] == pytest.approx([-1.0, 1.0])
+    assert reference_window({"tcn": {100: {"A": r(1.0)}}}, ["tcn"]) is None
+    assert _lookback_plot(tmp_path / "f.png", res, list(res), plt) and (tmp_path / "f.png").stat().st_size > 0
+    assert not _lookback_plot(tmp_path / "g.png", {"patchtst": res["patchtst"]}, ["patchtst"], plt)
+    assert not (tmp_path / "g.png").exists()
+
+
 def test_each_pretraining_variant_has_its_own_folder():
     from pathlib import Path
 
