@@ -65,7 +65,7 @@ def summary(results: dict, proposed: str = "tctst-pre") -> dict:
                 t, p = paired_t([ref[s][k] for s in common], [by_w[w][s][k] for s in common])
                 tests.setdefault(str(w), {}).setdefault(m, {})[k] = {"t": t, "p": p, "n": len(common),
                                                                      "mark": marks(p)}
-    return {"aggregate": agg, "t_tests": tests}
+    return {"aggregate": agg, "t_tests": tests, "lookback": lookback_summary(results)}
 
 
 def write_parquet(out: Path, results: dict, folds: list[dict]) -> Path:
@@ -207,6 +207,54 @@ def lookback_deltas(results: dict, method: str, ref: int, key: str = "phase_rmse
     base = by_w.get(ref, {})
     return {w: [by_w[w][s][key] - base[s][key] for s in sorted(by_w[w]) if s in base]
             for w in sorted(by_w)}
+
+
+def lookback_summary(results: dict) -> dict:
+    """Fig. 7's middle panel as numbers: for each method run at more than one look-back, each
+    other look-back's change in phase RMSE against the reference look-back on the same test
+    subjects — `{"reference": W, "methods": {m: {w: {mean, std, n, t, p, mark}}}}` (t and p of
+    the paired test of the look-back against the reference)."""
+    multi = [m for m in results if len(results[m]) > 1]
+    ref = reference_window(results, multi)
+    out: dict = {"reference": ref, "methods": {}}
+    if ref is None:
+        return out
+    for m in multi:
+        if ref not in results[m]:
+            continue
+        for w, d in lookback_deltas(results, m, ref).items():
+            if w == ref or not d:
+                continue
+            common = [s for s in sorted(results[m][w]) if s in results[m][ref]]
+            t, p = paired_t([results[m][w][s]["phase_rmse_pct"] for s in common],
+                            [results[m][ref][s]["phase_rmse_pct"] for s in common])
+            mean, std, n = mean_std(d)
+            out["methods"].setdefault(m, {})[str(w)] = {"mean": mean, "std": std, "n": n, "t": t, "p": p,
+                                                         "mark": marks(p)}
+    return out
+
+
+def lookback_lines(lb: dict, windows: list[int], labels: dict, methods: list[str] | None = None) -> list[str]:
+    """The report's table of `lookback_summary`: one row per method (in the order of `methods`,
+    default that of `lb`), one column per look-back."""
+    ref, rows = lb.get("reference"), lb.get("methods", {})
+    others = [w for w in windows if w != ref and any(str(w) in r for r in rows.values())]
+    if ref is None or not rows or not others:
+        return []
+    out = [f"## Look-back against {ref} samples (Fig. 7, middle panel)", "",
+           f"Change in phase RMSE (points) of each look-back against the same method at look-back {ref}, "
+           "on the test subjects both have: mean ± std over those subjects (n), paired t-test.", "",
+           "| method | " + " | ".join(str(w) for w in others) + " |", "|---|" + "---|" * len(others)]
+    for m in [m for m in (methods or rows) if m in rows]:
+        cells = []
+        for w in others:
+            c = rows[m].get(str(w))
+            mark = f", {c['mark']}" if c is not None and c["mark"] else ""
+            cells.append("–" if c is None else
+                         f"{c['mean']:+.2f} ± {c['std']:.2f} ({c['n']}{mark})" if c["n"] > 1 else
+                         f"{c['mean']:+.2f} (1)")
+        out.append(f"| {labels.get(m, m)} | " + " | ".join(cells) + " |")
+    return out + [""]
 
 
 def _lookback_plot(path: Path, results: dict, methods: list[str], plt, names: dict | None = None) -> bool:
@@ -482,6 +530,7 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
             lines += ["", "Marks: * p < 0.05, ** p < 0.01, *** p < 0.001, n.s. not significant (two-sided, paired "
                           "over test subjects)."]
         lines.append("")
+    lines += lookback_lines(sm["lookback"], windows, names, methods)
     if files:
         lines += ["## Figures", ""]
         for f in files:

@@ -59,7 +59,8 @@ def test_lookback_figure_pairs_each_look_back_with_the_reference_on_the_same_sub
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from exo_train.bench_report import _lookback_plot, lookback_deltas, reference_window
+    from exo_train.bench_report import (_lookback_plot, lookback_deltas, lookback_lines, lookback_summary,
+                                        reference_window)
 
     def r(x):
         return {"phase_rmse_pct": x, "rate_mae_pct": 0.05}
@@ -73,6 +74,14 @@ def test_lookback_figure_pairs_each_look_back_with_the_reference_on_the_same_sub
     # 6.5 at 50 is 1.5 above the mean at 100, but only 0.5 above the same subject at 100.
     assert lookback_deltas(res, "tbe", 100)[150] == pytest.approx([-1.0, 1.0])
     assert reference_window({"tcn": {100: {"A": r(1.0)}}}, ["tcn"]) is None
+    lb = lookback_summary(res)
+    assert lb["reference"] == 100 and set(lb["methods"]) == {"tcn", "tbe"}
+    c = lb["methods"]["tcn"]["200"]
+    assert (c["mean"], c["n"]) == (pytest.approx(-0.25), 2) and c["std"] == pytest.approx(np.std([-0.5, 0.0], ddof=1))
+    assert c["t"] == pytest.approx(paired_t([3.5, 5.0], [4.0, 5.0])[0])
+    assert lb["methods"]["tcn"]["50"]["n"] == 1 and "100" not in lb["methods"]["tcn"]
+    table = lookback_lines(lb, [50, 100, 150, 200], {"tcn": "TCN"})
+    assert "| TCN | +0.50 (1) | – | -0.25 ± 0.35 (2, n.s.) |" in table
     assert _lookback_plot(tmp_path / "f.png", res, list(res), plt) and (tmp_path / "f.png").stat().st_size > 0
     assert not _lookback_plot(tmp_path / "g.png", {"patchtst": res["patchtst"]}, ["patchtst"], plt)
     assert not (tmp_path / "g.png").exists()
