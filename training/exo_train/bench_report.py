@@ -401,10 +401,11 @@ def error_share_lines(agg_methods: list[str], results: dict, w: int, labels: dic
 
 def proposed_window(results: dict, windows: list[int], proposed: str) -> int:
     """The look-back the per-subject figures show: the one where the proposed method has the
-    most test subjects (the first of those; other methods may have run at more windows), else
-    the first."""
+    most test subjects; of those, the one with the most results of all methods (the look-back
+    the tables compare most methods at), then the first; else the first."""
     have = [w for w in windows if w in results.get(proposed, {})]
-    return max(have, key=lambda w: len(results[proposed][w])) if have else windows[0]
+    total = {w: sum(len(by_w.get(w, {})) for by_w in results.values()) for w in have}
+    return max(have, key=lambda w: (len(results[proposed][w]), total[w])) if have else windows[0]
 
 
 def _transition_plot(out: Path, ds: D.Dataset, proposed: str, window: int, dest: Path | None = None) -> str | None:

@@ -85,6 +85,14 @@ def test_lookback_figure_pairs_each_look_back_with_the_reference_on_the_same_sub
     assert _lookback_plot(tmp_path / "f.png", res, list(res), plt) and (tmp_path / "f.png").stat().st_size > 0
     assert not _lookback_plot(tmp_path / "g.png", {"patchtst": res["patchtst"]}, ["patchtst"], plt)
     assert not (tmp_path / "g.png").exists()
+    # The per-subject figures: the look-back where the proposed method has the most subjects; of
+    # ties, the one with the most results of all methods.
+    from exo_train.bench_report import proposed_window
+
+    tie = {"tcn": {50: {"A": r(1.0), "B": r(1.0)}, 100: {"A": r(1.0), "B": r(1.0)}},
+           "tbe": {100: {"A": r(1.0), "B": r(1.0)}}}
+    assert proposed_window(tie, [50, 100], "tcn") == 100
+    assert proposed_window(res, [50, 100, 200], "tcn") == 100 and proposed_window(res, [50], "ao") == 50
 
 
 def test_each_pretraining_variant_has_its_own_folder():
