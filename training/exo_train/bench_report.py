@@ -225,9 +225,7 @@ def lookback_summary(results: dict) -> dict:
         for w, d in lookback_deltas(results, m, ref).items():
             if w == ref or not d:
                 continue
-            common = [s for s in sorted(results[m][w]) if s in results[m][ref]]
-            t, p = paired_t([results[m][w][s]["phase_rmse_pct"] for s in common],
-                            [results[m][ref][s]["phase_rmse_pct"] for s in common])
+            t, p = paired_t(d, [0.0] * len(d))  # the paired test of the look-back against the reference
             mean, std, n = mean_std(d)
             out["methods"].setdefault(m, {})[str(w)] = {"mean": mean, "std": std, "n": n, "t": t, "p": p,
                                                          "mark": marks(p)}
