@@ -23,6 +23,7 @@ use crate::checks::CheckConfig;
 use crate::core::{CoreConfig, Counters, Joints, LoopCore, TemplateSet, Tick};
 use crate::metrics::percentile;
 use crate::model::PhaseModel;
+use crate::rtalloc::{self, AllocStats};
 use crate::source::{SampleSource, SourceConfig};
 use crate::spool::{Spool, SpoolConfig, SpoolCounters};
 use crate::update::{
@@ -420,6 +421,15 @@ pub struct RtSummary {
     pub last_t_s: f64,
     /// Core counters.
     pub counters: Counters,
+    /// The loop thread's allocations ([`crate::rtalloc`]): `system` counts those that went to
+    /// the system allocator (start-up, the first ticks with a model, the first ticks of a new
+    /// model), `recycled` those served from the thread's own free lists. Zeros when the
+    /// program does not install [`crate::rtalloc::RtAlloc`].
+    pub alloc: AllocStats,
+    /// Ticks in which the loop thread called the system allocator.
+    pub alloc_ticks: u64,
+    /// The last of them (0-based tick number), if any.
+    pub alloc_last_tick: Option<u64>,
 }
 
 /// CPU time the calling thread has run, µs (`None` where the clock is unavailable). One
@@ -440,6 +450,9 @@ fn thread_cpu_us() -> Option<f64> {
 }
 
 fn rt_loop(mut p: RtParts) -> RtSummary {
+    // Tract's tensors recycled tick after tick (with `RtAlloc` installed); the guard returns the
+    // thread's cached blocks when the loop ends.
+    let _loop_alloc = rtalloc::enter_loop_thread();
     if let Some(prio) = p.rt_priority {
         match set_realtime(prio) {
             Ok(()) => tracing::info!(prio, "loop thread under SCHED_FIFO"),
@@ -481,6 +494,7 @@ fn rt_loop(mut p: RtParts) -> RtSummary {
         }
         let t0 = Instant::now();
         let cpu0 = thread_cpu_us();
+        let sys0 = rtalloc::stats().system;
         loop {
             match p.cmd.try_recv() {
                 Ok(Command::Model(m)) => {
@@ -585,6 +599,10 @@ fn rt_loop(mut p: RtParts) -> RtSummary {
             }
             tick.flags = PhaseFlags(tick.flags.0 | PhaseFlags::DEADLINE_MISS);
         }
+        if rtalloc::stats().system != sys0 {
+            s.alloc_ticks += 1;
+            s.alloc_last_tick = Some(s.ticks - 1);
+        }
         let msg = TickMsg {
             tick,
             sample: buf,
@@ -606,6 +624,7 @@ fn rt_loop(mut p: RtParts) -> RtSummary {
         }
     }
     s.counters = p.core.counters();
+    s.alloc = rtalloc::stats();
     s
 }
 

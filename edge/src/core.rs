@@ -1,6 +1,8 @@
 //! The per-sample work of the real-time loop, without threads or I/O: checks, window, model,
-//! fallback, gait events and the trajectory planner. [`LoopCore::tick`] allocates nothing (the
-//! only allocations of a tick are tract's own intermediate tensors inside the model run).
+//! fallback, gait events and the trajectory planner. [`LoopCore::tick`] allocates nothing
+//! itself; the only allocations of a tick are tract's own intermediate tensors inside the model
+//! run, which [`crate::rtalloc`] serves from the loop thread's own free lists after the first
+//! ticks (no call into the system allocator).
 
 use crate::checks::{check_output, CheckConfig, SampleChecker, SampleFault};
 use crate::model::PhaseModel;

@@ -12,6 +12,8 @@
 //!   paper's gait-event rule.
 //! * [`template`]: trajectory templates θ(φ) from labelled strides.
 //! * [`model`]: the ONNX phase model run by tract on one reusable state.
+//! * [`rtalloc`]: the global allocator that recycles the loop thread's blocks (tract's tensors),
+//!   so that a tick makes no call into the system allocator after warm-up.
 //! * [`linear`]: the Transformer's linear layers as packed-weight tile kernels (AVX-512/AVX2).
 //! * `stream` (internal): the TCTST embedding's convolutions one new column per sample, with
 //!   the rest of the graph in tract.
@@ -26,6 +28,7 @@ pub mod linear;
 pub mod metrics;
 pub mod model;
 mod rowsoftmax;
+pub mod rtalloc;
 pub mod source;
 pub mod spool;
 mod stream;

@@ -9,6 +9,11 @@ use exo_sim::{dataset, generic, import, realism, simulate_subject, SimConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 
+/// The loop thread's tensors are recycled on its own free lists: after warm-up a tick makes no
+/// call into the system allocator (`exo_edge::rtalloc`).
+#[global_allocator]
+static ALLOC: exo_edge::rtalloc::RtAlloc = exo_edge::rtalloc::RtAlloc;
+
 #[derive(Parser)]
 #[command(
     name = "exo-edge",
@@ -103,6 +108,10 @@ enum Cmd {
         /// Also write every timed tick's duration (µs, one per line, in order) to this file.
         #[arg(long, value_name = "FILE")]
         times: Option<PathBuf>,
+        /// Allocate from the system allocator as any other thread does, instead of the loop
+        /// thread's recycled blocks (for comparison; the agent's loop thread recycles).
+        #[arg(long)]
+        system_allocator: bool,
     },
     /// Run the agent: the 100 Hz loop, Zenoh streaming, the outbox and updates.
     Run {
@@ -515,6 +524,7 @@ fn main() -> Result<()> {
             full_graph,
             linear_kernels,
             times,
+            system_allocator,
         } => {
             exo_edge::linear::set_kernels(match linear_kernels {
                 LinearKernels::Auto => exo_edge::linear::Kernels::Auto,
@@ -523,12 +533,15 @@ fn main() -> Result<()> {
             });
             cli::bench::run(
                 &model,
-                iters,
-                warmup,
-                json,
-                profile,
-                full_graph,
-                times.as_deref(),
+                &cli::bench::BenchOptions {
+                    iters,
+                    warmup,
+                    json,
+                    profile,
+                    full_graph,
+                    times: times.as_deref(),
+                    recycle: !system_allocator,
+                },
             )
         }
         Cmd::Run {

@@ -21,6 +21,10 @@ use zenoh::Wait;
 const FLEET: &str = "test";
 const DEVICE: &str = "exo-t1";
 
+/// The agent binary's allocator (the loop thread's blocks recycled), as `exo-edge run` has it.
+#[global_allocator]
+static ALLOC: exo_edge::rtalloc::RtAlloc = exo_edge::rtalloc::RtAlloc;
+
 fn fixture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures")
@@ -322,6 +326,13 @@ fn bad_model_updates_are_rejected_while_estimates_continue() {
     assert_eq!(counter(&s, "update_model_accepted"), 1);
     let rep = agent.stop().unwrap();
     assert!(rep.rt.counters.model_ticks > 0);
+    // The loop thread called the system allocator only on the first ticks of each of its two
+    // models (3 ticks each here: the blocks of a first run on a window, before the thread's
+    // free lists have them); on every other tick tract's tensors were recycled, through the
+    // rejected updates too.
+    let rt = &rep.rt;
+    assert!(rt.alloc.recycled >= rt.counters.model_ticks, "{rt:?}");
+    assert!(rt.alloc_ticks <= 10, "{rt:?}");
 }
 
 #[test]

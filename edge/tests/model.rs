@@ -2,11 +2,18 @@
 //! own export command) loads in tract, reproduces torch's outputs from `parity.json` to the
 //! export tolerance, and tampered bytes are refused.
 
+use exo_edge::core::{CoreConfig, LoopCore, TemplateSet};
 use exo_edge::model::{ModelError, PhaseModel};
+use exo_edge::rtalloc;
 use exo_edge::window::RingWindow;
 use exo_schemas::messages::JsonMessage;
 use exo_schemas::ModelManifest;
 use std::path::PathBuf;
+
+/// The agent binary's allocator, so that the loop-mode test sees what the agent's loop thread
+/// does (every other test here runs on it too).
+#[global_allocator]
+static ALLOC: rtalloc::RtAlloc = rtalloc::RtAlloc;
 
 fn fixture() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-hipexo10")
@@ -305,5 +312,74 @@ fn streamed_embedding_follows_the_full_graph_tick_by_tick() {
             "{}: {compared} windows, largest |Δg| {worst:.2e}",
             dir.display()
         );
+    }
+}
+
+/// As the agent's loop thread runs them (loop mode of [`rtalloc`]), ticks with a model make no
+/// call into the system allocator once the first ticks have run — tract's tensors come from the
+/// thread's own free lists — through a NaN sample (the fallback) and back, and on the first
+/// ticks of a second instance of the model swapped in. (The shipped models: the test fixture's
+/// outputs fail the output checks, so its ticks are fallback ticks.)
+#[test]
+fn ticks_after_warm_up_make_no_system_allocation() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    for dir in [
+        root.join("models/base-hipexo10"),
+        root.join("../models/hipexo10"),
+    ] {
+        let man =
+            ModelManifest::decode(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+        let onnx = std::fs::read(dir.join("model.onnx")).unwrap();
+        let layout = exo_schemas::layout(&man.layout).unwrap();
+        let model = PhaseModel::load(&man, &onnx).unwrap();
+        let second = Box::new(PhaseModel::load(&man, &onnx).unwrap());
+        let l = model.window();
+        let mut core = LoopCore::new(
+            layout,
+            100.0,
+            l,
+            CoreConfig::default(),
+            Some(model),
+            TemplateSet::default(),
+        );
+        let guard = rtalloc::enter_loop_thread();
+        let mut x = vec![0f32; layout.n_channels()];
+        let mut run = |core: &mut LoopCore, span: std::ops::Range<usize>| {
+            for n in span {
+                for (j, v) in x.iter_mut().enumerate() {
+                    *v = signal(&man, n, j, 0.0);
+                }
+                if n == 3 * l {
+                    x[0] = f32::NAN;
+                }
+                core.tick(n as f64 * 0.01, &x);
+            }
+        };
+        run(&mut core, 0..l + 20);
+        let (s0, c0) = (rtalloc::stats(), core.counters());
+        run(&mut core, l + 20..4 * l + 100);
+        let (s1, c1) = (rtalloc::stats(), core.counters());
+        let name = dir.display();
+        assert!(
+            c1.model_ticks - c0.model_ticks > 3 * l as u64 / 2,
+            "{name}: {c1:?}"
+        );
+        assert!(c1.sample_non_finite == 1 && c1.fallback_ticks > c0.fallback_ticks);
+        assert_eq!(
+            s1.system, s0.system,
+            "{name}: system allocations after warm-up"
+        );
+        assert!(
+            s1.recycled - s0.recycled >= c1.model_ticks - c0.model_ticks,
+            "{name}: tract's tensors recycled: {s0:?} -> {s1:?}"
+        );
+        // A second instance of the same model swapped in between two ticks: its tensors are
+        // the same sizes, so they come from the same free lists from its first tick on.
+        let old = core.swap_model(second).unwrap();
+        run(&mut core, 4 * l + 100..4 * l + 200);
+        assert_eq!(rtalloc::stats().system, s1.system, "{name}: after the swap");
+        drop(old);
+        drop(guard);
+        assert_eq!(rtalloc::stats().cached_bytes, 0);
     }
 }

@@ -17,17 +17,36 @@ fn load(path: &Path) -> Result<PhaseModel> {
     }
 }
 
-/// Runs the benchmark and prints the result; with `profile = Some(n)`, also tract's per-node
-/// times (the `n` slowest nodes and the sum per op kind).
-pub fn run(
-    path: &Path,
-    iters: usize,
-    warmup: usize,
-    json: bool,
-    profile: Option<usize>,
-    full_graph: bool,
-    times_out: Option<&Path>,
-) -> Result<()> {
+/// What to run and print.
+pub struct BenchOptions<'a> {
+    /// Timed ticks.
+    pub iters: usize,
+    /// Untimed ticks after the window is full.
+    pub warmup: usize,
+    /// One JSON object instead of text.
+    pub json: bool,
+    /// Also tract's per-node times: the `n` slowest nodes and the sum per op kind.
+    pub profile: Option<usize>,
+    /// The whole graph in tract every tick (no streaming embedding).
+    pub full_graph: bool,
+    /// A file for every timed tick's duration.
+    pub times: Option<&'a Path>,
+    /// The loop thread's recycled blocks ([`exo_edge::rtalloc`]), as the agent's loop runs.
+    pub recycle: bool,
+}
+
+/// Runs the benchmark and prints the result.
+pub fn run(path: &Path, o: &BenchOptions) -> Result<()> {
+    let BenchOptions {
+        iters,
+        warmup,
+        json,
+        profile,
+        full_graph,
+        times: times_out,
+        recycle,
+    } = *o;
+    let loop_alloc = recycle.then(exo_edge::rtalloc::enter_loop_thread);
     let t_load = Instant::now();
     let mut model = load(path)?;
     let load_ms = t_load.elapsed().as_secs_f64() * 1e3;
@@ -68,7 +87,11 @@ pub fn run(
     // Smooth synthetic signals (walking-like 1 Hz oscillations plus offsets) so the checks pass.
     let mut x = vec![0f32; c];
     let mut times = Vec::with_capacity(iters);
+    let mut alloc0 = exo_edge::rtalloc::stats();
     for i in 0..(l + warmup + iters) {
+        if i == l + warmup {
+            alloc0 = exo_edge::rtalloc::stats();
+        }
         let t = i as f64 * 0.01;
         for (j, v) in x.iter_mut().enumerate() {
             *v = (0.3 * (std::f64::consts::TAU * (t + j as f64 * 0.07)).sin() + 0.01 * j as f64)
@@ -82,6 +105,8 @@ pub fn run(
             times.push(dt.as_secs_f64() * 1e6);
         }
     }
+    let alloc1 = exo_edge::rtalloc::stats();
+    drop(loop_alloc);
     // The per-node profile after the ticks, on the same model as they left it (with the
     // streaming embedding, the graph after the embedding plus the front's assembly).
     let mut model = core.take_model();
@@ -136,6 +161,10 @@ pub fn run(
         "streaming_note": streaming_note,
         "load_ms": load_ms,
         "fresh_window_inference_us": cold_us,
+        "allocator": if recycle { "recycled (loop thread)" } else { "system" },
+        // Counted in loop mode only (null with the system allocator).
+        "timed_ticks_system_allocations": recycle.then(|| alloc1.system - alloc0.system),
+        "timed_ticks_recycled_allocations": recycle.then(|| alloc1.recycled - alloc0.recycled),
     });
     // Sum per op kind, slowest first.
     let by_op = nodes.as_ref().map(|nodes| {
@@ -171,6 +200,13 @@ pub fn run(
             if streaming { "streaming embedding" } else { "full graph every tick" },
             exo_edge::linear::kernels()
         );
+        if recycle {
+            println!(
+                "allocations in the {iters} timed ticks: {} recycled from the loop thread's free lists, {} from the system allocator",
+                alloc1.recycled - alloc0.recycled,
+                alloc1.system - alloc0.system
+            );
+        }
         if let Some(us) = cold_us {
             println!(
                 "load and check {load_ms:.0} ms; an inference on a window not followed (after a swap or a gap) {us:.0} µs"
