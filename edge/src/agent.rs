@@ -318,6 +318,9 @@ pub struct TickMsg {
     pub queue_full: u64,
     /// Source read errors so far.
     pub source_errors: u64,
+    /// Ticks so far in which the loop thread called the system allocator
+    /// ([`RtSummary::alloc_ticks`]).
+    pub alloc_ticks: u64,
     /// Core counters.
     pub counters: Counters,
 }
@@ -612,6 +615,7 @@ fn rt_loop(mut p: RtParts) -> RtSummary {
             late_starts: s.late_starts,
             queue_full: s.queue_full,
             source_errors: s.source_errors,
+            alloc_ticks: s.alloc_ticks,
             counters: p.core.counters(),
         };
         match p.out.try_send(msg) {
@@ -1190,6 +1194,7 @@ impl Io {
             ("late_starts", m.late_starts),
             ("queue_full", m.queue_full),
             ("source_errors", m.source_errors),
+            ("loop_alloc_ticks", m.alloc_ticks),
             ("batches_published", self.counters.batches_published),
             ("batches_resent", self.counters.batches_resent),
             ("batches_invalid", self.counters.batches_invalid),

@@ -324,6 +324,10 @@ fn bad_model_updates_are_rejected_while_estimates_continue() {
     let s = wait_status(&w, "accepted update", 60.0, |s| s.model_version == 2);
     assert!(s.last_update.as_ref().unwrap().accepted);
     assert_eq!(counter(&s, "update_model_accepted"), 1);
+    assert!(
+        counter(&s, "loop_alloc_ticks") >= 1,
+        "the heartbeat counts them"
+    );
     let rep = agent.stop().unwrap();
     assert!(rep.rt.counters.model_ticks > 0);
     // The loop thread called the system allocator only on the first ticks of each of its two
