@@ -128,6 +128,22 @@ fn class_of(layout: Layout) -> Option<(usize, usize, usize)> {
     Some((a, (p - 5) * 4 + quarter, block))
 }
 
+/// A block of class `(a, c)` from the calling thread's free list in loop mode; `None` when the
+/// caller must ask the system (counted in loop mode).
+fn recycled(a: usize, c: usize, size: usize) -> Option<*mut u8> {
+    with_cache(|k| {
+        if !k.on {
+            return None;
+        }
+        let got = k.pop(a, c, size);
+        if got.is_none() {
+            k.system += 1;
+        }
+        got
+    })
+    .flatten()
+}
+
 /// The global allocator (see the module's documentation).
 pub struct RtAlloc;
 
@@ -139,18 +155,9 @@ unsafe impl GlobalAlloc for RtAlloc {
         let Some((a, c, size)) = class_of(layout) else {
             return System.alloc(layout);
         };
-        match with_cache(|k| {
-            if !k.on {
-                return None;
-            }
-            let got = k.pop(a, c, size);
-            if got.is_none() {
-                k.system += 1;
-            }
-            got
-        }) {
-            Some(Some(block)) => block,
-            _ => System.alloc(Layout::from_size_align_unchecked(size, layout.align())),
+        match recycled(a, c, size) {
+            Some(block) => block,
+            None => System.alloc(Layout::from_size_align_unchecked(size, layout.align())),
         }
     }
 
@@ -158,22 +165,12 @@ unsafe impl GlobalAlloc for RtAlloc {
         let Some((a, c, size)) = class_of(layout) else {
             return System.alloc_zeroed(layout);
         };
-        let recycled = with_cache(|k| {
-            if !k.on {
-                return None;
-            }
-            let got = k.pop(a, c, size);
-            if got.is_none() {
-                k.system += 1;
-            }
-            got
-        });
-        match recycled {
-            Some(Some(block)) => {
+        match recycled(a, c, size) {
+            Some(block) => {
                 ptr::write_bytes(block, 0, layout.size());
                 block
             }
-            _ => System.alloc_zeroed(Layout::from_size_align_unchecked(size, layout.align())),
+            None => System.alloc_zeroed(Layout::from_size_align_unchecked(size, layout.align())),
         }
     }
 
