@@ -24,6 +24,7 @@ cat > "$out/agent.json5" <<CFG
   fleet_public_key_file: "$out/keys/fleet.pub",
   speed: 1.0,
   rt_priority: 80,
+  lock_memory: true,
   stream_embedding: $stream,
   zenoh: { connect: ["tcp/127.0.0.1:$port"] },
   spool: { dir: "$out/spool" },

@@ -179,6 +179,11 @@ pub struct AgentConfig {
     /// CAP_SYS_NICE). Without it the loop runs at normal priority. A failure is logged and the
     /// loop runs at normal priority.
     pub rt_priority: Option<i32>,
+    /// Lock the process's memory when the loop starts (`mlockall`, current and future pages;
+    /// Linux, needs CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK), so that no tick waits for
+    /// a page the kernel has swapped out, and pre-fault the loop thread's stack. A failure is
+    /// logged and the loop runs unlocked (`RtSummary::memory_locked` says which).
+    pub lock_memory: bool,
     /// Compute the TCTST embedding's convolutions one new column per sample (the model's
     /// graph after them in tract) when the model allows it and matches its full graph at load;
     /// `false` runs the whole graph every tick (for comparison).
@@ -216,6 +221,7 @@ impl Default for AgentConfig {
             deadline_ms: None,
             queue_ticks: 4096,
             rt_priority: None,
+            lock_memory: false,
             stream_embedding: true,
             zenoh: ZenohConfig::default(),
             spool: SpoolConfig::default(),
@@ -367,6 +373,39 @@ struct RtParts {
     deadline: Duration,
     canary: CanaryConfig,
     rt_priority: Option<i32>,
+    lock_memory: bool,
+}
+
+/// Locks the process's current and future pages in memory.
+fn lock_memory() -> Result<(), String> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: mlockall takes flags only.
+        let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+        if rc == 0 {
+            Ok(())
+        } else {
+            Err(std::io::Error::last_os_error().to_string())
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        Err("memory locking is only implemented on Linux".into())
+    }
+}
+
+/// Stack the loop thread touches before its first tick, bytes.
+const STACK_PREFAULT: usize = 256 * 1024;
+
+/// Touches [`STACK_PREFAULT`] bytes of the calling thread's stack, so that its pages are
+/// present (and, with the memory locked, stay so) before the first tick.
+#[inline(never)]
+fn prefault_stack() {
+    let mut block = [0u8; STACK_PREFAULT];
+    for i in (0..STACK_PREFAULT).step_by(4096) {
+        block[i] = 1;
+    }
+    std::hint::black_box(&mut block);
 }
 
 /// Puts the calling thread under SCHED_FIFO at `prio`.
@@ -433,6 +472,8 @@ pub struct RtSummary {
     pub alloc_ticks: u64,
     /// The last of them (0-based tick number), if any.
     pub alloc_last_tick: Option<u64>,
+    /// The process's memory was locked for the loop ([`AgentConfig::lock_memory`]).
+    pub memory_locked: bool,
 }
 
 /// CPU time the calling thread has run, µs (`None` where the clock is unavailable). One
@@ -456,6 +497,17 @@ fn rt_loop(mut p: RtParts) -> RtSummary {
     // Tract's tensors recycled tick after tick (with `RtAlloc` installed); the guard returns the
     // thread's cached blocks when the loop ends.
     let _loop_alloc = rtalloc::enter_loop_thread();
+    let mut s = RtSummary::default();
+    if p.lock_memory {
+        match lock_memory() {
+            Ok(()) => {
+                s.memory_locked = true;
+                tracing::info!("memory locked (mlockall)");
+            }
+            Err(e) => tracing::warn!(error = %e, "mlockall refused; memory not locked"),
+        }
+        prefault_stack();
+    }
     if let Some(prio) = p.rt_priority {
         match set_realtime(prio) {
             Ok(()) => tracing::info!(prio, "loop thread under SCHED_FIFO"),
@@ -465,7 +517,6 @@ fn rt_loop(mut p: RtParts) -> RtSummary {
     let period_s = 1.0 / p.source.rate_hz();
     let n_ch = p.source.layout().n_channels().min(MAX_CHANNELS);
     let mut buf = [0f32; MAX_CHANNELS];
-    let mut s = RtSummary::default();
     let mut previous: Option<Box<PhaseModel>> = None;
     // (until t, invalid count at the swap) while a new model is watched.
     let mut watch: Option<(f64, u64)> = None;
@@ -1440,6 +1491,7 @@ impl Agent {
             deadline,
             canary: cfg.canary,
             rt_priority: cfg.rt_priority,
+            lock_memory: cfg.lock_memory,
         };
         let rt = std::thread::Builder::new()
             .name("exo-rt".into())

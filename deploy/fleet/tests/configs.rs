@@ -20,6 +20,7 @@ fn the_deployment_files_parse() {
     }
     let a = exo_edge::agent::AgentConfig::read(&deploy("edge/agent.json5")).unwrap();
     assert_eq!(a.rt_priority, Some(80));
+    assert!(a.lock_memory);
     assert!(a.require_signed_model);
     for s in ["a", "b"] {
         let c =
