@@ -4,10 +4,11 @@
 //! tick with a model makes the same few dozen allocations every time (the rest of the tick
 //! allocates nothing). [`RtAlloc`] is a global allocator over [`System`] that keeps, for a
 //! thread that has called [`enter_loop_thread`], the blocks it frees on per-size free lists of
-//! its own and hands them back out to its next allocations of the same size class: from the
-//! second tick on, tract's tensors are recycled in a few instructions, with no lock, no system
-//! call and no page fault, and the tick's time no longer depends on the state of the process's
-//! heap. Every other thread allocates from [`System`] as usual.
+//! its own and hands them back out to its next allocations of the same size class: after a
+//! model's first few ticks (three for the shipped models), tract's tensors are recycled in a few
+//! instructions, with no lock, no system call and no page fault, and the tick's time no longer
+//! depends on the state of the process's heap. Every other thread allocates from [`System`] as
+//! usual.
 //!
 //! The binary installs it (`#[global_allocator]` in `main.rs`); without it the loop runs
 //! unchanged on whatever allocator the program has, and [`stats`] stays at zero.
