@@ -46,9 +46,9 @@ out = sys.argv[1]
 steal_s = int(sys.argv[2]) / 100
 r = json.load(open(f"{out}/report.json")); l = json.load(open(f"{out}/listen.json"))
 s = r["status"]; rt = r["rt"]
-md = f"""| ticks | deadline misses (thread not run; worst: wall / CPU µs at tick) | late starts | queue full | tick p50 / p99 / max µs (last 10 s) | model ticks | batches published / acked | listener: batches, gaps, duplicates | spool depth at end | steal time, both vCPUs |
-|---|---|---|---|---|---|---|---|---|---|
-| {rt['ticks']} | {rt['deadline_misses']} ({rt['misses_not_run']}; {rt['worst_miss_us']:.0f} / {rt['worst_miss_cpu_us']:.0f} at {rt['worst_miss_tick']}) | {rt['late_starts']} | {rt['queue_full']} | {s['tick_p50_us']:.0f} / {s['tick_p99_us']:.0f} / {s['tick_max_us']:.0f} | {rt['counters']['model_ticks']} | {s['counters']['batches_published']} / {s['counters']['spool_acked']} | {l['streams'].get('imu',{}).get('valid',0)}, {l['batch_gaps']}, {l['batch_duplicates']} | {s['spool_depth']} | {steal_s:.2f} s |
+md = f"""| ticks | deadline misses (thread not run; worst: wall / CPU µs at tick) | late starts | queue full | tick p50 / p99 / max µs (last 10 s) | model ticks | batches published / acked | listener: batches, gaps, duplicates | spool depth at end | steal time, both vCPUs | loop ticks calling the system allocator (last) | memory locked |
+|---|---|---|---|---|---|---|---|---|---|---|---|
+| {rt['ticks']} | {rt['deadline_misses']} ({rt['misses_not_run']}; {rt['worst_miss_us']:.0f} / {rt['worst_miss_cpu_us']:.0f} at {rt['worst_miss_tick']}) | {rt['late_starts']} | {rt['queue_full']} | {s['tick_p50_us']:.0f} / {s['tick_p99_us']:.0f} / {s['tick_max_us']:.0f} | {rt['counters']['model_ticks']} | {s['counters']['batches_published']} / {s['counters']['spool_acked']} | {l['streams'].get('imu',{}).get('valid',0)}, {l['batch_gaps']}, {l['batch_duplicates']} | {s['spool_depth']} | {steal_s:.2f} s | {rt['alloc_ticks']} ({rt['alloc_last_tick']}) | {rt['memory_locked']} |
 """
 open(f"{out}/summary.md", "w").write(md)
 print(md)
