@@ -46,7 +46,6 @@ pub fn run(path: &Path, o: &BenchOptions) -> Result<()> {
         times: times_out,
         recycle,
     } = *o;
-    let loop_alloc = recycle.then(exo_edge::rtalloc::enter_loop_thread);
     let t_load = Instant::now();
     let mut model = load(path)?;
     let load_ms = t_load.elapsed().as_secs_f64() * 1e3;
@@ -87,6 +86,8 @@ pub fn run(path: &Path, o: &BenchOptions) -> Result<()> {
     // Smooth synthetic signals (walking-like 1 Hz oscillations plus offsets) so the checks pass.
     let mut x = vec![0f32; c];
     let mut times = Vec::with_capacity(iters);
+    // Loop mode from the first tick, as the agent's loop thread (which loads no model itself).
+    let loop_alloc = recycle.then(exo_edge::rtalloc::enter_loop_thread);
     let mut alloc0 = exo_edge::rtalloc::stats();
     for i in 0..(l + warmup + iters) {
         if i == l + warmup {
