@@ -148,7 +148,8 @@ def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple,
 
     train, val, test = fold
     base = RunConfig(data=data, out="", budget=budget, window=window, train_subjects=train, val_subjects=val,
-                     test_subjects=test, threads=threads, seed=seed, progress=False, epochs=epochs)
+                     test_subjects=test, threads=threads, seed=seed, progress=False, log_epochs=True,
+                     epochs=epochs)
     pre_dir = None
     if over.get("pretrain"):
         pre_dir = pretrain_dir(root, over, window, k)

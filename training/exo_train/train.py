@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -87,6 +88,9 @@ class RunConfig:
     threads: int = 2
     lr: float = LR
     progress: bool = True
+    # One line per epoch on stderr even without progress bars (the benchmark's runs, whose
+    # output usually goes to a log file).
+    log_epochs: bool = False
     # Supervised training only: each window's channels get a random gain 1 + a·N(0, 1) and a
     # random offset a·σ_c·N(0, 1) (σ_c the channel's training std): sensor placement and
     # calibration differ between wearers. 0 disables it.
@@ -382,7 +386,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
     last_p = out / "ckpt" / "last.pt"
     if cfg_p.exists() and last_p.exists():
         old = json.loads(cfg_p.read_text())
-        keep = lambda r: {k: v for k, v in r.items() if k not in ("progress", "out", "threads", "max_seconds")}
+        keep = lambda r: {k: v for k, v in r.items() if k not in ("progress", "log_epochs", "out", "threads", "max_seconds")}
         # Options added after a run was made hold their defaults in it.
         run_defaults = {f.name: f.default for f in fields(RunConfig) if f.default is not MISSING}
         old_run = _with_defaults(old["run"], resolved["run"], run_defaults)
@@ -546,9 +550,14 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
                     "history": history, "epoch": epoch, **({"ema": ema.state()} if ema is not None else {})},
                    last_p)
         save_json(out / "history.json", history)
-        if cfg.progress:
+        if cfg.progress or cfg.log_epochs:
             extra = f" val RMSE {h['val_phase_rmse_pct']:.2f} %" if "val_phase_rmse_pct" in h else ""
-            tqdm.write(f"{cfg.mode} epoch {epoch + 1}: train {h['train_loss']:.4f} val {h['val_loss']:.4f}{extra}")
+            line = f"{cfg.mode} epoch {epoch + 1}: train {h['train_loss']:.4f} val {h['val_loss']:.4f}{extra}"
+            if cfg.progress:
+                tqdm.write(line)
+            else:
+                print(f"[{out.parent.name}/{out.name}] {line} ({h['cpu_seconds'] / 60:.1f} min)",
+                      file=sys.stderr, flush=True)
     if history:
         plot_curves(history, out / "curves.png", f"{cfg.mode} {mcfg.arch}/{mcfg.embedding} {cfg.budget}")
     metrics = {"mode": cfg.mode, "epochs": len(history), "best_epoch": sched.best_epoch + 1,

@@ -251,6 +251,18 @@ def test_only_folds_runs_the_given_folds_and_the_report_covers_every_result(tmp_
                       log=lambda m: None)
 
 
+def test_learned_runs_log_a_line_per_epoch(tmp_path, sim_hipexo, capsys):
+    # The benchmark's output usually goes to a log file: each epoch of a learned run is a line.
+    out = tmp_path / "bench"
+    run_benchmark([str(sim_hipexo)], out, budget="ci", methods=["tcn"], windows=[50], folds=2,
+                  log=lambda m: None, only_folds=[0])
+    err = capsys.readouterr().err
+    history = json.loads((out / "runs" / "tcn-w50" / "fold0" / "history.json").read_text())
+    lines = [ln for ln in err.splitlines() if ln.startswith("[tcn-w50/fold0] fit epoch ")]
+    assert len(lines) == len(history) >= 1
+    assert f"val RMSE {history[-1]['val_phase_rmse_pct']:.2f} %" in lines[-1]
+
+
 def test_a_lost_run_folder_is_restored_from_its_report_whole_folds_only(tmp_path):
     from exo_train.benchmark import restore
 
