@@ -159,7 +159,9 @@ def main(argv=None) -> int:
                                            "tables, t-tests and figures (resumable)")
     bm.add_argument("--data", nargs="+", required=True, help="dataset folder(s)")
     bm.add_argument("--out", required=True, help="benchmark folder (results/, runs/, report.md)")
-    bm.add_argument("--budget", default="cpu", choices=["ci", "cpu", "paper"])
+    bm.add_argument("--budget", default="cpu", choices=["ci", "cpu", "paper"],
+                    help="training schedule of every learned run: ci (minutes, the tiny model), cpu (default; "
+                         "hours on a 2-core machine), paper (the paper's full schedule, for a GPU)")
     bm.add_argument("--methods", nargs="+", help="default: tctst-pre tctst bilstm tcn patchtst tbe tbe-oracle ao; "
                                                  "also tctst-rnn tctst-mlp tctst-patch (Table I), tctst-mid "
                                                  "tctst-pre-mid (Table II), tctst-vpos tctst-pre-vpos, and with "
@@ -170,8 +172,10 @@ def main(argv=None) -> int:
     bm.add_argument("--only-folds", nargs="+", type=int, metavar="K",
                     help="run only these folds, numbered as in the log (1 = first); processes running "
                          "other folds of the same --out end in one report")
-    bm.add_argument("--threads", type=int, default=1)
-    bm.add_argument("--seed", type=int, default=0)
+    bm.add_argument("--threads", type=int, default=1,
+                    help="torch threads per run (default 1: run one benchmark process per core)")
+    bm.add_argument("--seed", type=int, default=0,
+                    help="draws the folds and every run's initialisation (default 0)")
     bm.add_argument("--epochs", type=int, help="cap the budget's epochs (smoke runs, or a method too slow for "
                                                "the budget: the cap is recorded and shown in the report)")
     bm.add_argument("--bar", type=float, help="absolute phase-RMSE bar (%%) the proposed method is reported against")
