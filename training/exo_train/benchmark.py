@@ -40,6 +40,10 @@ METHODS: dict[str, tuple[str, dict]] = {
     "tctst-pre-vpos-ema": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True,
                                        "channel_pos": "vector", "ema": 0.995}),
     "tcn-ema": ("learned", {"arch": "tcn", "ema": 0.995}),
+    # The shipped recipe, its model the average of the best and the last epoch's weights
+    # (`RunConfig.average_last`); the recipe's own pre-training.
+    "tctst-pre-vpos-avg": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True,
+                                       "channel_pos": "vector", "average_last": True}),
     "tctst-rnn": ("learned", {"arch": "tctst", "embedding": "rnn"}),
     "tctst-mlp": ("learned", {"arch": "tctst", "embedding": "mlp"}),
     "tctst-patch": ("learned", {"arch": "tctst", "embedding": "patch"}),
@@ -59,6 +63,7 @@ LABELS = {
     "tctst-vpos": "TCTST, no pre-training, a vector per channel token",
     "tctst-pre-vpos-ema": "TCTST + pre-training, a vector per channel token, weight average",
     "tcn-ema": "TCN, weight average",
+    "tctst-pre-vpos-avg": "TCTST + pre-training, a vector per channel token, best + last epoch averaged",
     "tctst-rnn": "TCTST, RNN embedding", "tctst-mlp": "TCTST, MLP embedding",
     "tctst-patch": "TCTST, Patch embedding", "bilstm": "biLSTM", "tcn": "TCN", "patchtst": "PatchTST",
     "tbe": "time-based (real-time detector)", "tbe-oracle": "time-based (oracle heel strikes)",

@@ -50,7 +50,7 @@ def _run_config(a, mode: str):
         progress=not a.quiet,
         **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,
             "terrain_detach": a.terrain_detach, "augment": a.augment, "time_warp": a.time_warp,
-            "ema": a.ema, "pretrain": a.pretrain} if mode == "fit" else
+            "ema": a.ema, "average_last": a.average_last, "pretrain": a.pretrain} if mode == "fit" else
            {"mask_ratio": a.mask_ratio, "decoder": not a.no_decoder, "recon_target": a.target,
             "masking": a.masking}),
     )
@@ -120,6 +120,9 @@ def main(argv=None) -> int:
     f.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
                    help="validate, keep and export an exponential moving average of the weights, DECAY per "
                         "step (e.g. 0.995); default 0 (off: the last step's weights)")
+    f.add_argument("--average-last", action="store_true",
+                   help="when training ends, keep and export the average of the best epoch's weights and the "
+                        "last epoch's (the best epoch's own stay in ckpt/selected.pt); same inference cost")
 
     pr = sub.add_parser("pretrain", help="channel-wise masked reconstruction pre-training")
     _common(pr, "pretrain")
@@ -165,7 +168,9 @@ def main(argv=None) -> int:
     bm.add_argument("--methods", nargs="+", help="default: tctst-pre tctst bilstm tcn patchtst tbe tbe-oracle ao; "
                                                  "also tctst-rnn tctst-mlp tctst-patch (Table I), tctst-mid "
                                                  "tctst-pre-mid (Table II), tctst-vpos tctst-pre-vpos, and with "
-                                                 "an average of the weights (--ema) tctst-pre-vpos-ema tcn-ema")
+                                                 "an average of the weights (--ema) tctst-pre-vpos-ema tcn-ema, "
+                                                 "or of the best and last epochs (--average-last) "
+                                                 "tctst-pre-vpos-avg")
     bm.add_argument("--windows", nargs="+", type=int, default=[100], help="look-back windows in samples")
     bm.add_argument("--folds", type=int, help="number of folds, 2 to the number of subjects (default: 5 for 10 subjects, 4 for 8; "
                          "one validation subject per fold, so 8 folds of 8 subjects train on 6)")

@@ -106,6 +106,11 @@ class RunConfig:
     # weights (decay per step; 0 disables it) instead of the last step's weights — the average
     # of the nearby weights the last epochs visit, which generalises better than any one of them.
     ema: float = 0.0
+    # Supervised training only: when training ends, the run's model (`ckpt/best.pt`) becomes the
+    # average of the selected (best-validation) epoch's weights and the last epoch's, a few
+    # epochs of plateau later; the selected epoch's own weights stay in `ckpt/selected.pt`. The
+    # same model size and inference cost (`average_best_and_last`).
+    average_last: bool = False
 
     def budget_(self) -> Budget:
         if self.budget not in BUDGETS:
@@ -361,6 +366,31 @@ def _with_defaults(old: dict, new: dict, defaults: dict) -> dict:
     return {**{k: defaults[k] for k in new if k not in old and k in defaults}, **old}
 
 
+
+SELECTED = "selected.pt"
+
+
+def average_best_and_last(ckpt: Path) -> dict:
+    """Writes the average of the selected epoch's weights (`best.pt`, kept as `selected.pt`) and
+    the last epoch's (`last.pt`) as the run's model, `best.pt`. Idempotent: a run stopped and
+    started again averages `selected.pt` again, never an average. Integer buffers are the
+    selected epoch's. Returns the two epochs averaged (1-based)."""
+    sel_p, best_p = ckpt / SELECTED, ckpt / "best.pt"
+    if not sel_p.exists():
+        tmp = ckpt / (SELECTED + ".tmp")
+        tmp.write_bytes(best_p.read_bytes())
+        tmp.replace(sel_p)
+    sel, last = load_checkpoint(sel_p), load_checkpoint(ckpt / "last.pt")
+    if set(sel["model"]) != set(last["model"]):
+        raise ValueError(f"{ckpt}: best and last checkpoints hold different models")
+    avg = {n: (v + last["model"][n]) / 2 if v.is_floating_point() else v for n, v in sel["model"].items()}
+    epochs = [int(sel["epoch"]) + 1 if "epoch" in sel else None, int(last["epoch"]) + 1]
+    tmp = ckpt / "best.pt.tmp"
+    torch.save({**sel, "model": avg, "averaged": {"epochs": epochs}}, tmp)
+    tmp.replace(best_p)
+    return {"epochs": epochs}
+
+
 def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
     """Trains (fit or pretrain) as configured; resumable; returns the final metrics."""
     torch.set_num_threads(max(1, cfg.threads))
@@ -436,6 +466,8 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
             if unexpected or [k for k in missing if not k.startswith("norm.")]:
                 raise ValueError(f"pre-trained backbone does not fit: missing {missing}, unexpected {unexpected}")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    if cfg.average_last and cfg.ema > 0:
+        raise ValueError("--average-last and --ema are two ways of averaging weights: choose one")
     ema = WeightEma(model, cfg.ema) if cfg.ema > 0 and not pre else None
     sched = Schedule(b.warmup_epochs, b.plateau, b.pre_patience if pre else b.patience)
     history: list[dict] = []
@@ -539,12 +571,13 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         history.append(h)
         stopped = sched.step(epoch, h["val_loss"])
         state = {"model": kept.state_dict(), "model_config": mcfg.to_dict(), "mode": cfg.mode,
-                 "layout": ds.layout, "rate_hz": ds.rate_hz, "window": cfg.window,
+                 "layout": ds.layout, "rate_hz": ds.rate_hz, "window": cfg.window, "epoch": epoch,
                  "norm": {"mean": mean.tolist(), "std": std.tolist(), "fitted_on": norm_fitted_on},
                  "pretrain": {"decoder": cfg.decoder, "target": cfg.recon_target, "masking": cfg.masking,
                               "mask_ratio": cfg.mask_ratio} if pre else None}
         if sched.best_epoch == epoch:
             torch.save(state, out / "ckpt" / "best.pt")
+            (out / "ckpt" / SELECTED).unlink(missing_ok=True)  # a newer selection than an average made
         # last.pt resumes the optimiser's own weights; the average rides along.
         torch.save({**state, "model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state(),
                     "history": history, "epoch": epoch, **({"ema": ema.state()} if ema is not None else {})},
@@ -565,6 +598,10 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
                "val_windows": int(len(val_ends)),
                "train_seconds": train_seconds(history), "train_cpu_seconds": train_cpu_seconds(history)}
     if not pre:
+        if cfg.average_last and history:
+            avg = average_best_and_last(out / "ckpt")
+            sel = model_from_checkpoint(load_checkpoint(out / "ckpt" / SELECTED))
+            metrics["averaged"] = {**avg, "val_selected": evaluate_model(sel, wv, val_ends)[0]}
         best = model_from_checkpoint(load_checkpoint(out / "ckpt" / "best.pt"))
         metrics["val"] = evaluate_model(best, wv, val_ends)[0]
         if test_s:

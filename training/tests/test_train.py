@@ -337,3 +337,33 @@ def test_fit_with_ema_keeps_and_resumes_the_average(sim_hipexo, tmp_path, monkey
     assert not torch.equal(last["ema"]["model"][w], last["model"][w])
     # The recorded validation figure is the kept (averaged) model's.
     assert m["val"]["phase_rmse_pct"] == pytest.approx(min(h["val_phase_rmse_pct"] for h in last["history"]), rel=1e-4)
+
+
+def test_fit_with_average_last_keeps_the_mean_of_the_best_and_last_epochs(sim_hipexo, tmp_path):
+    from exo_train.train import SELECTED, average_best_and_last
+
+    common = dict(data=[str(sim_hipexo)], budget="ci", window=50, progress=False, arch="tcn",
+                  train_subjects=["SIM001", "SIM002"], val_subjects=["SIM003"])
+    out = tmp_path / "avg"
+    m = run(RunConfig(out=str(out), average_last=True, **common))
+    ck = out / "ckpt"
+    sel, last = (torch.load(ck / n, weights_only=False) for n in (SELECTED, "last.pt"))
+    best = torch.load(ck / "best.pt", weights_only=False)
+    assert sel["epoch"] + 1 == m["best_epoch"] and last["epoch"] + 1 == m["epochs"]
+    assert m["averaged"]["epochs"] == [m["best_epoch"], m["epochs"]] == best["averaged"]["epochs"]
+    for n, v in best["model"].items():
+        if v.is_floating_point():
+            assert torch.allclose(v, (sel["model"][n] + last["model"][n]) / 2), n
+        else:
+            assert torch.equal(v, sel["model"][n]), n
+    # The validation figures of both are recorded; the run's is the average's.
+    assert set(m["averaged"]["val_selected"]) >= {"phase_rmse_pct"}
+    if m["best_epoch"] == m["epochs"]:
+        assert m["val"]["phase_rmse_pct"] == pytest.approx(m["averaged"]["val_selected"]["phase_rmse_pct"])
+    # Averaging again (a run stopped and started again) starts from the selected weights, not
+    # from the average.
+    average_best_and_last(ck)
+    again = torch.load(ck / "best.pt", weights_only=False)
+    assert all(torch.equal(again["model"][n], best["model"][n]) for n in best["model"])
+    with pytest.raises(ValueError, match="choose one"):
+        run(RunConfig(out=str(tmp_path / "both"), average_last=True, ema=0.9, **common))
