@@ -8,6 +8,8 @@ offset scored on the cache in seconds.
     .venv/bin/python $P ensemble $C/tctst-pre-vpos-w100 $C/tctst-vpos-w100
     .venv/bin/python $P filter $C/tctst-pre-vpos-w100 --k 0.2 --gate 0.2 --hold 3
     .venv/bin/python $P offset $C/tctst-pre-vpos-w100
+    .venv/bin/python $P compare $C/tctst-pre-vpos-w150-avg --results runs/bench-real/results \
+        --method tctst-pre-vpos --window 150       # against the benchmark's own per-subject results
 
 Phase RMSE in % of the cycle over walking samples, per subject and the mean over subjects.
 """
@@ -134,6 +136,29 @@ def offset(a) -> None:
     _print("each subject's own mean error removed (oracle)", fixed)
 
 
+def compare(a) -> None:
+    """A cache against the benchmark's results of a method (its fold models as they are), paired
+    by subject."""
+    from exo_train.bench_report import paired_t
+
+    c = _load(a.folder)
+    base = {}
+    for p in sorted(Path(a.results).glob(f"{a.method}-w{a.window}-fold*.json")):
+        for s, m in json.loads(p.read_text())["subjects"].items():
+            if s in c:
+                base[s] = m["phase_rmse_pct"]
+    if not base:
+        raise SystemExit(f"no result of {a.method} at look-back {a.window} in {a.results} for the cached subjects")
+    subjects = sorted(base)
+    got = {s: rmse(c[s]["g"], c[s]) for s in subjects}
+    _print(f"{a.method} (benchmark results)", {s: base[s] for s in subjects})
+    _print(Path(a.folder).name, got)
+    t, p = paired_t([got[s] for s in subjects], [base[s] for s in subjects])
+    better = sum(got[s] < base[s] for s in subjects)
+    d = np.mean([got[s] - base[s] for s in subjects])
+    print(f"paired over {len(subjects)} subjects: {d:+.3f} points, better on {better}, t = {t:.2f}, p = {p:.3f}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -152,8 +177,13 @@ def main() -> None:
     f.add_argument("--hold", type=int, default=3)
     o = sub.add_parser("offset", help="each subject's constant phase error, and the error without it")
     o.add_argument("folder")
+    q = sub.add_parser("compare", help="a cache against the benchmark's results of a method, paired by subject")
+    q.add_argument("folder")
+    q.add_argument("--results", required=True, help="the benchmark's results/ folder")
+    q.add_argument("--method", required=True)
+    q.add_argument("--window", type=int, required=True)
     a = p.parse_args()
-    {"cache": cache, "ensemble": ensemble, "filter": filt, "offset": offset}[a.cmd](a)
+    {"cache": cache, "ensemble": ensemble, "filter": filt, "offset": offset, "compare": compare}[a.cmd](a)
 
 
 if __name__ == "__main__":
