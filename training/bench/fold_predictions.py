@@ -36,14 +36,15 @@ def cache(a) -> None:
 
     torch.set_num_threads(1)
     folds = json.loads(Path(a.folds).read_text())
-    out = Path(a.out) / (Path(a.run).name + ("-avg" if a.average_last else ""))
+    tag = ("-avg" if a.average_last else "") + (f"-{Path(a.checkpoint).stem}" if a.checkpoint != "best.pt" else "")
+    out = Path(a.out) / (Path(a.run).name + tag)
     out.mkdir(parents=True, exist_ok=True)
     for k, f in enumerate(folds):
         d = Path(a.run) / f"fold{k}" / "ckpt"
-        if not (d / "best.pt").exists():
-            print(f"fold {k + 1}: no model in {d}, skipped")
+        if not (d / a.checkpoint).exists():
+            print(f"fold {k + 1}: no {a.checkpoint} in {d}, skipped")
             continue
-        ck = load_checkpoint(d / "best.pt")
+        ck = load_checkpoint(d / a.checkpoint)
         if a.average_last:
             last = load_checkpoint(d / "last.pt")["model"]
             ck = {**ck, "model": {n: (v + last[n]) / 2 if v.is_floating_point() else v for n, v in ck["model"].items()}}
@@ -168,6 +169,9 @@ def main() -> None:
     c.add_argument("--run", required=True, help="a method's run folder (with fold0/, fold1/, ...)")
     c.add_argument("--out", required=True)
     c.add_argument("--average-last", action="store_true", help="the best and last checkpoints' weights averaged")
+    c.add_argument("--checkpoint", default="best.pt",
+                   help="which of each fold's ckpt/ files (default best.pt; selected.pt is the selected epoch's "
+                        "weights of an --average-last run)")
     e = sub.add_parser("ensemble", help="every combination of the caches, G averaged")
     e.add_argument("folders", nargs="+")
     f = sub.add_parser("filter", help="the gated phase filter on one cache")
