@@ -32,7 +32,7 @@ def cache(a) -> None:
     import torch
 
     from exo_train import data as D
-    from exo_train.train import evaluate_model, load_checkpoint, model_from_checkpoint
+    from exo_train.train import average_weights, evaluate_model, load_checkpoint, model_from_checkpoint
 
     torch.set_num_threads(1)
     folds = json.loads(Path(a.folds).read_text())
@@ -47,7 +47,7 @@ def cache(a) -> None:
         ck = load_checkpoint(d / a.checkpoint)
         if a.average_last:
             last = load_checkpoint(d / "last.pt")["model"]
-            ck = {**ck, "model": {n: (v + last[n]) / 2 if v.is_floating_point() else v for n, v in ck["model"].items()}}
+            ck = {**ck, "model": average_weights(ck["model"], last)}
         for s in f["test"]:
             dst = out / f"{s}.npz"
             if dst.exists():

@@ -366,8 +366,12 @@ def _with_defaults(old: dict, new: dict, defaults: dict) -> dict:
     return {**{k: defaults[k] for k in new if k not in old and k in defaults}, **old}
 
 
-
 SELECTED = "selected.pt"
+
+
+def average_weights(a: dict, b: dict) -> dict:
+    """The mean of two state dicts of one model; integer buffers are `a`'s."""
+    return {n: (v + b[n]) / 2 if v.is_floating_point() else v for n, v in a.items()}
 
 
 def average_best_and_last(ckpt: Path) -> dict:
@@ -383,7 +387,7 @@ def average_best_and_last(ckpt: Path) -> dict:
     sel, last = load_checkpoint(sel_p), load_checkpoint(ckpt / "last.pt")
     if set(sel["model"]) != set(last["model"]):
         raise ValueError(f"{ckpt}: best and last checkpoints hold different models")
-    avg = {n: (v + last["model"][n]) / 2 if v.is_floating_point() else v for n, v in sel["model"].items()}
+    avg = average_weights(sel["model"], last["model"])
     epochs = [int(sel["epoch"]) + 1 if "epoch" in sel else None, int(last["epoch"]) + 1]
     tmp = ckpt / "best.pt.tmp"
     torch.save({**sel, "model": avg, "averaged": {"epochs": epochs}}, tmp)
