@@ -190,13 +190,19 @@ def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, referenc
 
 def reference_window(results: dict, methods: list[str]) -> int | None:
     """The look-back Fig. 7's paired panel compares against: the one with the most (method, test
-    subject) results among the methods run at more than one look-back (the smallest of ties)."""
+    subject) results among the methods run at more than one look-back; of ties, the one with the
+    most results of all methods (the look-back the single-look-back methods were run at, which the
+    report's tables are about), then the smallest."""
     count: dict[int, int] = {}
     for m in methods:
         if len(results.get(m, {})) > 1:
             for w, by_s in results[m].items():
                 count[w] = count.get(w, 0) + len(by_s)
-    return min(count, key=lambda w: (-count[w], w)) if count else None
+    every: dict[int, int] = {}
+    for by_w in results.values():
+        for w, by_s in by_w.items():
+            every[w] = every.get(w, 0) + len(by_s)
+    return min(count, key=lambda w: (-count[w], -every.get(w, 0), w)) if count else None
 
 
 def lookback_deltas(results: dict, method: str, ref: int, key: str = "phase_rmse_pct") -> dict[int, list[float]]:

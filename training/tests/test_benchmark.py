@@ -74,6 +74,10 @@ def test_lookback_figure_pairs_each_look_back_with_the_reference_on_the_same_sub
     # 6.5 at 50 is 1.5 above the mean at 100, but only 0.5 above the same subject at 100.
     assert lookback_deltas(res, "tbe", 100)[150] == pytest.approx([-1.0, 1.0])
     assert reference_window({"tcn": {100: {"A": r(1.0)}}}, ["tcn"]) is None
+    # A tie among the multi-look-back methods goes to the look-back the other methods were run at.
+    tied = {"tcn": {50: {"A": r(1.0)}, 100: {"A": r(1.0)}}, "patchtst": {100: {"A": r(1.0)}}}
+    assert reference_window(tied, list(tied)) == 100
+    assert reference_window({"tcn": tied["tcn"]}, ["tcn"]) == 50
     lb = lookback_summary(res)
     assert lb["reference"] == 100 and set(lb["methods"]) == {"tcn", "tbe"}
     c = lb["methods"]["tcn"]["200"]
