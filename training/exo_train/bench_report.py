@@ -188,21 +188,23 @@ def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, referenc
     return out
 
 
+def results_per_window(results: dict, methods=None) -> dict[int, int]:
+    """How many (method, test subject) results each look-back has, over `methods` (default all)."""
+    count: dict[int, int] = {}
+    for m in results if methods is None else methods:
+        for w, by_s in results.get(m, {}).items():
+            count[w] = count.get(w, 0) + len(by_s)
+    return count
+
+
 def reference_window(results: dict, methods: list[str]) -> int | None:
     """The look-back Fig. 7's paired panel compares against: the one with the most (method, test
     subject) results among the methods run at more than one look-back; of ties, the one with the
     most results of all methods (the look-back the single-look-back methods were run at, which the
     report's tables are about), then the smallest."""
-    count: dict[int, int] = {}
-    for m in methods:
-        if len(results.get(m, {})) > 1:
-            for w, by_s in results[m].items():
-                count[w] = count.get(w, 0) + len(by_s)
-    every: dict[int, int] = {}
-    for by_w in results.values():
-        for w, by_s in by_w.items():
-            every[w] = every.get(w, 0) + len(by_s)
-    return min(count, key=lambda w: (-count[w], -every.get(w, 0), w)) if count else None
+    count = results_per_window(results, [m for m in methods if len(results.get(m, {})) > 1])
+    every = results_per_window(results)
+    return min(count, key=lambda w: (-count[w], -every[w], w)) if count else None
 
 
 def lookback_deltas(results: dict, method: str, ref: int, key: str = "phase_rmse_pct") -> dict[int, list[float]]:
@@ -408,7 +410,7 @@ def proposed_window(results: dict, windows: list[int], proposed: str) -> int:
     most test subjects; of those, the one with the most results of all methods (the look-back
     the tables compare most methods at), then the first; else the first."""
     have = [w for w in windows if w in results.get(proposed, {})]
-    total = {w: sum(len(by_w.get(w, {})) for by_w in results.values()) for w in have}
+    total = results_per_window(results)
     return max(have, key=lambda w: (len(results[proposed][w]), total[w])) if have else windows[0]
 
 
