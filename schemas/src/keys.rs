@@ -130,6 +130,13 @@ pub fn validate_fleet(fleet: &str) -> Result<(), SchemaError> {
     Ok(())
 }
 
+/// Checks the fleet, device and session ids a session's message carries.
+pub fn validate_origin(fleet: &str, device: &str, session: &str) -> Result<(), SchemaError> {
+    validate_fleet(fleet)?;
+    validate_id("device", device)?;
+    validate_id("session", session)
+}
+
 /// `exo/{fleet}/{device}/{stream}` for one device.
 pub fn device_key(fleet: &str, device: &str, stream: Stream) -> Result<String, SchemaError> {
     validate_fleet(fleet)?;

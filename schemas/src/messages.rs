@@ -317,9 +317,7 @@ impl JsonMessage for PhaseEstimate {
     const MAX_BYTES: usize = 4 * 1024;
 
     fn validate(&self) -> Result<(), SchemaError> {
-        keys::validate_fleet(&self.fleet)?;
-        keys::validate_id("device", &self.device)?;
-        keys::validate_id("session", &self.session)?;
+        keys::validate_origin(&self.fleet, &self.device, &self.session)?;
         in_range("t_s", self.t_s, 0.0, 1e9)?;
         unit_phase("phase", self.phase)?;
         unit_phase("phase_other", self.phase_other)?;
@@ -384,9 +382,7 @@ impl JsonMessage for GaitEvent {
     const MAX_BYTES: usize = 4 * 1024;
 
     fn validate(&self) -> Result<(), SchemaError> {
-        keys::validate_fleet(&self.fleet)?;
-        keys::validate_id("device", &self.device)?;
-        keys::validate_id("session", &self.session)?;
+        keys::validate_origin(&self.fleet, &self.device, &self.session)?;
         in_range("t_s", self.t_s, 0.0, 1e9)?;
         in_range("stride_s", self.stride_s as f64, 0.0, 60.0)
     }
@@ -425,9 +421,7 @@ impl JsonMessage for JointTarget {
     const MAX_BYTES: usize = 4 * 1024;
 
     fn validate(&self) -> Result<(), SchemaError> {
-        keys::validate_fleet(&self.fleet)?;
-        keys::validate_id("device", &self.device)?;
-        keys::validate_id("session", &self.session)?;
+        keys::validate_origin(&self.fleet, &self.device, &self.session)?;
         in_range("t_s", self.t_s, 0.0, 1e9)?;
         unit_phase("phase_next", self.phase_next)?;
         for j in &self.joints {
@@ -459,9 +453,7 @@ impl JsonMessage for Ack {
     const MAX_BYTES: usize = 1024;
 
     fn validate(&self) -> Result<(), SchemaError> {
-        keys::validate_fleet(&self.fleet)?;
-        keys::validate_id("device", &self.device)?;
-        keys::validate_id("session", &self.session)
+        keys::validate_origin(&self.fleet, &self.device, &self.session)
     }
 }
 
@@ -523,9 +515,7 @@ impl JsonMessage for DeviceStatus {
     const MAX_BYTES: usize = 64 * 1024;
 
     fn validate(&self) -> Result<(), SchemaError> {
-        keys::validate_fleet(&self.fleet)?;
-        keys::validate_id("device", &self.device)?;
-        keys::validate_id("session", &self.session)?;
+        keys::validate_origin(&self.fleet, &self.device, &self.session)?;
         in_range("t_s", self.t_s, 0.0, 1e9)?;
         for (f, x) in [
             ("tick_p50_us", self.tick_p50_us),
@@ -861,9 +851,7 @@ impl ImuBatch {
 
     /// Checks ids, layout, shape, finiteness and timestamp order.
     pub fn validate(&self) -> Result<(), SchemaError> {
-        keys::validate_fleet(&self.fleet)?;
-        keys::validate_id("device", &self.device)?;
-        keys::validate_id("session", &self.session)?;
+        keys::validate_origin(&self.fleet, &self.device, &self.session)?;
         let l = layout(&self.layout)?;
         in_range("sample_rate_hz", self.sample_rate_hz as f64, 1.0, 10_000.0)?;
         let n = self.t_s.len();
