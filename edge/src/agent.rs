@@ -1388,10 +1388,6 @@ impl Agent {
         source: Box<dyn SampleSource>,
         actuator: Option<Box<dyn Actuator>>,
     ) -> Result<Agent, AgentError> {
-        exo_schemas::keys::validate_fleet(&cfg.fleet)
-            .map_err(|e| AgentError::Config(e.to_string()))?;
-        exo_schemas::keys::validate_id("device", &cfg.device)
-            .map_err(|e| AgentError::Config(e.to_string()))?;
         let session = cfg.session.clone().unwrap_or_else(|| {
             let ms = std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
@@ -1399,7 +1395,7 @@ impl Agent {
                 .unwrap_or(0);
             format!("s{ms}")
         });
-        exo_schemas::keys::validate_id("session", &session)
+        exo_schemas::keys::validate_origin(&cfg.fleet, &cfg.device, &session)
             .map_err(|e| AgentError::Config(e.to_string()))?;
         cfg.session = Some(session.clone());
         let layout = source.layout();
