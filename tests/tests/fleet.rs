@@ -130,10 +130,11 @@ fn agents_stream_into_the_cloud_exactly_once_across_a_cloud_restart() {
         let st = r.status.unwrap();
         assert_eq!(st.counters["spool_dropped_batches"], 0);
         // What is left is the tail whose acks were in flight when the run ended: at 5× speed
-        // the agent publishes 50 batches/s, and on a loaded machine 11 were seen (up to half a
-        // second's worth allowed). That the first sessions were re-sent whole is checked on
-        // the store below.
-        assert!(st.spool_depth <= 25, "{d}: spool depth {}", st.spool_depth);
+        // the agent publishes 50 batches/s; 11 were seen on a loaded machine and 42 with two
+        // training runs beside the test (up to a second's worth allowed, against the 100 or so
+        // batches of the outage). That the first sessions were re-sent whole is checked on the
+        // store below.
+        assert!(st.spool_depth <= 50, "{d}: spool depth {}", st.spool_depth);
     }
     svc.stop().unwrap();
     let got = stored(&store);
