@@ -781,7 +781,11 @@ impl Updater {
             .map_err(UpdateError::Load)
             .map_err(fail)?;
         // Wait (bounded) for enough clean buffered samples.
-        let need = self.contract.window + self.canary.min_windows * self.canary.stride.max(1);
+        let longest = self
+            .reference
+            .as_ref()
+            .map_or(cand.window(), |r| r.window().max(cand.window()));
+        let need = longest + self.canary.min_windows * self.canary.stride.max(1);
         let waited = Instant::now();
         let hist = loop {
             let h = self
@@ -1428,6 +1432,7 @@ impl Agent {
             rate_hz,
             channels: layout.n_channels(),
             window,
+            max_window: cfg.core.max_window.max(window),
         };
         if let Some(m) = &model {
             check_contract(m.manifest(), &contract).map_err(|e| AgentError::Model {
@@ -1460,7 +1465,7 @@ impl Agent {
         let (outcome_tx, outcome_rx) = mpsc::channel::<Outcome>();
         let history = Arc::new(Mutex::new(History::new(
             layout.n_channels(),
-            (cfg.canary.seconds * rate_hz).ceil() as usize + window,
+            (cfg.canary.seconds * rate_hz).ceil() as usize + contract.max_window,
         )));
         let deadline =
             Duration::from_secs_f64(cfg.deadline_ms.unwrap_or(1000.0 / rate_hz) / 1000.0);

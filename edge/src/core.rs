@@ -25,6 +25,11 @@ pub struct CoreConfig {
     pub other_leg_offset: f64,
     /// Minimum terrain probability to switch templates.
     pub terrain_min_p: f32,
+    /// Longest look-back, in samples, of a model that may replace the running one between two
+    /// ticks (an update to another window length): the window keeps this many samples (at
+    /// least the running model's), so a longer model reads its full window at once. 400 = 4 s
+    /// at 100 Hz, 16 kB for 10 channels.
+    pub max_window: usize,
 }
 
 impl Default for CoreConfig {
@@ -35,6 +40,7 @@ impl Default for CoreConfig {
             fallback_event_phase: 0.5,
             other_leg_offset: 0.5,
             terrain_min_p: 0.5,
+            max_window: 400,
         }
     }
 }
@@ -213,7 +219,7 @@ impl LoopCore {
         let window = model.as_ref().map(|m| m.window()).unwrap_or(window);
         LoopCore {
             checker: SampleChecker::new(layout, rate_hz, cfg.checks),
-            window: RingWindow::new(layout.n_channels(), window),
+            window: RingWindow::with_capacity(layout.n_channels(), window, cfg.max_window),
             tbe: TimeBased::new(cfg.fallback_event_phase),
             rule: GaitEventRule::new(cfg.refractory_s),
             joints: Joints::of(layout),
@@ -257,13 +263,15 @@ impl LoopCore {
     }
 
     /// Replaces the model between two ticks without allocating; returns the previous one (for
-    /// rollback, and to be dropped off the loop thread). A model of another input shape is
-    /// handed back as `Err`.
+    /// rollback, and to be dropped off the loop thread). A model of another window length up
+    /// to the window's capacity ([`CoreConfig::max_window`]) reads the samples kept, so it
+    /// runs on the next tick when that many were pushed; a model of other channels or a
+    /// longer window is handed back as `Err`.
     pub fn swap_model(
         &mut self,
         m: Box<PhaseModel>,
     ) -> Result<Option<Box<PhaseModel>>, Box<PhaseModel>> {
-        if m.window() != self.window.len() || m.channels() != self.window.channels() {
+        if m.channels() != self.window.channels() || !self.window.set_len(m.window()) {
             return Err(m);
         }
         Ok(self.model.replace(m))

@@ -75,8 +75,11 @@ pub struct Contract {
     pub rate_hz: f64,
     /// Channels C.
     pub channels: usize,
-    /// Window length L.
+    /// Window length L of the running model.
     pub window: usize,
+    /// The longest window a replacement may have (the loop's window capacity,
+    /// `core.max_window`); any length from 16 up to it is accepted.
+    pub max_window: usize,
 }
 
 /// Checks a manifest against the contract of the running loop.
@@ -94,11 +97,15 @@ pub fn check_contract(m: &ModelManifest, c: &Contract) -> Result<(), UpdateError
             m.sample_rate_hz, c.rate_hz
         ));
     }
-    if m.window != c.window {
-        return bad(format!("window {}, the loop keeps {}", m.window, c.window));
+    let max = c.max_window.max(c.window);
+    if m.window < 16 || m.window > max {
+        return bad(format!(
+            "window {}, the loop keeps 16 to {max} samples (core.max_window)",
+            m.window
+        ));
     }
     match m.inputs.as_slice() {
-        [i] if i.shape == [1, c.channels, c.window] && i.dtype == "float32" => {}
+        [i] if i.shape == [1, c.channels, m.window] && i.dtype == "float32" => {}
         other => {
             return bad(format!(
                 "inputs {:?}, expected one float32 [1, {}, {}]",
@@ -107,7 +114,7 @@ pub fn check_contract(m: &ModelManifest, c: &Contract) -> Result<(), UpdateError
                     .map(|i| (&i.name, &i.shape))
                     .collect::<Vec<_>>(),
                 c.channels,
-                c.window
+                m.window
             ))
         }
     }
@@ -279,14 +286,18 @@ pub fn canary(
     rate_hz: f64,
 ) -> Result<CanaryReport, UpdateError> {
     let l = candidate.window();
-    let mut win = RingWindow::new(candidate.channels(), l);
+    // The running model may have another look-back: one ring keeps enough samples for both,
+    // each reads its own length.
+    let lr = running.as_deref().map(|r| r.window()).unwrap_or(l);
+    let need = l.max(lr);
+    let mut win = RingWindow::with_capacity(candidate.channels(), l, need);
     let (mut windows, mut invalid, mut compared, mut se) = (0usize, 0usize, 0usize, 0.0f64);
     let (mut clean_run, mut stream_mismatch, mut faults) = (0usize, 0usize, [0usize; 3]);
     for i in 0..history.len() {
         let (x, clean) = history.get(i);
         win.push(x);
         clean_run = if clean { clean_run + 1 } else { 0 };
-        if clean_run < l || (i + 1) % cfg.stride.max(1) != 0 {
+        if clean_run < need || (i + 1) % cfg.stride.max(1) != 0 {
             continue;
         }
         windows += 1;
@@ -318,7 +329,10 @@ pub fn canary(
             }
         }
         if let Some(r) = running.as_deref_mut() {
-            let o = r.infer(&win).map_err(UpdateError::Load)?;
+            win.set_len(lr);
+            let o = r.infer(&win).map_err(UpdateError::Load);
+            win.set_len(l);
+            let o = o?;
             let r_rate = o.rate_pct_per_sample / 100.0 * rate_hz;
             if let Ok(false) = check_output(checks, o.g, o.pair_norm, r_rate) {
                 se += circ_pct(c.phase, o.phase).powi(2);
@@ -498,6 +512,49 @@ mod tests {
         assert!(rep.windows > 50, "{rep:?}");
         assert_eq!(rep.stream_mismatch, 0, "{rep:?}");
         assert!(cand.streaming());
+    }
+
+    /// A candidate of another look-back than the running model: each reads its own window
+    /// of the same samples, and the windows start once both are full.
+    #[test]
+    fn the_canary_compares_models_of_different_look_backs() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let read = |d: &str| {
+            let dir = root.join(d);
+            let man =
+                ModelManifest::decode(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+            let onnx = std::fs::read(dir.join("model.onnx")).unwrap();
+            PhaseModel::load(&man, &onnx).unwrap()
+        };
+        let mut tiny = read("tests/fixtures/tiny-hipexo10");
+        let mut base = read("models/base-hipexo10");
+        assert_eq!((tiny.window(), base.window()), (50, 100));
+        let c = base.channels();
+        let mut h = History::new(c, 400);
+        for n in 0..400 {
+            let t = n as f64 * 0.01;
+            let x: Vec<f32> = (0..c)
+                .map(|j| {
+                    let m = &base.manifest().normalisation;
+                    let w = (std::f64::consts::TAU * (1.0 * t + 0.1 * j as f64)).sin();
+                    (m.mean[j] + m.std[j] * w) as f32
+                })
+                .collect();
+            h.push(&x, true);
+        }
+        let cfg = CanaryConfig {
+            stride: 10,
+            min_windows: 1,
+            max_invalid_fraction: 1.0,
+            max_disagreement_pct: 100.0,
+            ..Default::default()
+        };
+        let checks = CheckConfig::default();
+        // Windows end at samples 100, 110, ..., 400 (both models full from sample 100 on).
+        let rep = canary(&mut base, Some(&mut tiny), &h, &cfg, &checks, 100.0).unwrap();
+        assert_eq!(rep.windows, 31, "{rep:?}");
+        let rep = canary(&mut tiny, Some(&mut base), &h, &cfg, &checks, 100.0).unwrap();
+        assert_eq!(rep.windows, 31, "{rep:?}");
     }
 
     #[test]

@@ -299,23 +299,39 @@ fn bad_model_updates_are_rejected_while_estimates_continue() {
         m.normalisation.mean = vec![0.0; 21];
         m.normalisation.std = vec![1.0; 21];
     });
+    // A look-back longer than the loop's window keeps (core.max_window, 400 by default).
+    let too_long = signed_model(&tiny, 3, &sk, |m| {
+        m.window = 500;
+        m.inputs[0].shape = vec![1, 10, 500];
+    });
     let nan = signed_model(&fixture("tiny-hipexo10-nan"), 4, &sk, |_| {});
-    let cases: [(&str, Vec<u8>, &str); 4] = [
+    let cases: [(&str, Vec<u8>, &str); 5] = [
         ("forged", forged, "update_rejected_signature"),
         ("truncated", truncated, "update_rejected_malformed"),
         ("wrong layout", wrong_layout, "update_rejected_contract"),
+        (
+            "window over core.max_window",
+            too_long,
+            "update_rejected_contract",
+        ),
         ("NaN-producing", nan, "update_rejected_canary"),
     ];
+    let mut seen: Vec<&str> = Vec::new();
     for (what, bytes, ctr) in cases {
+        seen.push(ctr);
+        let n = seen.iter().filter(|c| **c == ctr).count() as u64;
         let before = w.phase_times.lock().unwrap().len();
         model_pub.put(bytes).wait().unwrap();
-        let s = wait_status(&w, what, 60.0, |s| counter(s, ctr) >= 1);
+        let s = wait_status(&w, what, 60.0, |s| counter(s, ctr) >= n);
         assert_eq!(
             s.model_version, 1,
             "{what}: the running model keeps running"
         );
         let lu = s.last_update.clone().expect("outcome reported");
         assert!(!lu.accepted, "{what}: {lu:?}");
+        if what.starts_with("window") {
+            assert!(lu.reason.contains("window 500"), "{lu:?}");
+        }
         let after = w.phase_times.lock().unwrap().len();
         assert!(after > before, "{what}: estimates kept flowing");
     }

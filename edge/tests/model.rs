@@ -383,3 +383,73 @@ fn ticks_after_warm_up_make_no_system_allocation() {
         assert_eq!(rtalloc::stats().cached_bytes, 0);
     }
 }
+
+/// An update to a model of another look-back (the fixture's 50 samples to the edge default's
+/// 100, and back, as a rollback would) swapped in between two ticks: the loop's window keeps
+/// `core.max_window` samples, so the new model reads its full window on the very next tick —
+/// no warm-up, no fallback tick — with the outputs of a loop that ran it from the start; a
+/// model longer than the window's capacity is handed back.
+#[test]
+fn a_model_of_another_look_back_runs_from_the_next_tick() {
+    let (tman, tonnx) = load();
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/base-hipexo10");
+    let man = ModelManifest::decode(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+    let onnx = std::fs::read(dir.join("model.onnx")).unwrap();
+    let layout = exo_schemas::layout(&man.layout).unwrap();
+    let tiny = PhaseModel::load(&tman, &tonnx).unwrap();
+    let base = Box::new(PhaseModel::load(&man, &onnx).unwrap());
+    assert_eq!((tiny.window(), base.window()), (50, 100));
+    let core = |m: PhaseModel, cfg: CoreConfig| {
+        LoopCore::new(layout, 100.0, 0, cfg, Some(m), TemplateSet::default())
+    };
+    let mut swapped = core(tiny, CoreConfig::default());
+    let mut reference = core(
+        PhaseModel::load(&man, &onnx).unwrap(),
+        CoreConfig::default(),
+    );
+    let mut x = vec![0f32; layout.n_channels()];
+    let mut tick = |c: &mut LoopCore, n: usize| {
+        for (j, v) in x.iter_mut().enumerate() {
+            *v = signal(&man, n, j, 0.0);
+        }
+        c.tick(n as f64 * 0.01, &x)
+    };
+    for n in 0..150 {
+        tick(&mut swapped, n);
+        tick(&mut reference, n);
+    }
+    assert_eq!(swapped.window().len(), 50);
+    let tiny = swapped.swap_model(base).unwrap().unwrap();
+    assert_eq!(swapped.window().len(), 100);
+    let (c0, r0) = (swapped.counters(), reference.counters());
+    for n in 150..250 {
+        let (a, b) = (tick(&mut swapped, n), tick(&mut reference, n));
+        assert_eq!(a.flags, b.flags, "tick {n}");
+        let d = (0..3).map(|k| (a.g[k] - b.g[k]).abs()).fold(0.0, f32::max);
+        assert!(d < 1e-4, "tick {n}: G {:?} vs {:?}", a.g, b.g);
+    }
+    let (c1, r1) = (swapped.counters(), reference.counters());
+    // Every tick after the swap is the model's where the reference's is (a few outputs of
+    // this synthetic signal fail the output checks in both), none is warm-up.
+    let ran = c1.model_ticks - c0.model_ticks;
+    assert_eq!(ran, r1.model_ticks - r0.model_ticks, "{c1:?} {r1:?}");
+    assert!(ran > 80, "{c1:?}");
+    assert_eq!(c1.model_errors, 0, "{c1:?}");
+    // Back to the 50-sample model: it reads the last 50 of the samples kept.
+    let base = swapped.swap_model(tiny).unwrap().unwrap();
+    assert_eq!(swapped.window().len(), 50);
+    tick(&mut swapped, 250);
+    assert_eq!(swapped.counters().model_errors, 0);
+    // A window longer than the capacity is refused; the running model stays.
+    let mut short = core(
+        PhaseModel::load(&tman, &tonnx).unwrap(),
+        CoreConfig {
+            max_window: 60,
+            ..Default::default()
+        },
+    );
+    assert_eq!(short.window().capacity(), 60);
+    let back = short.swap_model(base).unwrap_err();
+    assert_eq!(back.window(), 100);
+    assert_eq!(short.window().len(), 50);
+}
