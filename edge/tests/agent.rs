@@ -355,6 +355,72 @@ fn bad_model_updates_are_rejected_while_estimates_continue() {
     assert!(rt.alloc_ticks <= 10, "{rt:?}");
 }
 
+/// An update to a model of another look-back (the 50-sample fixture running, the edge
+/// default's 100-sample model arriving) is accepted, and its estimates start on the tick after
+/// the swap with a full window: the loop's window already kept the samples, so none of the new
+/// model's estimates is a warm-up one.
+#[test]
+fn an_update_to_another_look_back_runs_from_its_first_tick() {
+    let spool = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let z = peer(port);
+    let w = watch(&z);
+    let flags = Arc::new(Mutex::new(Vec::<(u64, u32)>::new()));
+    let f2 = flags.clone();
+    let _sub = z
+        .declare_subscriber(device_key(FLEET, DEVICE, Stream::Phase).unwrap())
+        .callback(move |s| {
+            let e = PhaseEstimate::decode(&s.payload().to_bytes()).expect("valid estimate");
+            f2.lock().unwrap().push((e.model_version, e.flags.0));
+        })
+        .wait()
+        .unwrap();
+    let (mut cfg, _start_dir) = with_startup_model(base_config(spool.path(), Some(port)));
+    // The fixture and a trained model disagree on the phase; what is tested here is the window.
+    cfg.canary.max_disagreement_pct = 100.0;
+    let agent = Agent::start(cfg).unwrap();
+    let model_pub = z
+        .declare_publisher(device_key(FLEET, DEVICE, Stream::Model).unwrap())
+        .wait()
+        .unwrap();
+    wait_status(&w, "first status", 30.0, |s| s.model_version == 1);
+    let base = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/base-hipexo10");
+    model_pub
+        .put(signed_model(&base, 2, &key(), |m| {
+            assert_eq!(m.window, 100)
+        }))
+        .wait()
+        .unwrap();
+    let s = wait_status(&w, "accepted update", 90.0, |s| s.model_version == 2);
+    assert!(s.last_update.as_ref().unwrap().accepted, "{s:?}");
+    let t0 = Instant::now();
+    let v2 = loop {
+        let v2: Vec<u32> = flags
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(v, _)| *v == 2)
+            .map(|(_, f)| *f)
+            .collect();
+        if v2.len() >= 200 || t0.elapsed().as_secs_f64() > 30.0 {
+            break v2;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(v2.len() >= 200, "{} estimates of the new model", v2.len());
+    assert!(
+        v2.iter().all(|f| f & exo_schemas::PhaseFlags::WARMUP == 0),
+        "warm-up after the swap"
+    );
+    let from_model = v2
+        .iter()
+        .filter(|f| *f & exo_schemas::PhaseFlags::FALLBACK == 0)
+        .count();
+    assert!(from_model > v2.len() / 2, "{from_model} of {}", v2.len());
+    let rep = agent.stop().unwrap();
+    assert_eq!(rep.rt.counters.model_errors, 0, "{:?}", rep.rt);
+}
+
 #[test]
 fn a_model_that_trips_the_output_checks_after_the_swap_is_rolled_back() {
     let spool = tempfile::tempdir().unwrap();
