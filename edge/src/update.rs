@@ -75,7 +75,8 @@ pub struct Contract {
     pub rate_hz: f64,
     /// Channels C.
     pub channels: usize,
-    /// Window length L of the running model.
+    /// Window length L of the model the loop started with (the window's length before any
+    /// update).
     pub window: usize,
     /// The longest window a replacement may have (the loop's window capacity,
     /// `core.max_window`); any length from 16 up to it is accepted.
