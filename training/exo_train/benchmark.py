@@ -44,6 +44,12 @@ METHODS: dict[str, tuple[str, dict]] = {
     # (`RunConfig.average_last`); the recipe's own pre-training.
     "tctst-pre-vpos-avg": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True,
                                        "channel_pos": "vector", "average_last": True}),
+    # TCN and the shipped recipe with terrain-balanced training windows (`RunConfig.balance`):
+    # each terrain's share of an epoch ∝ share^(1 − β), against the stair-descent error.
+    "tcn-bal": ("learned", {"arch": "tcn", "balance": 0.5}),
+    "tcn-bal1": ("learned", {"arch": "tcn", "balance": 1.0}),
+    "tctst-pre-vpos-bal": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True,
+                                       "channel_pos": "vector", "balance": 0.5}),
     "tctst-rnn": ("learned", {"arch": "tctst", "embedding": "rnn"}),
     "tctst-mlp": ("learned", {"arch": "tctst", "embedding": "mlp"}),
     "tctst-patch": ("learned", {"arch": "tctst", "embedding": "patch"}),
@@ -64,6 +70,9 @@ LABELS = {
     "tctst-pre-vpos-ema": "TCTST + pre-training, a vector per channel token, weight average",
     "tcn-ema": "TCN, weight average",
     "tctst-pre-vpos-avg": "TCTST + pre-training, a vector per channel token, best + last epoch averaged",
+    "tcn-bal": "TCN, terrain-balanced windows (β 0.5)",
+    "tcn-bal1": "TCN, terrain-balanced windows (β 1)",
+    "tctst-pre-vpos-bal": "TCTST + pre-training, a vector per channel token, terrain-balanced windows (β 0.5)",
     "tctst-rnn": "TCTST, RNN embedding", "tctst-mlp": "TCTST, MLP embedding",
     "tctst-patch": "TCTST, Patch embedding", "bilstm": "biLSTM", "tcn": "TCN", "patchtst": "PatchTST",
     "tbe": "time-based (real-time detector)", "tbe-oracle": "time-based (oracle heel strikes)",

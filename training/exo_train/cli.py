@@ -50,7 +50,7 @@ def _run_config(a, mode: str):
         progress=not a.quiet,
         **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,
             "terrain_detach": a.terrain_detach, "augment": a.augment, "time_warp": a.time_warp,
-            "ema": a.ema, "average_last": a.average_last, "pretrain": a.pretrain} if mode == "fit" else
+            "balance": a.balance, "ema": a.ema, "average_last": a.average_last, "pretrain": a.pretrain} if mode == "fit" else
            {"mask_ratio": a.mask_ratio, "decoder": not a.no_decoder, "recon_target": a.target,
             "masking": a.masking}),
     )
@@ -117,6 +117,9 @@ def main(argv=None) -> int:
     f.add_argument("--time-warp", type=float, default=0.0, metavar="A",
                    help="random per-window time scaling by U(1-A, 1+A), the target phase rate scaled with it "
                         "(cadence differences); default 0 (off)")
+    f.add_argument("--balance", type=float, default=0.0, metavar="BETA",
+                   help="terrain-balanced training windows: each drawn with probability ∝ (its terrain's "
+                        "share)^-BETA; 1 gives every terrain the same share of an epoch; default 0 (uniform)")
     f.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
                    help="validate, keep and export an exponential moving average of the weights, DECAY per "
                         "step (e.g. 0.995); default 0 (off: the last step's weights)")

@@ -111,6 +111,12 @@ class RunConfig:
     # epochs of plateau later; the selected epoch's own weights stay in `ckpt/selected.pt`. The
     # same model size and inference cost (`average_best_and_last`).
     average_last: bool = False
+    # Supervised training only: terrain-balanced drawing of the training windows. Each window is
+    # drawn with probability ∝ (share of its terrain among the training windows)^−β, the
+    # terrain being the one at the window's end; 0 draws uniformly (the paper's), 1 gives every
+    # terrain the same share of an epoch. Stair descent is 5 % of the real walking and the
+    # terrain with the largest error (`terrain_weights`).
+    balance: float = 0.0
 
     def budget_(self) -> Budget:
         if self.budget not in BUDGETS:
@@ -257,10 +263,34 @@ def batches(w: D.Windows, ends: np.ndarray, batch: int, with_g_window: bool = Fa
         yield x, g_end, t_all[e], gw
 
 
-def draw(ends: np.ndarray, k: int | None, rng: np.random.Generator) -> np.ndarray:
-    if k is None or len(ends) <= k:
+def terrain_weights(terrain: np.ndarray, beta: float) -> np.ndarray | None:
+    """Drawing probabilities ∝ share(terrain)^−β for windows whose end has terrain `terrain`
+    (one entry per window); None for β = 0 (uniform). Every terrain present keeps a non-zero
+    probability, so β = 1 gives each the same expected share of an epoch."""
+    if not beta:
+        return None
+    if not 0.0 < beta <= 1.0:
+        raise ValueError(f"terrain balance β must be in (0, 1], got {beta}")
+    t = terrain.astype(np.int64)
+    counts = np.bincount(t, minlength=int(t.max()) + 1 if len(t) else 1).astype(np.float64)
+    share = counts / max(counts.sum(), 1.0)
+    w = np.zeros_like(share)
+    present = counts > 0
+    w[present] = share[present] ** -beta
+    p = w[t]
+    return p / p.sum()
+
+
+def draw(ends: np.ndarray, k: int | None, rng: np.random.Generator, p: np.ndarray | None = None) -> np.ndarray:
+    """An epoch's window ends: all of them shuffled, or `k` drawn without replacement (with
+    probabilities `p` if given, e.g. `terrain_weights`)."""
+    if p is None and (k is None or len(ends) <= k):
         return rng.permutation(ends)
-    return rng.choice(ends, size=k, replace=False)
+    if p is not None:
+        k = len(ends) if k is None else k
+        # Without replacement, at most as many as have a non-zero probability.
+        k = min(k, int(np.count_nonzero(p)))
+    return rng.choice(ends, size=k, replace=False, p=p)
 
 
 def evaluate_model(model: nn.Module, w: D.Windows, stride_ends: np.ndarray | None = None,
@@ -440,6 +470,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
     wt = D.windows(train_ds, cfg.window, stride)
     wv = D.windows(val_ds, cfg.window, 1)
     val_ends = subsample_eval(wv, b.eval_stride, b.max_eval_windows, cfg.seed)
+    draw_p = None if pre else terrain_weights(wt.terrain[wt.ends], cfg.balance)
     if len(wt.ends) == 0 or len(val_ends) == 0:
         raise D.DataError(f"no windows of {cfg.window} samples (sessions too short or unlabelled)")
 
@@ -509,7 +540,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         for gr in opt.param_groups:
             gr["lr"] = lr
         rng = np.random.default_rng(cfg.seed * 1000 + epoch)
-        ends = draw(wt.ends, b.max_train_windows, rng)
+        ends = draw(wt.ends, b.max_train_windows, rng, draw_p)
         model.train()
         tot, cnt = 0.0, 0
         bar = tqdm(total=len(ends), desc=f"{cfg.mode} epoch {epoch + 1}/{n_epochs}", unit="win",

@@ -180,6 +180,11 @@ def test_augmentation_changes_training_but_not_the_data(sim_hipexo, tmp_path):
     b = run(RunConfig(out=str(tmp_path / "b"), augment=0.1, **common))
     assert a["val"]["phase_rmse_pct"] != b["val"]["phase_rmse_pct"]
     assert a["train_windows"] == b["train_windows"]
+    # Terrain-balanced drawing trains on other windows of the same data.
+    t = run(RunConfig(out=str(tmp_path / "t"), balance=1.0, **common))
+    assert t["val"]["phase_rmse_pct"] != a["val"]["phase_rmse_pct"]
+    assert t["train_windows"] == a["train_windows"]
+    assert json.loads((tmp_path / "t" / "config.json").read_text())["run"]["balance"] == 1.0
     # Mirror images double the training windows, never the validation data.
     m = run(RunConfig(out=str(tmp_path / "m"), mirror=True, **common))
     assert m["train_windows"] == 2 * a["train_windows"]
@@ -223,6 +228,36 @@ def test_time_warp_resamples_windows_inside_their_session_and_scales_the_rate():
     assert torch.allclose(ramp[:, -1], end_t)  # the window still ends at its sample
     assert torch.allclose(g[:, 2].double(), 0.9 * s, atol=1e-5)  # rate in window samples
     assert torch.equal(g[:, :2], torch.from_numpy(w.g[:2, w.ends].T.copy()))  # phase unchanged
+
+
+def test_terrain_balance_evens_out_an_epochs_terrains():
+    from exo_train.train import draw, terrain_weights
+
+    # 90 % level walking (0), 8 % stair descent (2), 2 % of terrain 4; terrain 1 absent.
+    terr = np.array([0] * 900 + [2] * 80 + [4] * 20, dtype=np.int8)
+    ends = np.arange(len(terr))
+    assert terrain_weights(terr, 0.0) is None
+    with pytest.raises(ValueError, match="balance"):
+        terrain_weights(terr, 1.5)
+    for beta, want in ((1.0, [1 / 3, 1 / 3, 1 / 3]), (0.5, None)):
+        p = terrain_weights(terr, beta)
+        assert p.shape == (1000,) and np.isclose(p.sum(), 1.0) and (p > 0).all()
+        share = [p[terr == t].sum() for t in (0, 2, 4)]
+        if want is not None:
+            assert np.allclose(share, want)
+        else:  # share^(1-β) normalised: 0.9^0.5 : 0.08^0.5 : 0.02^0.5
+            r = np.sqrt([0.9, 0.08, 0.02])
+            assert np.allclose(share, r / r.sum())
+    got = draw(ends, 300, np.random.default_rng(0), terrain_weights(terr, 1.0))
+    assert len(np.unique(got)) == 300  # without replacement
+    frac_sd = np.mean(terr[got] == 2)
+    # Against 0.08 drawn uniformly. Without replacement terrain 4 runs out (all 20 drawn, 0.24
+    # expected otherwise), so the draw is ~0.25 stair descent (0.24-0.25 for seeds 0-4).
+    assert 0.2 < frac_sd < 0.3
+    # Uniform drawing is unchanged by the option (old runs resume on the same windows).
+    a = draw(ends, 300, np.random.default_rng(3))
+    b = draw(ends, 300, np.random.default_rng(3), None)
+    assert np.array_equal(a, b)
 
 
 def test_finetune_on_one_held_out_subject_of_a_folder(fitted, sim_hipexo, tmp_path, capsys):
