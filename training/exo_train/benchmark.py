@@ -46,6 +46,7 @@ METHODS: dict[str, tuple[str, dict]] = {
                                        "channel_pos": "vector", "average_last": True}),
     # TCN and the shipped recipe with terrain-balanced training windows (`RunConfig.balance`):
     # each terrain's share of an epoch ∝ share^(1 − β), against the stair-descent error.
+    "tcn-bal25": ("learned", {"arch": "tcn", "balance": 0.25}),
     "tcn-bal": ("learned", {"arch": "tcn", "balance": 0.5}),
     "tcn-bal1": ("learned", {"arch": "tcn", "balance": 1.0}),
     "tctst-pre-vpos-bal": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True,
@@ -70,6 +71,7 @@ LABELS = {
     "tctst-pre-vpos-ema": "TCTST + pre-training, a vector per channel token, weight average",
     "tcn-ema": "TCN, weight average",
     "tctst-pre-vpos-avg": "TCTST + pre-training, a vector per channel token, best + last epoch averaged",
+    "tcn-bal25": "TCN, terrain-balanced windows (β 0.25)",
     "tcn-bal": "TCN, terrain-balanced windows (β 0.5)",
     "tcn-bal1": "TCN, terrain-balanced windows (β 1)",
     "tctst-pre-vpos-bal": "TCTST + pre-training, a vector per channel token, terrain-balanced windows (β 0.5)",
