@@ -174,7 +174,7 @@ def main(argv=None) -> int:
                                                  "an average of the weights (--ema) tctst-pre-vpos-ema tcn-ema, "
                                                  "or of the best and last epochs (--average-last) "
                                                  "tctst-pre-vpos-avg, with terrain-balanced windows "
-                                                 "(--balance) tcn-bal25 tcn-bal tcn-bal1 tctst-pre-vpos-bal")
+                                                 "(--balance) tcn-bal25 tcn-bal tcn-bal1 tctst-pre-vpos-bal25 tctst-pre-vpos-bal")
     bm.add_argument("--windows", nargs="+", type=int, default=[100], help="look-back windows in samples")
     bm.add_argument("--folds", type=int, help="number of folds, 2 to the number of subjects (default: 5 for 10 subjects, 4 for 8; "
                          "one validation subject per fold, so 8 folds of 8 subjects train on 6)")
