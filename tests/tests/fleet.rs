@@ -286,9 +286,12 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
     loop {
         let s = agent.status();
         if s.as_ref().is_some_and(|s| s.model_version == 2) {
+            // The model's outcome, or, when the poll comes late, the template update the same
+            // worker pushes right after it.
             let u = s.unwrap().last_update.unwrap();
-            assert!(u.accepted && u.version == 2, "{u:?}");
-            eprintln!("v2 taken: {}", u.reason);
+            let model_v2 = u.what == "model" && u.version == 2;
+            assert!(u.accepted && (model_v2 || u.what == "template"), "{u:?}");
+            eprintln!("v2 taken: {} ({})", u.reason, u.what);
             break;
         }
         assert!(
