@@ -24,6 +24,9 @@ from .models import TERRAINS
 
 PROPOSED = "tctst-pre"
 
+# The shipped model's architecture and pre-training (`tctst-pre-vpos`), which its variants extend.
+_RECIPE = {"arch": "tctst", "embedding": "tcn", "pretrain": True, "channel_pos": "vector"}
+
 # name → (kind, RunConfig overrides)
 METHODS: dict[str, tuple[str, dict]] = {
     "tctst-pre": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True}),
@@ -33,26 +36,22 @@ METHODS: dict[str, tuple[str, dict]] = {
     "tctst-mid": ("learned", {"arch": "tctst", "embedding": "tcn", "preset": "mid"}),
     # The same two with an E-vector per channel token as the positional encoding instead of the
     # paper's one value per token broadcast over E (`ModelConfig.channel_pos`).
-    "tctst-pre-vpos": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True, "channel_pos": "vector"}),
+    "tctst-pre-vpos": ("learned", _RECIPE),
     "tctst-vpos": ("learned", {"arch": "tctst", "embedding": "tcn", "channel_pos": "vector"}),
     # The shipped recipe, and TCN, keeping an average of the weights (`RunConfig.ema`); the
     # pre-training is the recipe's own (same folder).
-    "tctst-pre-vpos-ema": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True,
-                                       "channel_pos": "vector", "ema": 0.995}),
+    "tctst-pre-vpos-ema": ("learned", {**_RECIPE, "ema": 0.995}),
     "tcn-ema": ("learned", {"arch": "tcn", "ema": 0.995}),
     # The shipped recipe, its model the average of the best and the last epoch's weights
     # (`RunConfig.average_last`); the recipe's own pre-training.
-    "tctst-pre-vpos-avg": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True,
-                                       "channel_pos": "vector", "average_last": True}),
+    "tctst-pre-vpos-avg": ("learned", {**_RECIPE, "average_last": True}),
     # TCN and the shipped recipe with terrain-balanced training windows (`RunConfig.balance`):
     # each terrain's share of an epoch ∝ share^(1 − β), against the stair-descent error.
     "tcn-bal25": ("learned", {"arch": "tcn", "balance": 0.25}),
     "tcn-bal": ("learned", {"arch": "tcn", "balance": 0.5}),
     "tcn-bal1": ("learned", {"arch": "tcn", "balance": 1.0}),
-    "tctst-pre-vpos-bal25": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True,
-                                         "channel_pos": "vector", "balance": 0.25}),
-    "tctst-pre-vpos-bal": ("learned", {"arch": "tctst", "embedding": "tcn", "pretrain": True,
-                                       "channel_pos": "vector", "balance": 0.5}),
+    "tctst-pre-vpos-bal25": ("learned", {**_RECIPE, "balance": 0.25}),
+    "tctst-pre-vpos-bal": ("learned", {**_RECIPE, "balance": 0.5}),
     "tctst-rnn": ("learned", {"arch": "tctst", "embedding": "rnn"}),
     "tctst-mlp": ("learned", {"arch": "tctst", "embedding": "mlp"}),
     "tctst-patch": ("learned", {"arch": "tctst", "embedding": "patch"}),

@@ -272,12 +272,7 @@ def terrain_weights(terrain: np.ndarray, beta: float) -> np.ndarray | None:
     if not 0.0 < beta <= 1.0:
         raise ValueError(f"terrain balance β must be in (0, 1], got {beta}")
     t = terrain.astype(np.int64)
-    counts = np.bincount(t, minlength=int(t.max()) + 1 if len(t) else 1).astype(np.float64)
-    share = counts / max(counts.sum(), 1.0)
-    w = np.zeros_like(share)
-    present = counts > 0
-    w[present] = share[present] ** -beta
-    p = w[t]
+    p = np.bincount(t)[t].astype(np.float64) ** -beta  # share ∝ count; the scale cancels
     return p / p.sum()
 
 
@@ -286,11 +281,7 @@ def draw(ends: np.ndarray, k: int | None, rng: np.random.Generator, p: np.ndarra
     probabilities `p` if given, e.g. `terrain_weights`)."""
     if p is None and (k is None or len(ends) <= k):
         return rng.permutation(ends)
-    if p is not None:
-        k = len(ends) if k is None else k
-        # Without replacement, at most as many as have a non-zero probability.
-        k = min(k, int(np.count_nonzero(p)))
-    return rng.choice(ends, size=k, replace=False, p=p)
+    return rng.choice(ends, size=min(k or len(ends), len(ends)), replace=False, p=p)
 
 
 def evaluate_model(model: nn.Module, w: D.Windows, stride_ends: np.ndarray | None = None,
@@ -470,9 +461,9 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
     wt = D.windows(train_ds, cfg.window, stride)
     wv = D.windows(val_ds, cfg.window, 1)
     val_ends = subsample_eval(wv, b.eval_stride, b.max_eval_windows, cfg.seed)
-    draw_p = None if pre else terrain_weights(wt.terrain[wt.ends], cfg.balance)
     if len(wt.ends) == 0 or len(val_ends) == 0:
         raise D.DataError(f"no windows of {cfg.window} samples (sessions too short or unlabelled)")
+    draw_p = None if pre else terrain_weights(wt.terrain[wt.ends], cfg.balance)
 
     if pre:
         model = Pretrainer(mcfg, decoder=cfg.decoder, target=cfg.recon_target, masking=cfg.masking,
