@@ -74,20 +74,36 @@ def _print(name: str, by: dict[str, float]) -> None:
     print(f"{name:50s}", " ".join(f"{s} {v:.2f}" for s, v in by.items()), f"| mean {np.mean(list(by.values())):.3f}")
 
 
+def _common(zs: list[dict]) -> list[dict]:
+    """The caches of one subject cut to the windows they all have (the same end sample): models of
+    different look-backs start estimating at different samples of each recording."""
+    common = zs[0]["ends"]
+    for z in zs[1:]:
+        common = np.intersect1d(common, z["ends"])
+    out = []
+    for z in zs:
+        i = np.searchsorted(z["ends"], common)
+        out.append({k: v[i] for k, v in z.items()})
+    return out
+
+
 def ensemble(a) -> None:
     caches = [_load(f) for f in a.folders]
     subjects = sorted(set.intersection(*(set(c) for c in caches)))
     if not subjects:
         raise SystemExit("no subject is in every cache")
     names = [Path(f).name for f in a.folders]
-    for k in range(1, len(caches) + 1):
+    # every combination scored on the same windows: those all the caches have
+    cut = {s: _common([c[s] for c in caches]) for s in subjects}
+    need = set(range(a.keep))
+    for k in range(1, min(len(caches), a.max_size) + 1):
         for idx in itertools.combinations(range(len(caches)), k):
+            if not need <= set(idx):
+                continue
             by = {}
             for s in subjects:
-                if any(len(caches[i][s]["ends"]) != len(caches[idx[0]][s]["ends"]) or
-                       (caches[i][s]["ends"] != caches[idx[0]][s]["ends"]).any() for i in idx):
-                    raise SystemExit(f"{s}: the caches hold other windows (another look-back?)")
-                by[s] = rmse(np.mean([caches[i][s]["g"] for i in idx], axis=0), caches[idx[0]][s])
+                zs = [cut[s][i] for i in idx]
+                by[s] = rmse(np.mean([z["g"] for z in zs], axis=0), zs[0])
             _print(" + ".join(names[i] for i in idx), by)
 
 
@@ -172,8 +188,12 @@ def main() -> None:
     c.add_argument("--checkpoint", default="best.pt",
                    help="which of each fold's ckpt/ files (default best.pt; selected.pt is the selected epoch's "
                         "weights of an --average-last run)")
-    e = sub.add_parser("ensemble", help="every combination of the caches, G averaged")
+    e = sub.add_parser("ensemble", help="every combination of the caches, G averaged over the windows they share "
+                                        "(caches of different look-backs are cut to the same end samples)")
     e.add_argument("folders", nargs="+")
+    e.add_argument("--keep", type=int, default=0, metavar="N",
+                   help="only the combinations that contain the first N caches")
+    e.add_argument("--max-size", type=int, default=99, metavar="K", help="combinations of at most K caches")
     f = sub.add_parser("filter", help="the gated phase filter on one cache")
     f.add_argument("folder")
     f.add_argument("--k", type=float, default=0.2)

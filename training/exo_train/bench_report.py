@@ -157,7 +157,7 @@ def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, referenc
     estimator, every learned baseline and an absolute phase-RMSE figure. With the per-subject
     `results`, each method is compared on the test subjects both have (a method still running
     may have fewer)."""
-    from .benchmark import LABELS, METHODS
+    from .benchmark import LABELS, LEARNED, METHODS
 
     names = labels or LABELS
     a = agg.get(proposed, {}).get(ws)
@@ -167,7 +167,7 @@ def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, referenc
     out = ["", "### The bar", "", "| against | its phase RMSE % | proposed, same subjects | subjects | met |",
            "|---|---|---|---|---|"]
     others = [m for m in agg if m != proposed and ws in agg[m]
-              and (m == reference or METHODS.get(m, ("",))[0] == "learned")]
+              and (m == reference or METHODS.get(m, ("",))[0] in LEARNED)]
     w = int(ws)
     for m in others:
         theirs, ours, n = agg[m][ws]["phase_rmse_pct"][0], mine, agg[m][ws]["phase_rmse_pct"][2]
@@ -267,19 +267,19 @@ def _lookback_plot(path: Path, results: dict, methods: list[str], plt, names: di
     """Fig. 7: phase RMSE, its change against the reference look-back on the same subjects, and
     phase-rate MAE, versus look-back, for the methods run at more than one look-back. A hollow
     marker is a mean over fewer test subjects than the fullest point (its n written beside it)."""
-    from .benchmark import LABELS, METHODS
+    from .benchmark import LABELS, LEARNED, METHODS
 
     names = names or LABELS
     multi = [m for m in methods if len(results.get(m, {})) > 1]
     # The learned methods first (coloured, solid), then the non-learned (grey, dashed).
-    multi.sort(key=lambda m: METHODS.get(m, ("learned",))[0] != "learned")
+    multi.sort(key=lambda m: METHODS.get(m, ("learned",))[0] not in LEARNED)
     ref = reference_window(results, multi)
     if not multi or ref is None:
         return False
     n_full = max(len(by_s) for m in multi for by_s in results[m].values())
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
     colours = plt.get_cmap("tab10").colors
-    learned = [m for m in multi if METHODS.get(m, ("learned",))[0] == "learned"]
+    learned = [m for m in multi if METHODS.get(m, ("learned",))[0] in LEARNED]
     span = max(w for m in multi for w in results[m]) - min(w for m in multi for w in results[m])
     step = 0.012 * max(span, 1)
     for i, m in enumerate(multi):

@@ -52,6 +52,14 @@ METHODS: dict[str, tuple[str, dict]] = {
     "tcn-bal1": ("learned", {"arch": "tcn", "balance": 1.0}),
     "tctst-pre-vpos-bal25": ("learned", {**_RECIPE, "balance": 0.25}),
     "tctst-pre-vpos-bal": ("learned", {**_RECIPE, "balance": 0.5}),
+    # TCN again with other initialisations (the run's seed + 1, + 2; same folds): ensemble members.
+    "tcn-s1": ("learned", {"arch": "tcn", "seed_offset": 1}),
+    "tcn-s2": ("learned", {"arch": "tcn", "seed_offset": 2}),
+    # Ensembles (`models.Ensemble`, `exo-train ensemble`): the members' fold models, G averaged,
+    # scored on the same windows; a member's look-back is the ensemble's (None) or its own. Each
+    # member's fold run is made first when it is missing (and shared with that method's results).
+    "ens-recipe-tcn2": ("ensemble", {"members": [("tctst-pre-vpos-avg", None), ("tcn-s1", 100), ("tcn-s2", 100)]}),
+    "ens-bal25-tcn2": ("ensemble", {"members": [("tctst-pre-vpos-bal25", None), ("tcn-s1", 100), ("tcn-s2", 100)]}),
     "tctst-rnn": ("learned", {"arch": "tctst", "embedding": "rnn"}),
     "tctst-mlp": ("learned", {"arch": "tctst", "embedding": "mlp"}),
     "tctst-patch": ("learned", {"arch": "tctst", "embedding": "patch"}),
@@ -62,6 +70,8 @@ METHODS: dict[str, tuple[str, dict]] = {
     "tbe-oracle": ("tbe-oracle", {}),
     "ao": ("ao", {}),
 }
+LEARNED = ("learned", "ensemble")
+"""The kinds of method that learn from the training subjects (an ensemble's members do)."""
 DEFAULT_METHODS = ["tctst-pre", "tctst", "bilstm", "tcn", "patchtst", "tbe", "tbe-oracle", "ao"]
 LABELS = {
     "tctst-pre": "TCTST + pre-training (proposed)", "tctst": "TCTST, no pre-training",
@@ -77,6 +87,11 @@ LABELS = {
     "tcn-bal1": "TCN, terrain-balanced windows (β 1)",
     "tctst-pre-vpos-bal25": "TCTST + pre-training, a vector per channel token, terrain-balanced windows (β 0.25)",
     "tctst-pre-vpos-bal": "TCTST + pre-training, a vector per channel token, terrain-balanced windows (β 0.5)",
+    "tcn-s1": "TCN, initialisation seed + 1", "tcn-s2": "TCN, initialisation seed + 2",
+    "ens-recipe-tcn2": "ensemble: TCTST + pre-training, a vector per channel token, best + last averaged, "
+                       "and two TCNs (look-back 100)",
+    "ens-bal25-tcn2": "ensemble: TCTST + pre-training, a vector per channel token, β 0.25, "
+                      "and two TCNs (look-back 100)",
     "tctst-rnn": "TCTST, RNN embedding", "tctst-mlp": "TCTST, MLP embedding",
     "tctst-patch": "TCTST, Patch embedding", "bilstm": "biLSTM", "tcn": "TCN", "patchtst": "PatchTST",
     "tbe": "time-based (real-time detector)", "tbe-oracle": "time-based (oracle heel strikes)",
@@ -176,8 +191,9 @@ def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple,
                         preset=over.get("preset"), channel_pos=over.get("channel_pos", "scalar")), ds)
     run_dir = root / "runs" / f"{name}-w{window}" / f"fold{k}"
     if not (run_dir / "metrics.json").exists():
-        kw = {k_: v for k_, v in over.items() if k_ != "pretrain"}
-        run(replace(base, out=str(run_dir), pretrain=str(pre_dir) if pre_dir else None, **kw), ds)
+        kw = {k_: v for k_, v in over.items() if k_ not in ("pretrain", "seed_offset")}
+        run(replace(base, out=str(run_dir), pretrain=str(pre_dir) if pre_dir else None,
+                    seed=seed + over.get("seed_offset", 0), **kw), ds)
     # The run scored its test subjects on every sample when its budget evaluates at stride 1;
     # otherwise score them here on every sample, as the non-learned methods are.
     from .train import BUDGETS
@@ -187,6 +203,34 @@ def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple,
         if set(by_subject) == set(test):
             return by_subject
     return {s: evaluate_run(run_dir, data, [s]) for s in test}
+
+
+def _ensemble(over: dict, data: list[str], ds: D.Dataset, fold: tuple, k: int, window: int, budget: str,
+              root: Path, threads: int, seed: int, epochs: int | None = None, log=print) -> dict:
+    """An ensemble method's per-subject results on fold `k`: each member's fold run (made when
+    missing), combined into one `models.Ensemble` and scored on every window of each test
+    subject, as a learned method's run scores them."""
+    from .api import metrics_of
+    from .train import ensemble_checkpoint, evaluate_model, load_checkpoint, model_from_checkpoint
+
+    cks = []
+    for m, mw in over["members"]:
+        mw = mw or window
+        d = root / "runs" / f"{m}-w{mw}" / f"fold{k}"
+        if not (d / "metrics.json").exists():
+            log(f"[benchmark]   member {m} window {mw}: fold run first")
+            _learned(m, METHODS[m][1], data, ds, fold, k, mw, budget, root, threads, seed, epochs)
+        cks.append(load_checkpoint(d / "ckpt" / "best.pt"))
+    model = model_from_checkpoint(ensemble_checkpoint(cks, [f"{m}@{mw or window}" for m, mw in over["members"]]))
+    if model.window != window:
+        raise ValueError(f"the ensemble's longest member reads {model.window} samples; run it at --windows "
+                         f"{model.window}")
+    out = {}
+    for s in fold[2]:
+        w = D.windows(ds.select([s]), window, 1)
+        _, g, _ = evaluate_model(model, w)
+        out[s] = metrics_of(w, g)
+    return out
 
 
 def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list[str] | None = None,
@@ -234,6 +278,8 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
                 log(f"[benchmark] {m} window {w} fold {k + 1}/{len(cv)} (test {', '.join(fold[2])})")
                 if kind == "learned":
                     res = _learned(m, over, data, ds, fold, k, w, budget, out, threads, seed, epochs)
+                elif kind == "ensemble":
+                    res = _ensemble(over, data, ds, fold, k, w, budget, out, threads, seed, epochs, log)
                 else:
                     res = _non_learned(kind, ds, fold[0], fold[2], w)
                 rec = {"method": m, "window": w, "fold": k, "seconds": time.time() - t1, "subjects": res}

@@ -1,4 +1,4 @@
-"""The `exo-train` command line: fit, pretrain, export, evaluate, finetune."""
+"""The `exo-train` command line: fit, pretrain, export, ensemble, evaluate, benchmark, finetune."""
 from __future__ import annotations
 
 import argparse
@@ -149,6 +149,19 @@ def main(argv=None) -> int:
                    help="also copy the run's ckpt/best.pt as checkpoint.pt (the torch weights the cloud "
                         "fine-tunes each wearer's model from)")
 
+    en = sub.add_parser("ensemble", help="several fitted models as one exported model (one ONNX graph, G = the "
+                                         "members' mean), verified like an export")
+    en.add_argument("--members", nargs="+", required=True, metavar="SRC",
+                    help="two or more fit run folders, exported model folders with checkpoint.pt, or checkpoint "
+                         "files; same layout and rate, any architectures and look-backs (the ensemble's window "
+                         "is the longest; each member reads its own last samples), no terrain heads")
+    en.add_argument("--out", required=True, help="output folder (model.onnx, manifest.json, parity.json, "
+                                                 "checkpoint.pt)")
+    en.add_argument("--data", nargs="+", help="dataset folder(s) for the parity windows (default: the first "
+                                              "member run's data, when on disk)")
+    en.add_argument("--id", help="model id (default ensemble-<layout>)")
+    en.add_argument("--version", type=int, default=1)
+
     ev = sub.add_parser("evaluate", help="metrics of a fit run or an exported model on dataset folder(s)")
     which = ev.add_mutually_exclusive_group(required=True)
     which.add_argument("--run", help="a fit run folder (torch)")
@@ -174,7 +187,10 @@ def main(argv=None) -> int:
                                                  "an average of the weights (--ema) tctst-pre-vpos-ema tcn-ema, "
                                                  "or of the best and last epochs (--average-last) "
                                                  "tctst-pre-vpos-avg, with terrain-balanced windows "
-                                                 "(--balance) tcn-bal25 tcn-bal tcn-bal1 tctst-pre-vpos-bal25 tctst-pre-vpos-bal")
+                                                 "(--balance) tcn-bal25 tcn-bal tcn-bal1 tctst-pre-vpos-bal25 tctst-pre-vpos-bal, TCN "
+                                                 "with other initialisations tcn-s1 tcn-s2, and ensembles "
+                                                 "(G averaged over the members' fold models) ens-recipe-tcn2 "
+                                                 "ens-bal25-tcn2")
     bm.add_argument("--windows", nargs="+", type=int, default=[100], help="look-back windows in samples")
     bm.add_argument("--folds", type=int, help="number of folds, 2 to the number of subjects (default: 5 for 10 subjects, 4 for 8; "
                          "one validation subject per fold, so 8 folds of 8 subjects train on 6)")
@@ -235,6 +251,17 @@ def main(argv=None) -> int:
             print(f"wrote {a.out}/model.onnx (sha256 {man['onnx_sha256'][:16]}…) and manifest.json; "
                   f"parity on {par['windows']} windows: onnxruntime {par['onnxruntime_max_abs_err']:.1e}, "
                   f"tract {par['tract_max_abs_err']:.1e}")
+        elif a.cmd == "ensemble":
+            from .export import ExportError, export_ensemble
+
+            try:
+                man = export_ensemble([Path(m) for m in a.members], Path(a.out), a.data, a.id, a.version)
+            except ExportError as err:  # members that do not combine: a usage error, not a crash
+                raise ValueError(str(err)) from err
+            par = man["training_data"]["export_parity"]
+            print(f"wrote {a.out}/model.onnx ({man['architecture']}, window {man['window']}, sha256 "
+                  f"{man['onnx_sha256'][:16]}…), manifest.json and checkpoint.pt; parity on {par['windows']} "
+                  f"windows: onnxruntime {par['onnxruntime_max_abs_err']:.1e}, tract {par['tract_max_abs_err']:.1e}")
         elif a.cmd == "benchmark":
             from .benchmark import run_benchmark
 

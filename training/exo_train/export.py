@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .models import TCTST, TERRAINS
+from .models import TCTST, TERRAINS, Ensemble
 from .train import load_checkpoint, model_from_checkpoint
 
 OPSET = 18
@@ -75,6 +75,8 @@ class FoldedTCTST(nn.Module):
 def deployable(model: nn.Module) -> nn.Module:
     """The module the export traces: `FoldedTCTST` where it applies, else the model itself."""
     model = model.eval()
+    if isinstance(model, Ensemble):
+        return Ensemble([deployable(m) for m in model.members], model.windows).eval()
     if isinstance(model, TCTST) and model.cfg.phase_channels:
         return FoldedTCTST(model).eval()
     return model
@@ -163,6 +165,15 @@ def verify(path: Path, model: nn.Module, xs: np.ndarray) -> dict:
     return report
 
 
+def architecture(mc: dict) -> str:
+    """The manifest's architecture string of a model configuration; an ensemble lists its members
+    with their look-backs: `ensemble[tctst-tcn-e96h4n4@200+tcn-tcn-e96h4n4@100]`."""
+    if mc.get("arch") == "ensemble":
+        return "ensemble[" + "+".join(f"{architecture(m)}@{m['window']}" for m in mc["members"]) + "]"
+    return (f"{mc['arch']}-{mc['embedding']}-e{mc['emb_dim']}h{mc['n_heads']}n{mc['n_layers']}"
+            + ("-terrain" if mc.get("terrain_head") else ""))
+
+
 def manifest(ck: dict, sha: str, metrics: dict, training_data: dict, model_id: str, version: int,
              parent_version: int | None = None) -> dict:
     """The `ModelManifest` JSON (kind/v envelope) of the schemas crate, unsigned."""
@@ -174,8 +185,7 @@ def manifest(ck: dict, sha: str, metrics: dict, training_data: dict, model_id: s
     return {
         "kind": "ModelManifest", "v": 1,
         "id": model_id, "version": int(version), "parent_version": parent_version,
-        "architecture": f"{mc['arch']}-{mc['embedding']}-e{mc['emb_dim']}h{mc['n_heads']}n{mc['n_layers']}"
-        + ("-terrain" if mc.get("terrain_head") else ""),
+        "architecture": architecture(mc),
         "layout": ck["layout"], "sample_rate_hz": float(ck["rate_hz"]), "window": int(L),
         "inputs": [{"name": "imu", "shape": [1, c, L], "dtype": "float32"}],
         "outputs": outputs,
@@ -289,3 +299,44 @@ def export_run(run: Path, out: Path, model_id: str | None = None, version: int =
           "seed": cfg["run"]["seed"]}
     return export_checkpoint(ck, out, cfg["run"]["data"], model_id or f"base-{ck['layout']}", version,
                              metrics=metrics, training_data=td)
+
+
+def member_checkpoint(src: Path) -> tuple[dict, dict]:
+    """A checkpoint from a fit run folder (`ckpt/best.pt`), an exported model folder
+    (`checkpoint.pt`) or a checkpoint file; returns (checkpoint, its training record)."""
+    src = Path(src)
+    if src.is_file():
+        return load_checkpoint(src), {"source": str(src)}
+    if (src / "ckpt" / "best.pt").exists():
+        ck = load_checkpoint(src / "ckpt" / "best.pt")
+        cfg = json.loads((src / "config.json").read_text()) if (src / "config.json").exists() else {}
+        return ck, {"source": str(src), "datasets": cfg.get("run", {}).get("data", []),
+                    "splits": cfg.get("splits"), "seed": cfg.get("run", {}).get("seed")}
+    if (src / "checkpoint.pt").exists():
+        man = json.loads((src / "manifest.json").read_text()) if (src / "manifest.json").exists() else {}
+        return load_checkpoint(src / "checkpoint.pt"), {"source": str(src), "id": man.get("id"),
+                                                        "version": man.get("version")}
+    raise ExportError(f"{src}: neither a fit run (ckpt/best.pt), an exported model folder (checkpoint.pt) "
+                      "nor a checkpoint file")
+
+
+def export_ensemble(sources: list[Path], out: Path, data_dirs=None, model_id: str | None = None,
+                    version: int = 1) -> dict:
+    """Combines fitted models into one ensemble model folder: `model.onnx` (one graph, G = the
+    members' mean), `manifest.json`, `parity.json` and `checkpoint.pt` (the ensemble's torch
+    weights, what the cloud's per-wearer fine-tuning starts from). Returns the manifest."""
+    from .train import EnsembleError, ensemble_checkpoint
+
+    got = [member_checkpoint(Path(s)) for s in sources]
+    try:
+        ck = ensemble_checkpoint([c for c, _ in got], [str(s) for s in sources])
+    except EnsembleError as e:
+        raise ExportError(str(e)) from e
+    data = list(data_dirs or [])
+    if not data:
+        data = [d for _, rec in got for d in rec.get("datasets", []) or [] if Path(d).exists()][:1]
+    td = {"members": [rec for _, rec in got], "datasets": data}
+    man = export_checkpoint(ck, out, data or None, model_id or f"ensemble-{ck['layout']}", version,
+                            training_data=td)
+    torch.save(ck, Path(out) / "checkpoint.pt")
+    return man

@@ -390,6 +390,37 @@ class PatchTST(nn.Module):
 ARCHS = {"tctst": TCTST, "bilstm": BiLSTM, "tcn": TCNBaseline, "patchtst": PatchTST}
 
 
+class Ensemble(nn.Module):
+    """Several fitted phase models as one: G = the mean of the members' G. Each member reads the
+    last `windows[i]` samples of the window (the ensemble's window is the longest), so members
+    of different look-backs and architectures combine; each keeps its own normalisation. The
+    mean of the (cos, sin) pairs is not renormalised: its norm falls below 1 where the members
+    disagree, which the edge's output check sees. Members with a terrain head are refused (their
+    terrain outputs would need a rule of their own)."""
+
+    def __init__(self, members: list[nn.Module], windows: list[int]):
+        super().__init__()
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least 2 members, got {len(members)}")
+        if len(windows) != len(members):
+            raise ValueError(f"{len(members)} members but {len(windows)} windows")
+        if any(getattr(m, "terrain", None) is not None for m in members):
+            raise ValueError("ensemble members must not have a terrain head")
+        self.members = nn.ModuleList(members)
+        self.windows = [int(w) for w in windows]
+        self.window = max(self.windows)
+
+    def forward(self, x):  # [B, C, L] -> [B, 3]
+        L = x.shape[2]
+        outs = [m(x if w == L else x[:, :, L - w:]) for m, w in zip(self.members, self.windows)]
+        return torch.stack(outs, dim=0).mean(dim=0)
+
+
+def build_ensemble(member_configs: list[dict]) -> Ensemble:
+    """An untrained ensemble of the given member model configurations."""
+    return Ensemble([build(ModelConfig(**mc)) for mc in member_configs], [mc["window"] for mc in member_configs])
+
+
 def build(cfg: ModelConfig) -> nn.Module:
     if cfg.arch not in ARCHS:
         raise ValueError(f"unknown architecture {cfg.arch!r}; choose one of {sorted(ARCHS)}")

@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from . import data as D
 from .metrics import summarise
-from .models import TERRAINS, ModelConfig, Pretrainer, build, n_params, preset
+from .models import TERRAINS, ModelConfig, Pretrainer, build, build_ensemble, n_params, preset
 
 
 @dataclass
@@ -375,7 +375,10 @@ def load_checkpoint(path) -> dict:
 
 
 def model_from_checkpoint(ck: dict) -> nn.Module:
-    m = build(ModelConfig(**ck["model_config"]))
+    """The model of a checkpoint (in eval mode); an ensemble checkpoint (`ensemble_checkpoint`)
+    gives a `models.Ensemble`."""
+    mc = ck["model_config"]
+    m = build_ensemble(mc["members"]) if mc.get("arch") == "ensemble" else build(ModelConfig(**mc))
     m.load_state_dict(ck["model"])
     m.eval()
     return m
@@ -385,6 +388,47 @@ def _with_defaults(old: dict, new: dict, defaults: dict) -> dict:
     """A stored configuration `old` with each key that `new` has and `old` lacks (an option added
     after the run was made) at its default."""
     return {**{k: defaults[k] for k in new if k not in old and k in defaults}, **old}
+
+
+class EnsembleError(ValueError):
+    """Checkpoints that cannot be combined into one ensemble (and which one, and why)."""
+
+
+def ensemble_checkpoint(cks: list[dict], names: list[str] | None = None) -> dict:
+    """One checkpoint of several fitted models' checkpoints (`models.Ensemble`): the same layout,
+    sample rate and channels, no terrain heads, no nested ensembles. The ensemble's window is the
+    longest member's; its `norm` record is the first member's (each member's normalisation is in
+    its own weights); `members_from` names the sources. It loads, evaluates, fine-tunes and
+    exports as any other checkpoint."""
+    names = names or [f"member {i}" for i in range(len(cks))]
+    if len(cks) < 2:
+        raise EnsembleError(f"an ensemble needs at least 2 checkpoints, got {len(cks)}")
+    first = cks[0]
+    for ck, name in zip(cks, names):
+        mc = ck.get("model_config", {})
+        if ck.get("mode") != "fit":
+            raise EnsembleError(f"{name}: a {ck.get('mode')} checkpoint; members must be fitted (supervised) runs")
+        if mc.get("arch") == "ensemble":
+            raise EnsembleError(f"{name}: is an ensemble already; list its members instead")
+        if mc.get("terrain_head"):
+            raise EnsembleError(f"{name}: has a terrain head; ensemble members must not")
+        for key in ("layout", "rate_hz"):
+            if ck[key] != first[key]:
+                raise EnsembleError(f"{name}: {key} {ck[key]!r}, the first member's is {first[key]!r}")
+        if mc["n_channels"] != first["model_config"]["n_channels"]:
+            raise EnsembleError(f"{name}: {mc['n_channels']} channels, the first member's "
+                                f"{first['model_config']['n_channels']}")
+    mcs = [dict(ck["model_config"]) for ck in cks]
+    model = build_ensemble(mcs)
+    for m, ck in zip(model.members, cks):
+        m.load_state_dict(ck["model"])
+    window = model.window
+    fitted = sorted({s for ck in cks for s in ck["norm"]["fitted_on"]})
+    return {"model": model.state_dict(), "mode": "fit", "layout": first["layout"], "rate_hz": first["rate_hz"],
+            "window": window, "norm": {**first["norm"], "fitted_on": fitted},
+            "model_config": {"arch": "ensemble", "n_channels": mcs[0]["n_channels"], "window": window,
+                             "terrain_head": False, "members": mcs},
+            "members_from": list(names), "pretrain": None}
 
 
 SELECTED = "selected.pt"

@@ -341,3 +341,40 @@ def test_training_subjects_study_averages_seeds_and_pairs_by_subject(tmp_path):
                                                 {"train": ["x", "y"], "val": [], "test": ["B"]}]))
     r = subprocess.run([sys.executable, str(script), str(bad), "--out", str(out)], capture_output=True, text=True)
     assert r.returncode != 0 and "mixed" in r.stderr and "different training-set sizes" in r.stderr
+
+
+def test_an_ensemble_method_averages_its_members_fold_models(tmp_path, sim_hipexo):
+    """`ens-recipe-tcn2`: its members' fold runs are made first (TCN twice with the run's seed
+    + 1 and + 2), then each fold's ensemble scores its test subjects — what the members' own
+    fold models give with G averaged by hand."""
+    from exo_train.api import metrics_of
+    from exo_train.train import evaluate_model, load_checkpoint, model_from_checkpoint
+
+    out = tmp_path / "bench"
+    res = run_benchmark([str(sim_hipexo)], out, budget="ci", methods=["ens-recipe-tcn2"], windows=[100], folds=2,
+                        log=lambda m: None, epochs=1, bar_pct=4.0, proposed="ens-recipe-tcn2")
+    subjects = D.load([str(sim_hipexo)]).subjects
+    assert set(res["ens-recipe-tcn2"][100]) == set(subjects)
+    members = ["tctst-pre-vpos-avg", "tcn-s1", "tcn-s2"]
+    for k in (0, 1):
+        for m in members:
+            assert (out / "runs" / f"{m}-w100" / f"fold{k}" / "ckpt" / "best.pt").exists(), (m, k)
+    seeds = [json.loads((out / "runs" / f"{m}-w100" / "fold0" / "config.json").read_text())["run"]["seed"]
+             for m in members]
+    assert seeds == [0, 1, 2]
+    folds = json.loads((out / "folds.json").read_text())
+    s = folds[1]["test"][0]
+    w = D.windows(D.load([str(sim_hipexo)], [s]), 100, 1)
+    gs = [evaluate_model(model_from_checkpoint(load_checkpoint(out / "runs" / f"{m}-w100" / "fold1" / "ckpt" /
+                                                               "best.pt")), w)[1] for m in members]
+    want = metrics_of(w, np.mean(gs, axis=0))
+    got = res["ens-recipe-tcn2"][100][s]
+    assert abs(got["phase_rmse_pct"] - want["phase_rmse_pct"]) < 1e-6
+    assert abs(got["rate_mae_pct"] - want["rate_mae_pct"]) < 1e-6
+    report = (out / "report.md").read_text()
+    assert LABELS["ens-recipe-tcn2"] + " (proposed)" in report and "### The bar" in report
+    # Resumable: a second call finds the result files and makes nothing again.
+    before = {p.name: p.stat().st_mtime for p in (out / "results").glob("*.json")}
+    run_benchmark([str(sim_hipexo)], out, budget="ci", methods=["ens-recipe-tcn2"], windows=[100], folds=2,
+                  log=lambda m: None, epochs=1)
+    assert {p.name: p.stat().st_mtime for p in (out / "results").glob("*.json")} == before
