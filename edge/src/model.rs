@@ -82,6 +82,9 @@ struct Streaming {
     front: crate::stream::Front,
     state: TypedSimpleState,
     input: Arc<Tensor>,
+    /// The window `[1, C, L]` as the remainder's second input, when nodes left in it read the
+    /// window too (the other members of an ensemble).
+    window: Option<Arc<Tensor>>,
 }
 
 /// Largest difference between the streamed and the full graph's outputs accepted at load.
@@ -441,10 +444,15 @@ impl PhaseModel {
             let mut view = t.try_as_plain_ram_mut().map_err(tract_err)?;
             s.front
                 .assemble(view.as_slice_mut::<f32>().map_err(tract_err)?);
-            let outputs = s
-                .state
-                .run(tvec![TValue::from_const(s.input.clone())])
-                .map_err(tract_err)?;
+            let mut inputs = tvec![TValue::from_const(s.input.clone())];
+            if let Some(wt) = s.window.as_mut() {
+                let t = Arc::get_mut(wt)
+                    .ok_or_else(|| ModelError::Tract("window tensor still shared".into()))?;
+                let mut view = t.try_as_plain_ram_mut().map_err(tract_err)?;
+                window.copy_channel_major(view.as_slice_mut::<f32>().map_err(tract_err)?);
+                inputs.push(TValue::from_const(wt.clone()));
+            }
+            let outputs = s.state.run(inputs).map_err(tract_err)?;
             return read_outputs(&outputs, self.has_terrain);
         }
         {
@@ -491,9 +499,13 @@ fn streamed(
         .model_for_proto_model(&sp.tail)
         .map_err(err)?
         .with_input_fact(0, f32::fact(sp.tail_shape).into())
-        .map_err(err)?
-        .into_typed()
         .map_err(err)?;
+    if sp.reads_window {
+        model = model
+            .with_input_fact(1, f32::fact([1, c, l]).into())
+            .map_err(err)?;
+    }
+    let mut model = model.into_typed().map_err(err)?;
     optimise(&mut model).map_err(err)?;
     let n = model.output_outlets().map_err(err)?.len();
     if n != n_out {
@@ -503,10 +515,16 @@ fn streamed(
     }
     let state = model.into_runnable().map_err(err)?.spawn().map_err(err)?;
     let input = Arc::new(Tensor::zero::<f32>(&sp.tail_shape).map_err(err)?);
+    let window = if sp.reads_window {
+        Some(Arc::new(Tensor::zero::<f32>(&[1, c, l]).map_err(err)?))
+    } else {
+        None
+    };
     Ok(Streaming {
         front: sp.front,
         state,
         input,
+        window,
     })
 }
 

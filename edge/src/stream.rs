@@ -97,6 +97,9 @@ pub(crate) struct Split {
     pub(crate) tail: pb::ModelProto,
     /// The remainder's input shape.
     pub(crate) tail_shape: [usize; 3],
+    /// Whether the remainder also reads the window `[1, C, L]` (its second input): other
+    /// readers of the input, e.g. the other members of an ensemble.
+    pub(crate) reads_window: bool,
 }
 
 struct Graph<'a> {
@@ -306,7 +309,9 @@ impl Graph<'_> {
 }
 
 /// Recognises `imu → Sub(mean) → Div(std) → [Concat(constant channels)] → Reshape → Unsqueeze →
-/// stage → stage` at the start of the graph, for a `[1, C, L]` input, and splits it off.
+/// stage → stage` at the start of the graph, for a `[1, C, L]` input, and splits it off. Other
+/// readers of the input or of the normalisation (the other members of an ensemble) stay in the
+/// remainder, which then reads the window as its second input.
 pub(crate) fn split(
     proto: &pb::ModelProto,
     channels: usize,
@@ -334,41 +339,59 @@ pub(crate) fn split(
         }
     };
     let mut front_nodes = vec![];
-    let sub = gr.only_consumer(&input.name, "Sub")?;
-    if g.node[sub].input.first() != Some(&input.name) {
-        return Err("the input is not the minuend of the normalisation".into());
-    }
+    // The input and the normalisation may have other readers (another member of an ensemble
+    // reads the window too): the embedding is the path through the one `Sub` of the input, its
+    // `Div`, and the `Reshape` (or `Concat`) after it; the other readers stay in the remainder.
+    let consumers_of = |name: &str, op: &str| -> Vec<usize> {
+        gr.consumers
+            .get(name)
+            .map(|v| {
+                v.iter()
+                    .copied()
+                    .filter(|i| g.node[*i].op_type == op && g.node[*i].input.first().map(String::as_str) == Some(name))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let sub = match consumers_of(&input.name, "Sub").as_slice() {
+        [i] => *i,
+        [] => return Err("the input is not the minuend of a normalisation (`Sub`)".into()),
+        v => return Err(format!("{} normalisations read the input", v.len())),
+    };
     let mean = per_channel(&g.node[sub].input[1], "the mean")?;
-    let div = gr.only_consumer(&g.node[sub].output[0], "Div")?;
+    let div = match consumers_of(&g.node[sub].output[0], "Div").as_slice() {
+        [i] => *i,
+        v => return Err(format!("the normalisation's `Sub` feeds {} `Div`s, expected one", v.len())),
+    };
     let std = per_channel(&g.node[div].input[1], "the std")?;
     front_nodes.extend([sub, div]);
     let mut cur = g.node[div].output[0].clone();
     let mut extra = vec![];
-    if let Some([c]) = gr.consumers.get(cur.as_str()).map(|v| v.as_slice()) {
-        if g.node[*c].op_type == "Concat" {
-            let n = &g.node[*c];
-            if n.input.len() != 2 || n.input[0] != cur {
-                return Err("the concatenation after the normalisation is not [x, const]".into());
-            }
-            let (shape, v) = gr.consts_f32(&n.input[1])?;
-            let [1, k, len] = shape.as_slice() else {
-                return Err(format!("concatenated constant of shape {shape:?}"));
-            };
-            if *len != window {
-                return Err("concatenated constant is not of the window's length".into());
-            }
-            for ch in 0..*k {
-                let row = &v[ch * len..(ch + 1) * len];
-                if row.iter().any(|x| *x != row[0]) {
-                    return Err("concatenated channel varies over time".into());
-                }
-                extra.push(row[0]);
-            }
-            front_nodes.push(*c);
-            cur = n.output[0].clone();
+    if let Some(&c) = consumers_of(&cur, "Concat").first() {
+        let n = &g.node[c];
+        if n.input.len() != 2 || n.input[0] != cur {
+            return Err("the concatenation after the normalisation is not [x, const]".into());
         }
+        let (shape, v) = gr.consts_f32(&n.input[1])?;
+        let [1, k, len] = shape.as_slice() else {
+            return Err(format!("concatenated constant of shape {shape:?}"));
+        };
+        if *len != window {
+            return Err("concatenated constant is not of the window's length".into());
+        }
+        for ch in 0..*k {
+            let row = &v[ch * len..(ch + 1) * len];
+            if row.iter().any(|x| *x != row[0]) {
+                return Err("concatenated channel varies over time".into());
+            }
+            extra.push(row[0]);
+        }
+        front_nodes.push(c);
+        cur = n.output[0].clone();
     }
-    let rs = gr.only_consumer(&cur, "Reshape")?;
+    let rs = *consumers_of(&cur, "Reshape")
+        .first()
+        .ok_or_else(|| format!("`{cur}` feeds no Reshape"))?;
     let un = gr.only_consumer(&g.node[rs].output[0], "Unsqueeze")?;
     front_nodes.extend([rs, un]);
     let (n1, out1, w1n, b1n) = gr.stage(&g.node[un].output[0])?;
@@ -400,8 +423,11 @@ pub(crate) fn split(
             }
         }
     }
-    // Nothing outside the front may read the front's intermediate values.
+    // Front nodes read outside the front (the normalisation shared with another member of an
+    // ensemble) stay in the remainder as well, with whatever front nodes they read; the
+    // convolutions must not (the streaming would save nothing).
     let inside: std::collections::HashSet<usize> = front_nodes.iter().copied().collect();
+    let mut kept: std::collections::HashSet<usize> = std::collections::HashSet::new();
     for &i in &front_nodes {
         for o in &g.node[i].output {
             if o == &out2 {
@@ -409,13 +435,35 @@ pub(crate) fn split(
             }
             if let Some(c) = gr.consumers.get(o.as_str()) {
                 if c.iter().any(|j| !inside.contains(j)) {
-                    return Err(format!("`{o}` is read outside the embedding"));
+                    kept.insert(i);
                 }
             }
         }
     }
+    let mut grew = true;
+    while grew {
+        grew = false;
+        for &i in &front_nodes {
+            if kept.contains(&i) {
+                continue;
+            }
+            let feeds_kept = g.node[i]
+                .output
+                .iter()
+                .any(|o| kept.iter().any(|k| g.node[*k].input.contains(o)));
+            if feeds_kept {
+                kept.insert(i);
+                grew = true;
+            }
+        }
+    }
+    if let Some(i) = kept.iter().find(|i| ![sub, div].contains(i)) {
+        let o = &g.node[*i].output[0];
+        return Err(format!("`{o}` is read outside the embedding"));
+    }
+    let removed: std::collections::HashSet<usize> = inside.difference(&kept).copied().collect();
     if g.output.iter().any(|o| {
-        front_nodes
+        removed
             .iter()
             .any(|i| g.node[*i].output.contains(&o.name))
     }) {
@@ -437,14 +485,18 @@ pub(crate) fn split(
     }
     let mut keep = Vec::with_capacity(tg.node.len());
     for (i, n) in tg.node.drain(..).enumerate() {
-        if !inside.contains(&i) {
+        if !removed.contains(&i) {
             keep.push(n);
         }
     }
     tg.node = keep;
+    // The remainder reads the window too when a node left in it does (its second input).
+    let reads_window = tg.node.iter().any(|n| n.input.contains(&input.name));
     let mut cut = (*input).clone();
     cut.name = out2;
-    tg.input.retain(|i| i.name != input.name);
+    if !reads_window {
+        tg.input.retain(|i| i.name != input.name);
+    }
     // The features' shape is set when the remainder is loaded (it may be time-major now).
     tg.value_info.retain(|v| v.name != cut.name);
     tg.input.insert(0, cut);
@@ -472,6 +524,7 @@ pub(crate) fn split(
         front,
         tail,
         tail_shape,
+        reads_window,
     })
 }
 
@@ -752,6 +805,31 @@ mod tests {
         let g = sp.tail.graph.as_ref().unwrap();
         assert_eq!(g.input[0].name, "max_pool1d_1");
         assert!(g.node.iter().all(|n| n.op_type != "Conv"));
+    }
+
+    /// An ensemble's graph: the TCTST member's embedding splits off; the normalisation it
+    /// shares with the TCN member and the TCN member itself stay in the remainder, which then
+    /// reads the window as its second input.
+    #[test]
+    fn an_ensembles_tctst_member_splits_off_and_the_rest_reads_the_window() {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/tiny-ensemble-hipexo10/model.onnx");
+        let bytes = std::fs::read(p).unwrap();
+        let proto = tract_onnx::onnx()
+            .proto_model_for_read(&mut bytes.as_slice())
+            .unwrap();
+        let n_conv = |g: &pb::GraphProto| g.node.iter().filter(|n| n.op_type == "Conv").count();
+        let all = n_conv(proto.graph.as_ref().unwrap());
+        let sp = split(&proto, 10, 48).unwrap();
+        assert!(sp.reads_window);
+        let g = sp.tail.graph.as_ref().unwrap();
+        assert_eq!(g.input.len(), 2);
+        assert_eq!(g.input[1].name, proto.graph.as_ref().unwrap().input[0].name);
+        // The TCTST member's convolutions (two stages, each as the rewrite's even and odd
+        // phases) left the graph; the TCN member's stayed.
+        let left = n_conv(g);
+        assert!(left > 0 && left < all, "{left} of {all} convolutions left");
+        assert_eq!(all - left, 4);
     }
 
     #[test]

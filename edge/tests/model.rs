@@ -1,6 +1,6 @@
-//! The committed test model (made by `edge/tests/fixtures/make-model.sh` with the project's
-//! own export command) loads in tract, reproduces torch's outputs from `parity.json` to the
-//! export tolerance, and tampered bytes are refused.
+//! The committed test models (made by `edge/tests/fixtures/make-model.sh` and
+//! `make-ensemble-model.sh` with the project's own export commands) load in tract, reproduce
+//! torch's outputs from `parity.json` to the export tolerance, and tampered bytes are refused.
 
 use exo_edge::core::{CoreConfig, LoopCore, TemplateSet};
 use exo_edge::model::{ModelError, PhaseModel};
@@ -98,6 +98,26 @@ fn check_parity(dir: &std::path::Path) {
 #[test]
 fn tract_reproduces_torch_outputs() {
     check_parity(&fixture());
+}
+
+fn ensemble_fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-ensemble-hipexo10")
+}
+
+/// An ensemble (`exo-train ensemble`, made by `edge/tests/fixtures/make-ensemble-model.sh`: a
+/// TCTST at look-back 48 and a TCN reading the last 24 samples of the window, G averaged) is one
+/// model to the edge: it reproduces torch's outputs, and its TCTST member's embedding streams
+/// while the TCN member reads the window in the graph's remainder.
+#[test]
+fn an_ensemble_streams_its_tctst_member_and_reproduces_torch() {
+    let dir = ensemble_fixture();
+    check_parity(&dir);
+    let man = ModelManifest::decode(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+    assert!(man.architecture.starts_with("ensemble["), "{}", man.architecture);
+    let onnx = std::fs::read(dir.join("model.onnx")).unwrap();
+    let m = PhaseModel::load(&man, &onnx).unwrap();
+    assert!(m.streaming(), "{}", m.streaming_note());
+    assert_eq!(m.window(), 48);
 }
 
 /// The models a user gets out of the box: the edge's default and the real-data `hipexo10`
@@ -257,6 +277,7 @@ fn streamed_embedding_follows_the_full_graph_tick_by_tick() {
         root.join("models/base-hipexo10"),
         root.join("../models/hipexo10"),
         fixture(),
+        ensemble_fixture(),
     ] {
         let man =
             ModelManifest::decode(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
