@@ -340,8 +340,8 @@ pub(crate) fn split(
     };
     let mut front_nodes = vec![];
     // The input and the normalisation may have other readers (another member of an ensemble
-    // reads the window too): the embedding is the path through the one `Sub` of the input, its
-    // `Div`, and the `Reshape` (or `Concat`) after it; the other readers stay in the remainder.
+    // reads the window too): the embedding is the path through a `Sub` of the input, its `Div`,
+    // and the `Reshape` (or `Concat`) after it; the other readers stay in the remainder.
     let consumers_of = |name: &str, op: &str| -> Vec<usize> {
         gr.consumers
             .get(name)
@@ -353,11 +353,10 @@ pub(crate) fn split(
             })
             .unwrap_or_default()
     };
-    let sub = match consumers_of(&input.name, "Sub").as_slice() {
-        [i] => *i,
-        [] => return Err("the input is not the minuend of a normalisation (`Sub`)".into()),
-        v => return Err(format!("{} normalisations read the input", v.len())),
-    };
+    // With several (members normalised differently), the first member's is the one streamed.
+    let sub = *consumers_of(&input.name, "Sub")
+        .first()
+        .ok_or("the input is not the minuend of a normalisation (`Sub`)")?;
     let mean = per_channel(&g.node[sub].input[1], "the mean")?;
     let div = match consumers_of(&g.node[sub].output[0], "Div").as_slice() {
         [i] => *i,
