@@ -348,7 +348,10 @@ pub(crate) fn split(
             .map(|v| {
                 v.iter()
                     .copied()
-                    .filter(|i| g.node[*i].op_type == op && g.node[*i].input.first().map(String::as_str) == Some(name))
+                    .filter(|i| {
+                        g.node[*i].op_type == op
+                            && g.node[*i].input.first().map(String::as_str) == Some(name)
+                    })
                     .collect()
             })
             .unwrap_or_default()
@@ -360,7 +363,12 @@ pub(crate) fn split(
     let mean = per_channel(&g.node[sub].input[1], "the mean")?;
     let div = match consumers_of(&g.node[sub].output[0], "Div").as_slice() {
         [i] => *i,
-        v => return Err(format!("the normalisation's `Sub` feeds {} `Div`s, expected one", v.len())),
+        v => {
+            return Err(format!(
+                "the normalisation's `Sub` feeds {} `Div`s, expected one",
+                v.len()
+            ))
+        }
     };
     let std = per_channel(&g.node[div].input[1], "the std")?;
     front_nodes.extend([sub, div]);
@@ -461,11 +469,10 @@ pub(crate) fn split(
         return Err(format!("`{o}` is read outside the embedding"));
     }
     let removed: std::collections::HashSet<usize> = inside.difference(&kept).copied().collect();
-    if g.output.iter().any(|o| {
-        removed
-            .iter()
-            .any(|i| g.node[*i].output.contains(&o.name))
-    }) {
+    if g.output
+        .iter()
+        .any(|o| removed.iter().any(|i| g.node[*i].output.contains(&o.name)))
+    {
         return Err("a graph output comes from the embedding".into());
     }
     let q = window / 4;

@@ -113,7 +113,11 @@ fn an_ensemble_streams_its_tctst_member_and_reproduces_torch() {
     let dir = ensemble_fixture();
     check_parity(&dir);
     let man = ModelManifest::decode(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
-    assert!(man.architecture.starts_with("ensemble["), "{}", man.architecture);
+    assert!(
+        man.architecture.starts_with("ensemble["),
+        "{}",
+        man.architecture
+    );
     let onnx = std::fs::read(dir.join("model.onnx")).unwrap();
     let m = PhaseModel::load(&man, &onnx).unwrap();
     assert!(m.streaming(), "{}", m.streaming_note());
