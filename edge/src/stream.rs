@@ -430,43 +430,31 @@ pub(crate) fn split(
             }
         }
     }
-    // Front nodes read outside the front (the normalisation shared with another member of an
-    // ensemble) stay in the remainder as well, with whatever front nodes they read; the
-    // convolutions must not (the streaming would save nothing).
+    // Front nodes read outside the front may only be the normalisation (shared with another
+    // member of an ensemble): it stays in the remainder as well (`Div` with the `Sub` it reads);
+    // anything else read outside would leave nothing to stream.
     let inside: std::collections::HashSet<usize> = front_nodes.iter().copied().collect();
-    let mut kept: std::collections::HashSet<usize> = std::collections::HashSet::new();
-    for &i in &front_nodes {
-        for o in &g.node[i].output {
-            if o == &out2 {
-                continue;
-            }
-            if let Some(c) = gr.consumers.get(o.as_str()) {
-                if c.iter().any(|j| !inside.contains(j)) {
-                    kept.insert(i);
-                }
-            }
-        }
-    }
-    let mut grew = true;
-    while grew {
-        grew = false;
-        for &i in &front_nodes {
-            if kept.contains(&i) {
-                continue;
-            }
-            let feeds_kept = g.node[i]
-                .output
-                .iter()
-                .any(|o| kept.iter().any(|k| g.node[*k].input.contains(o)));
-            if feeds_kept {
-                kept.insert(i);
-                grew = true;
-            }
-        }
-    }
-    if let Some(i) = kept.iter().find(|i| ![sub, div].contains(i)) {
-        let o = &g.node[*i].output[0];
+    let read_outside = |i: usize| {
+        g.node[i].output.iter().any(|o| {
+            o != &out2
+                && gr
+                    .consumers
+                    .get(o.as_str())
+                    .is_some_and(|c| c.iter().any(|j| !inside.contains(j)))
+        })
+    };
+    if let Some(&i) = front_nodes
+        .iter()
+        .find(|&&i| i != sub && i != div && read_outside(i))
+    {
+        let o = &g.node[i].output[0];
         return Err(format!("`{o}` is read outside the embedding"));
+    }
+    let mut kept = std::collections::HashSet::new();
+    if read_outside(div) {
+        kept.extend([sub, div]);
+    } else if read_outside(sub) {
+        kept.insert(sub);
     }
     let removed: std::collections::HashSet<usize> = inside.difference(&kept).copied().collect();
     if g.output

@@ -18,7 +18,10 @@ from .train import batches, evaluate_model, load_checkpoint, model_from_checkpoi
 
 
 def _run_predictions(run: Path, ds: D.Dataset) -> tuple[D.Windows, np.ndarray, np.ndarray | None]:
-    ck = load_checkpoint(Path(run) / "ckpt" / "best.pt")
+    return _checkpoint_predictions(load_checkpoint(Path(run) / "ckpt" / "best.pt"), ds)
+
+
+def _checkpoint_predictions(ck: dict, ds: D.Dataset) -> tuple[D.Windows, np.ndarray, np.ndarray | None]:
     if (ds.layout, ds.rate_hz) != (ck["layout"], float(ck["rate_hz"])):
         raise D.DataError(f"model is {ck['layout']} at {ck['rate_hz']} Hz; data are {ds.layout} at {ds.rate_hz} Hz")
     w = D.windows(ds, ck["window"], 1)
@@ -76,6 +79,12 @@ def metrics_of(w: D.Windows, g: np.ndarray, terrain: np.ndarray | None = None, b
 def evaluate_run(run: Path, data_dirs, subjects=None, by_subject: bool = False) -> dict:
     """Metrics of a fit run's best checkpoint (torch) on every window of the data."""
     return metrics_of(*_run_predictions(run, D.load(data_dirs, subjects)), by_subject=by_subject)
+
+
+def evaluate_checkpoint(ck: dict, ds: D.Dataset, by_subject: bool = False) -> dict:
+    """Metrics of a checkpoint (torch; e.g. an ensemble's, `train.ensemble_checkpoint`) on every
+    window of a loaded dataset."""
+    return metrics_of(*_checkpoint_predictions(ck, ds), by_subject=by_subject)
 
 
 def evaluate_exported(model_dir: Path, data_dirs, subjects=None, by_subject: bool = False,

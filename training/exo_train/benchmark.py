@@ -210,8 +210,8 @@ def _ensemble(over: dict, data: list[str], ds: D.Dataset, fold: tuple, k: int, w
     """An ensemble method's per-subject results on fold `k`: each member's fold run (made when
     missing), combined into one `models.Ensemble` and scored on every window of each test
     subject, as a learned method's run scores them."""
-    from .api import metrics_of
-    from .train import ensemble_checkpoint, evaluate_model, load_checkpoint, model_from_checkpoint
+    from .api import evaluate_checkpoint
+    from .train import ensemble_checkpoint, load_checkpoint
 
     cks = []
     for m, mw in over["members"]:
@@ -221,16 +221,11 @@ def _ensemble(over: dict, data: list[str], ds: D.Dataset, fold: tuple, k: int, w
             log(f"[benchmark]   member {m} window {mw}: fold run first")
             _learned(m, METHODS[m][1], data, ds, fold, k, mw, budget, root, threads, seed, epochs)
         cks.append(load_checkpoint(d / "ckpt" / "best.pt"))
-    model = model_from_checkpoint(ensemble_checkpoint(cks, [f"{m}@{mw or window}" for m, mw in over["members"]]))
-    if model.window != window:
-        raise ValueError(f"the ensemble's longest member reads {model.window} samples; run it at --windows "
-                         f"{model.window}")
-    out = {}
-    for s in fold[2]:
-        w = D.windows(ds.select([s]), window, 1)
-        _, g, _ = evaluate_model(model, w)
-        out[s] = metrics_of(w, g)
-    return out
+    ck = ensemble_checkpoint(cks, [f"{m}@{mw or window}" for m, mw in over["members"]])
+    if ck["window"] != window:
+        raise ValueError(f"the ensemble's longest member reads {ck['window']} samples; run it at --windows "
+                         f"{ck['window']}")
+    return {s: evaluate_checkpoint(ck, ds.select([s])) for s in fold[2]}
 
 
 def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list[str] | None = None,
