@@ -52,6 +52,19 @@ METHODS: dict[str, tuple[str, dict]] = {
     "tcn-bal1": ("learned", {"arch": "tcn", "balance": 1.0}),
     "tctst-pre-vpos-bal25": ("learned", {**_RECIPE, "balance": 0.25}),
     "tctst-pre-vpos-bal": ("learned", {**_RECIPE, "balance": 0.5}),
+    # Time-warped training windows (`RunConfig.time_warp`, s ~ U(0.8, 1.2)): resampled only, or
+    # as the same motion done s times faster (`warp_signals` "physical": rates × s, the
+    # accelerometers' motion part × s²) — against the cadence of a wearer slower or faster than
+    # every training subject (AB08's level-walking stride, 1.37 s, is 0.13 s longer than any
+    # other's; `../shared/data/gt-hipexo/README.md`).
+    "tcn-warp": ("learned", {"arch": "tcn", "time_warp": 0.2}),
+    "tcn-warp1": ("learned", {"arch": "tcn", "time_warp": 0.1}),
+    "tcn-warp3": ("learned", {"arch": "tcn", "time_warp": 0.3}),
+    "tcn-warp-s1": ("learned", {"arch": "tcn", "time_warp": 0.2, "seed_offset": 1}),
+    "tcn-pwarp": ("learned", {"arch": "tcn", "time_warp": 0.2, "warp_signals": "physical"}),
+    "tctst-pre-vpos-avg-warp": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2}),
+    "tctst-pre-vpos-avg-pwarp": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2,
+                                             "warp_signals": "physical"}),
     # TCN again with other initialisations (the run's seed + 1, + 2; same folds): ensemble members.
     "tcn-s1": ("learned", {"arch": "tcn", "seed_offset": 1}),
     "tcn-s2": ("learned", {"arch": "tcn", "seed_offset": 2}),
@@ -87,6 +100,15 @@ LABELS = {
     "tcn-bal1": "TCN, terrain-balanced windows (β 1)",
     "tctst-pre-vpos-bal25": "TCTST + pre-training, a vector per channel token, terrain-balanced windows (β 0.25)",
     "tctst-pre-vpos-bal": "TCTST + pre-training, a vector per channel token, terrain-balanced windows (β 0.5)",
+    "tcn-warp": "TCN, time-warped windows (resampled)",
+    "tcn-warp1": "TCN, time-warped windows (resampled, ±10 %)",
+    "tcn-warp3": "TCN, time-warped windows (resampled, ±30 %)",
+    "tcn-warp-s1": "TCN, time-warped windows (resampled), initialisation seed + 1",
+    "tcn-pwarp": "TCN, time-warped windows (as faster or slower motion)",
+    "tctst-pre-vpos-avg-warp": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
+                               "time-warped windows (resampled)",
+    "tctst-pre-vpos-avg-pwarp": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
+                                "time-warped windows (as faster or slower motion)",
     "tcn-s1": "TCN, initialisation seed + 1", "tcn-s2": "TCN, initialisation seed + 2",
     "ens-recipe-tcn2": "ensemble: TCTST + pre-training, a vector per channel token, best + last averaged, "
                        "and two TCNs (look-back 100)",

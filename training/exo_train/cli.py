@@ -50,6 +50,7 @@ def _run_config(a, mode: str):
         progress=not a.quiet,
         **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,
             "terrain_detach": a.terrain_detach, "augment": a.augment, "time_warp": a.time_warp,
+            "warp_signals": a.warp_signals,
             "balance": a.balance, "ema": a.ema, "average_last": a.average_last, "pretrain": a.pretrain} if mode == "fit" else
            {"mask_ratio": a.mask_ratio, "decoder": not a.no_decoder, "recon_target": a.target,
             "masking": a.masking}),
@@ -117,6 +118,10 @@ def main(argv=None) -> int:
     f.add_argument("--time-warp", type=float, default=0.0, metavar="A",
                    help="random per-window time scaling by U(1-A, 1+A), the target phase rate scaled with it "
                         "(cadence differences); default 0 (off)")
+    f.add_argument("--warp-signals", choices=D.WARP_SIGNALS, default="resample",
+                   help="with --time-warp: 'resample' only resamples the channels; 'physical' also scales "
+                        "each as the same motion done faster would be (rates by s, the accelerometers' "
+                        "motion part by s^2); default resample")
     f.add_argument("--balance", type=float, default=0.0, metavar="BETA",
                    help="terrain-balanced training windows: each drawn with probability ∝ (its terrain's "
                         "share)^-BETA; 1 gives every terrain the same share of an epoch; default 0 (uniform)")
@@ -188,7 +193,9 @@ def main(argv=None) -> int:
                                                  "or of the best and last epochs (--average-last) "
                                                  "tctst-pre-vpos-avg, with terrain-balanced windows "
                                                  "(--balance) tcn-bal25 tcn-bal tcn-bal1 tctst-pre-vpos-bal25 tctst-pre-vpos-bal, TCN "
-                                                 "with other initialisations tcn-s1 tcn-s2, and ensembles "
+                                                 "with other initialisations tcn-s1 tcn-s2, with time-warped windows (--time-warp 0.2) "
+                                                 "tcn-warp tctst-pre-vpos-avg-warp and (--warp-signals physical) tcn-pwarp "
+                                                 "tctst-pre-vpos-avg-pwarp, and ensembles "
                                                  "(G averaged over the members' fold models) ens-recipe-tcn2 "
                                                  "ens-bal25-tcn2")
     bm.add_argument("--windows", nargs="+", type=int, default=[100], help="look-back windows in samples")

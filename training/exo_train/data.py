@@ -24,6 +24,29 @@ LAYOUTS = {
 }
 """Channel order of each layout (the schemas crate's `layout()`; checked by a test)."""
 
+WARP_SIGNALS = ["resample", "physical"]
+"""How a time-warped training window's channels change (`train.RunConfig.warp_signals`)."""
+
+
+def derivative_order(layout: str) -> np.ndarray:
+    """Per channel of `layout`, which time derivative of the motion it measures: 0 for an angle
+    (rad), 1 for an angular rate (rad/s: joint velocities, gyroscopes), 2 for a specific force
+    (m/s²: accelerometers). The schemas crate's units, read from the channel names (checked by a
+    test). A signal recorded at a cadence s times faster scales by s^order (`train.batches`)."""
+    if layout not in LAYOUTS:
+        raise DataError(f"unknown layout {layout!r} (known: {sorted(LAYOUTS)})")
+
+    def order(name: str) -> int:
+        if "_acc_" in name:
+            return 2
+        if "_vel_" in name or "_gyro_" in name:
+            return 1
+        if name.endswith("_pos_rad") or name.endswith("_pitch"):
+            return 0
+        raise DataError(f"layout {layout!r}: no derivative order for channel {name!r}")
+
+    return np.array([order(c) for c in LAYOUTS[layout]], dtype=np.int64)
+
 
 def _mirror_map(layout: str, pairs: list[tuple[str, str]], negate: list[str]) -> tuple[np.ndarray, np.ndarray]:
     chans = LAYOUTS[layout]

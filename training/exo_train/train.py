@@ -98,6 +98,10 @@ class RunConfig:
     # Supervised training only: random time scaling of each window by s ~ U(1 − a, 1 + a), the
     # target rate scaled with it (`batches`). 0 disables it.
     time_warp: float = 0.0
+    # How a time-warped window's channels change (`batches`): "resample" resamples them only;
+    # "physical" also scales each by s^(its derivative order) — rates by s, the accelerometers'
+    # motion part by s² — so the window is the same motion done s times faster.
+    warp_signals: str = "resample"
     # Training windows from each training session and from its mirror image (legs swapped, the
     # pelvis IMU reflected, the other leg's phase as the label: `data.mirrored`): twice the
     # strides per wearer. Validation and test data are never mirrored.
@@ -223,13 +227,19 @@ class Schedule:
 
 
 def batches(w: D.Windows, ends: np.ndarray, batch: int, with_g_window: bool = False,
-            warp: tuple[float, torch.Generator] | None = None):
+            warp: tuple[float, torch.Generator] | None = None, warp_order: np.ndarray | None = None):
     """Yields (x [B, C, L], g_end [B, 3], terrain [B], g_win [B, 3, L] or None).
 
     `warp = (a, generator)`: each window is resampled in time by a factor s ~ U(1 − a, 1 + a)
     (s recorded samples per window sample, linear interpolation, never before the window's
     session start), so the walking in it is s times faster: the phase at the window's end is
-    unchanged and the target rate is s·φ' (cadence differs between wearers and strides)."""
+    unchanged and the target rate is s·φ' (cadence differs between wearers and strides).
+
+    `warp_order` (per channel, `data.derivative_order`) makes the warped window the signals of
+    the same motion done s times faster, not only resampled: a rate channel (rad/s) is scaled by
+    s, and an accelerometer's motion part — the channel less its mean over the window, which
+    carries gravity — by s² (d/dt x(s·t) = s·x'(s·t)). Without it the channels are resampled
+    only (a slower stride then keeps the joint velocities of a faster one)."""
     L = w.window
     off = np.arange(-L + 1, 1)
     x_all = torch.from_numpy(w.x)
@@ -237,6 +247,8 @@ def batches(w: D.Windows, ends: np.ndarray, batch: int, with_g_window: bool = Fa
     t_all = torch.from_numpy(w.terrain.astype(np.int64))
     off_t = torch.from_numpy(off.astype(np.float64))
     start_all = torch.from_numpy(w.start) if warp is not None and w.start is not None else None
+    order_t = torch.from_numpy(np.asarray(warp_order)).to(x_all.dtype) if warp is not None and warp_order is not None \
+        else None
     for i in range(0, len(ends), batch):
         e = torch.from_numpy(ends[i:i + batch].astype(np.int64))
         g_end = g_all[:, e].T.contiguous()
@@ -253,6 +265,10 @@ def batches(w: D.Windows, ends: np.ndarray, batch: int, with_g_window: bool = Fa
             lo = lo.to(torch.int64)
             hi = torch.minimum(lo + 1, e[:, None])
             x = (x_all[:, lo] * (1 - frac) + x_all[:, hi] * frac).permute(1, 0, 2).contiguous()
+            if order_t is not None:
+                sc = s.to(x.dtype)[:, None] ** order_t[None, :]  # [B, C]: s^order
+                m = x.mean(dim=2, keepdim=True) * (order_t == 2).to(x.dtype)[None, :, None]
+                x = m + sc[:, :, None] * (x - m)
             g_end = g_end.clone()
             g_end[:, 2] *= s.to(g_end.dtype)
             gw = None
@@ -498,6 +514,9 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
     train_ds, val_ds = ds.select(train_s), ds.select(val_s or train_s)
     mean, std = D.norm_stats(train_ds)  # training subjects only
     std_t = torch.as_tensor(np.asarray(std, dtype=np.float32)).reshape(1, -1, 1)
+    if cfg.warp_signals not in D.WARP_SIGNALS:
+        raise ValueError(f"unknown warp_signals {cfg.warp_signals!r}; choose one of {D.WARP_SIGNALS}")
+    warp_order = D.derivative_order(ds.layout) if cfg.warp_signals == "physical" else None
     pre = cfg.mode == "pretrain"
     stride = b.pre_stride if pre else b.train_stride
     if cfg.mirror:
@@ -583,7 +602,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         aug_gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
         warp = (cfg.time_warp, torch.Generator().manual_seed(cfg.seed * 1000 + epoch + 7)) \
             if cfg.time_warp > 0 and not pre else None
-        for x, g, terr, gw in batches(wt, ends, b.batch, with_g_window=pre, warp=warp):
+        for x, g, terr, gw in batches(wt, ends, b.batch, with_g_window=pre, warp=warp, warp_order=warp_order):
             if cfg.augment > 0 and not pre:
                 shape = (x.shape[0], x.shape[1], 1)
                 gain = 1.0 + cfg.augment * torch.randn(shape, generator=aug_gen)

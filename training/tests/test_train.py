@@ -230,6 +230,40 @@ def test_time_warp_resamples_windows_inside_their_session_and_scales_the_rate():
     assert torch.equal(g[:, :2], torch.from_numpy(w.g[:2, w.ends].T.copy()))  # phase unchanged
 
 
+def test_physical_time_warp_scales_rates_by_s_and_motion_acceleration_by_s_squared():
+    from exo_train.data import derivative_order
+    from exo_train.train import batches
+
+    assert derivative_order("hipexo10").tolist() == [0, 0, 1, 1, 1, 1, 1, 2, 2, 2]
+    assert derivative_order("paper21").tolist() == [2, 2, 2, 1, 1, 1, 0] * 3
+    # One session of a sinusoidal motion at 1 Hz, 100 Hz: angle, its rate, and a specific force
+    # (gravity 9.81 plus the motion's acceleration).
+    n, L, f = 3000, 100, 1.0
+    t = np.arange(n) / 100.0
+    w0 = 2 * np.pi * f
+    x = np.stack([np.sin(w0 * t), w0 * np.cos(w0 * t), 9.81 - w0 ** 2 * np.sin(w0 * t)]).astype(np.float32)
+    g = np.stack([np.ones(n), np.zeros(n), np.full(n, 1.0)]).astype(np.float32)
+    z = np.zeros(n, dtype=bool)
+    ends = np.arange(L - 1 + 200, n)
+    w = D.Windows(x, g, np.zeros(n, np.int8), z, ~z, np.zeros(n, np.int16), ["S"], ends, L, np.zeros(n, np.int64))
+    order = np.array([0, 1, 2])
+    (xr, gr, _, _), = batches(w, ends[:500], 500, warp=(0.3, torch.Generator().manual_seed(3)))
+    (xp, gp, _, _), = batches(w, ends[:500], 500, warp=(0.3, torch.Generator().manual_seed(3)), warp_order=order)
+    assert torch.equal(gr, gp)  # same draws of s, same targets
+    s = gp[:, 2].double()  # the target rate is s × 1.0
+    assert float(s.std()) > 0.05
+    assert torch.equal(xp[:, 0], xr[:, 0])  # an angle is only resampled
+    assert torch.allclose(xp[:, 1].double(), s[:, None] * xr[:, 1].double(), atol=1e-4)
+    # The warped window is the motion at s Hz: its rate and acceleration are those of sin(s·w0·t).
+    ang = xp[:, 0].double()
+    d_ang = (ang[:, 2:] - ang[:, :-2]) / 0.02  # central difference, per second
+    assert torch.allclose(d_ang, xp[:, 1, 1:-1].double(), atol=0.05 * w0 * 1.3)
+    acc_motion = xp[:, 2].double() - xp[:, 2].double().mean(dim=1, keepdim=True)
+    raw_motion = xr[:, 2].double() - xr[:, 2].double().mean(dim=1, keepdim=True)
+    assert torch.allclose(acc_motion, s[:, None] ** 2 * raw_motion, atol=1e-3)
+    assert torch.allclose(xp[:, 2].double().mean(dim=1), xr[:, 2].double().mean(dim=1), atol=1e-4)  # gravity kept
+
+
 def test_terrain_balance_evens_out_an_epochs_terrains():
     from exo_train.train import draw, terrain_weights
 
