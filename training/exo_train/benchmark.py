@@ -58,7 +58,6 @@ METHODS: dict[str, tuple[str, dict]] = {
     # every training subject (AB08's level-walking stride, 1.37 s, is 0.13 s longer than any
     # other's; `../shared/data/gt-hipexo/README.md`).
     "tcn-warp": ("learned", {"arch": "tcn", "time_warp": 0.2}),
-    "tcn-warp1": ("learned", {"arch": "tcn", "time_warp": 0.1}),
     "tcn-warp3": ("learned", {"arch": "tcn", "time_warp": 0.3}),
     "tcn-warp-s1": ("learned", {"arch": "tcn", "time_warp": 0.2, "seed_offset": 1}),
     "tcn-pwarp": ("learned", {"arch": "tcn", "time_warp": 0.2, "warp_signals": "physical"}),
@@ -101,7 +100,6 @@ LABELS = {
     "tctst-pre-vpos-bal25": "TCTST + pre-training, a vector per channel token, terrain-balanced windows (β 0.25)",
     "tctst-pre-vpos-bal": "TCTST + pre-training, a vector per channel token, terrain-balanced windows (β 0.5)",
     "tcn-warp": "TCN, time-warped windows (resampled)",
-    "tcn-warp1": "TCN, time-warped windows (resampled, ±10 %)",
     "tcn-warp3": "TCN, time-warped windows (resampled, ±30 %)",
     "tcn-warp-s1": "TCN, time-warped windows (resampled), initialisation seed + 1",
     "tcn-pwarp": "TCN, time-warped windows (as faster or slower motion)",

@@ -194,7 +194,8 @@ def main(argv=None) -> int:
                                                  "tctst-pre-vpos-avg, with terrain-balanced windows "
                                                  "(--balance) tcn-bal25 tcn-bal tcn-bal1 tctst-pre-vpos-bal25 tctst-pre-vpos-bal, TCN "
                                                  "with other initialisations tcn-s1 tcn-s2, with time-warped windows (--time-warp 0.2) "
-                                                 "tcn-warp tctst-pre-vpos-avg-warp and (--warp-signals physical) tcn-pwarp "
+                                                 "tcn-warp tcn-warp-s1 tctst-pre-vpos-avg-warp (±30 %%: tcn-warp3) and (--warp-signals "
+                                                 "physical) tcn-pwarp "
                                                  "tctst-pre-vpos-avg-pwarp, and ensembles "
                                                  "(G averaged over the members' fold models) ens-recipe-tcn2 "
                                                  "ens-bal25-tcn2")

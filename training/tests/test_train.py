@@ -436,3 +436,14 @@ def test_fit_with_average_last_keeps_the_mean_of_the_best_and_last_epochs(sim_hi
     assert all(torch.equal(again["model"][n], best["model"][n]) for n in best["model"])
     with pytest.raises(ValueError, match="choose one"):
         run(RunConfig(out=str(tmp_path / "both"), average_last=True, ema=0.9, **common))
+
+
+@pytest.mark.parametrize("cmd", ["fit", "pretrain", "export", "ensemble", "evaluate", "benchmark", "finetune"])
+def test_every_subcommand_prints_its_help(cmd, capsys):
+    from exo_train.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main([cmd, "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: ") and "--help" in out
