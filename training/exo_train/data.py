@@ -31,8 +31,9 @@ WARP_SIGNALS = ["resample", "physical"]
 def derivative_order(layout: str) -> np.ndarray:
     """Per channel of `layout`, which time derivative of the motion it measures: 0 for an angle
     (rad), 1 for an angular rate (rad/s: joint velocities, gyroscopes), 2 for a specific force
-    (m/s²: accelerometers). The schemas crate's units, read from the channel names (checked by a
-    test). A signal recorded at a cadence s times faster scales by s^order (`train.batches`)."""
+    (m/s²: accelerometers). Read from the channel names, whose suffixes carry the schemas crate's
+    units (`_pos_rad`/`_pitch` rad, `_vel_`/`_gyro_` rad/s, `_acc_` m/s²); a name matching none is
+    an error. A signal recorded at a cadence s times faster scales by s^order (`train.batches`)."""
     if layout not in LAYOUTS:
         raise DataError(f"unknown layout {layout!r} (known: {sorted(LAYOUTS)})")
 
