@@ -10,6 +10,8 @@ offset scored on the cache in seconds.
     .venv/bin/python $P offset $C/tctst-pre-vpos-w100
     .venv/bin/python $P compare $C/tctst-pre-vpos-w150-avg --results runs/bench-real/results \
         --method tctst-pre-vpos --window 150       # against the benchmark's own per-subject results
+    .venv/bin/python $P cache ... --run $R/tctst-pre-vpos-avg-warp-bal25-w200 --epoch-average tail
+                                                   # a --keep-epochs run: the selected to the last epoch
 
 Phase RMSE in % of the cycle over walking samples, per subject and the mean over subjects.
 """
@@ -32,11 +34,14 @@ def cache(a) -> None:
     import torch
 
     from exo_train import data as D
-    from exo_train.train import average_weights, evaluate_model, load_checkpoint, model_from_checkpoint
+    from exo_train.train import average_weights, epoch_average, evaluate_model, load_checkpoint, model_from_checkpoint
 
     torch.set_num_threads(1)
     folds = json.loads(Path(a.folds).read_text())
-    tag = ("-avg" if a.average_last else "") + (f"-{Path(a.checkpoint).stem}" if a.checkpoint != "best.pt" else "")
+    if a.epoch_average and (a.average_last or a.checkpoint != "best.pt"):
+        raise SystemExit("--epoch-average averages the kept epochs itself: no --average-last or --checkpoint")
+    tag = ("-avg" if a.average_last else "") + (f"-{Path(a.checkpoint).stem}" if a.checkpoint != "best.pt" else "") \
+        + (f"-{a.epoch_average}" if a.epoch_average else "")
     out = Path(a.out) / (Path(a.run).name + tag)
     out.mkdir(parents=True, exist_ok=True)
     for k, f in enumerate(folds):
@@ -44,7 +49,9 @@ def cache(a) -> None:
         if not (d / a.checkpoint).exists():
             print(f"fold {k + 1}: no {a.checkpoint} in {d}, skipped")
             continue
-        ck = load_checkpoint(d / a.checkpoint)
+        ck = epoch_average(d, a.epoch_average) if a.epoch_average else load_checkpoint(d / a.checkpoint)
+        if a.epoch_average:
+            print(f"fold {k + 1}: epochs {ck['averaged']['epochs']} averaged", flush=True)
         if a.average_last:
             last = load_checkpoint(d / "last.pt")["model"]
             ck = {**ck, "model": average_weights(ck["model"], last)}
@@ -188,6 +195,9 @@ def main() -> None:
     c.add_argument("--checkpoint", default="best.pt",
                    help="which of each fold's ckpt/ files (default best.pt; selected.pt is the selected epoch's "
                         "weights of an --average-last run)")
+    c.add_argument("--epoch-average", metavar="HOW",
+                   help="a run made with --keep-epochs: its kept epochs averaged, 'tail' (the selected epoch to "
+                        "the last) or 'topK' (the K of lowest validation loss)")
     e = sub.add_parser("ensemble", help="every combination of the caches, G averaged over the windows they share "
                                         "(caches of different look-backs are cut to the same end samples)")
     e.add_argument("folders", nargs="+")

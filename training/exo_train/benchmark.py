@@ -64,6 +64,10 @@ METHODS: dict[str, tuple[str, dict]] = {
     "tctst-pre-vpos-avg-warp": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2}),
     "tctst-pre-vpos-avg-pwarp": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2,
                                              "warp_signals": "physical"}),
+    # The warp with terrain-balanced windows (β 0.25), every epoch's weights kept for studies of
+    # weight averages over the run (`train.epoch_average`).
+    "tctst-pre-vpos-avg-warp-bal25": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2,
+                                                  "balance": 0.25, "keep_epochs": True}),
     # TCN again with other initialisations (the run's seed + 1, + 2; same folds): ensemble members.
     "tcn-s1": ("learned", {"arch": "tcn", "seed_offset": 1}),
     "tcn-s2": ("learned", {"arch": "tcn", "seed_offset": 2}),
@@ -107,6 +111,8 @@ LABELS = {
                                "time-warped windows (resampled)",
     "tctst-pre-vpos-avg-pwarp": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
                                 "time-warped windows (as faster or slower motion)",
+    "tctst-pre-vpos-avg-warp-bal25": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
+                                     "time-warped (resampled) and terrain-balanced (β 0.25) windows",
     "tcn-s1": "TCN, initialisation seed + 1", "tcn-s2": "TCN, initialisation seed + 2",
     "ens-recipe-tcn2": "ensemble: TCTST + pre-training, a vector per channel token, best + last averaged, "
                        "and two TCNs (look-back 100)",

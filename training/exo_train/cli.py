@@ -51,7 +51,8 @@ def _run_config(a, mode: str):
         **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,
             "terrain_detach": a.terrain_detach, "augment": a.augment, "time_warp": a.time_warp,
             "warp_signals": a.warp_signals,
-            "balance": a.balance, "ema": a.ema, "average_last": a.average_last, "pretrain": a.pretrain} if mode == "fit" else
+            "balance": a.balance, "ema": a.ema, "average_last": a.average_last, "keep_epochs": a.keep_epochs,
+            "pretrain": a.pretrain} if mode == "fit" else
            {"mask_ratio": a.mask_ratio, "decoder": not a.no_decoder, "recon_target": a.target,
             "masking": a.masking}),
     )
@@ -131,6 +132,9 @@ def main(argv=None) -> int:
     f.add_argument("--average-last", action="store_true",
                    help="when training ends, keep and export the average of the best epoch's weights and the "
                         "last epoch's (the best epoch's own stay in ckpt/selected.pt); same inference cost")
+    f.add_argument("--keep-epochs", action="store_true",
+                   help="also keep every epoch's weights as ckpt/epochs/eNNN.pt, for studies of weight "
+                        "averages over the run (training/bench/fold_predictions.py cache --epoch-average)")
 
     pr = sub.add_parser("pretrain", help="channel-wise masked reconstruction pre-training")
     _common(pr, "pretrain")

@@ -121,6 +121,10 @@ class RunConfig:
     # terrain the same share of an epoch. Stair descent is 5 % of the real walking and the
     # terrain with the largest error (`terrain_weights`).
     balance: float = 0.0
+    # Also keep each epoch's weights (the weights the run validates) as `ckpt/epochs/eNNN.pt`,
+    # NNN the 1-based epoch: what a study of weight averages over a run's epochs reads
+    # (`epoch_average`). A few MB per epoch; the run's own model is unchanged.
+    keep_epochs: bool = False
 
     def budget_(self) -> Budget:
         if self.budget not in BUDGETS:
@@ -448,11 +452,38 @@ def ensemble_checkpoint(cks: list[dict], names: list[str] | None = None) -> dict
 
 
 SELECTED = "selected.pt"
+EPOCHS = "epochs"
 
 
 def average_weights(a: dict, b: dict) -> dict:
     """The mean of two state dicts of one model; integer buffers are `a`'s."""
     return {n: (v + b[n]) / 2 if v.is_floating_point() else v for n, v in a.items()}
+
+
+def epoch_average(ckpt: Path, how: str) -> dict:
+    """The average of a run's kept epochs (`RunConfig.keep_epochs`) as a checkpoint, metadata
+    from the selected epoch's: `how` is "tail" (every epoch from the selected one to the last,
+    the stretch at the lowered learning rate that `--average-last` samples at its two ends) or
+    "topK" (the K epochs of lowest validation loss). The averaged epochs (1-based) are under
+    "averaged"."""
+    d = ckpt / EPOCHS
+    kept = {int(p.stem[1:]): p for p in sorted(d.glob("e[0-9][0-9][0-9].pt"))}
+    if not kept:
+        raise ValueError(f"{d}: no kept epochs (a run made without --keep-epochs)")
+    sel = load_checkpoint(ckpt / SELECTED if (ckpt / SELECTED).exists() else ckpt / "best.pt")
+    history = load_checkpoint(ckpt / "last.pt")["history"]
+    if how == "tail":
+        first = int(sel["epoch"]) + 1
+        epochs = [e for e in kept if e >= first]
+    elif how.startswith("top") and how[3:].isdigit() and int(how[3:]) > 0:
+        by_loss = sorted((h["val_loss"], h["epoch"]) for h in history if h["epoch"] in kept)
+        epochs = sorted(e for _, e in by_loss[: int(how[3:])])
+    else:
+        raise ValueError(f"epoch average {how!r}: use 'tail' or 'topK' (K a positive integer)")
+    states = [load_checkpoint(kept[e])["model"] for e in epochs]
+    avg = {n: sum(s[n] for s in states) / len(states) if v.is_floating_point() else v
+           for n, v in states[0].items()}
+    return {**sel, "model": avg, "averaged": {"epochs": epochs, "how": how}}
 
 
 def average_best_and_last(ckpt: Path) -> dict:
@@ -664,6 +695,9 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
                  "norm": {"mean": mean.tolist(), "std": std.tolist(), "fitted_on": norm_fitted_on},
                  "pretrain": {"decoder": cfg.decoder, "target": cfg.recon_target, "masking": cfg.masking,
                               "mask_ratio": cfg.mask_ratio} if pre else None}
+        if cfg.keep_epochs:
+            (out / "ckpt" / EPOCHS).mkdir(exist_ok=True)
+            torch.save(state, out / "ckpt" / EPOCHS / f"e{epoch + 1:03d}.pt")
         if sched.best_epoch == epoch:
             torch.save(state, out / "ckpt" / "best.pt")
             (out / "ckpt" / SELECTED).unlink(missing_ok=True)  # a newer selection than an average made

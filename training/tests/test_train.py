@@ -438,6 +438,42 @@ def test_fit_with_average_last_keeps_the_mean_of_the_best_and_last_epochs(sim_hi
         run(RunConfig(out=str(tmp_path / "both"), average_last=True, ema=0.9, **common))
 
 
+def test_keep_epochs_keeps_every_epoch_and_averages_the_tail_or_the_best_k(sim_hipexo, tmp_path):
+    from exo_train.train import EPOCHS, SELECTED, epoch_average
+
+    out = tmp_path / "keep"
+    m = run(RunConfig(data=[str(sim_hipexo)], out=str(out), budget="ci", window=50, progress=False, arch="tcn",
+                      train_subjects=["SIM001", "SIM002"], val_subjects=["SIM003"], average_last=True,
+                      keep_epochs=True, epochs=4))
+    ck = out / "ckpt"
+    kept = sorted(p.name for p in (ck / EPOCHS).iterdir())
+    assert kept == [f"e{e:03d}.pt" for e in range(1, m["epochs"] + 1)]
+    last = torch.load(ck / "last.pt", weights_only=False)
+    sel = torch.load(ck / SELECTED, weights_only=False)
+    # Each kept epoch holds the weights that epoch validated: the last one is last.pt's.
+    final = torch.load(ck / EPOCHS / kept[-1], weights_only=False)
+    assert all(torch.equal(final["model"][n], v) for n, v in last["model"].items())
+    tail = epoch_average(ck, "tail")
+    assert tail["averaged"]["epochs"] == list(range(m["best_epoch"], m["epochs"] + 1))
+    states = [torch.load(ck / EPOCHS / f"e{e:03d}.pt", weights_only=False)["model"] for e in tail["averaged"]["epochs"]]
+    w = next(n for n, v in tail["model"].items() if v.is_floating_point())
+    assert torch.allclose(tail["model"][w], sum(s[w] for s in states) / len(states))
+    assert tail["epoch"] == sel["epoch"]
+    # topK: the K epochs of lowest validation loss, in epoch order.
+    losses = {h["epoch"]: h["val_loss"] for h in last["history"]}
+    top2 = epoch_average(ck, "top2")["averaged"]["epochs"]
+    assert top2 == sorted(sorted(losses, key=losses.get)[:2])
+    assert epoch_average(ck, "top1")["averaged"]["epochs"] == [m["best_epoch"]]
+    for bad in ("top0", "median", "topx"):
+        with pytest.raises(ValueError, match="tail"):
+            epoch_average(ck, bad)
+    with pytest.raises(ValueError, match="without --keep-epochs"):
+        plain = tmp_path / "plain"
+        run(RunConfig(data=[str(sim_hipexo)], out=str(plain), budget="ci", window=50, progress=False, arch="tcn",
+                      train_subjects=["SIM001", "SIM002"], val_subjects=["SIM003"], epochs=1))
+        epoch_average(plain / "ckpt", "tail")
+
+
 @pytest.mark.parametrize("cmd", ["fit", "pretrain", "export", "ensemble", "evaluate", "benchmark", "finetune"])
 def test_every_subcommand_prints_its_help(cmd, capsys):
     from exo_train.cli import main
