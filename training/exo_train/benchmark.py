@@ -64,6 +64,10 @@ METHODS: dict[str, tuple[str, dict]] = {
     "tctst-pre-vpos-avg-warp": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2}),
     "tctst-pre-vpos-avg-pwarp": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2,
                                              "warp_signals": "physical"}),
+    # The warp in pre-training as well (`pretrain_warp`: its own pre-training folders,
+    # `pretrain-tcn-vpos-warp20-wL`).
+    "tctst-prew-vpos-avg-warp": ("learned", {**_RECIPE, "pretrain_warp": 0.2, "average_last": True,
+                                             "time_warp": 0.2}),
     # The warp with terrain-balanced windows (β 0.25), every epoch's weights kept for studies of
     # weight averages over the run (`train.epoch_average`).
     "tctst-pre-vpos-avg-warp-bal25": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2,
@@ -111,6 +115,8 @@ LABELS = {
                                "time-warped windows (resampled)",
     "tctst-pre-vpos-avg-pwarp": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
                                 "time-warped windows (as faster or slower motion)",
+    "tctst-prew-vpos-avg-warp": "TCTST + time-warped pre-training, a vector per channel token, best + last epoch "
+                                "averaged, time-warped windows (resampled)",
     "tctst-pre-vpos-avg-warp-bal25": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
                                      "time-warped (resampled) and terrain-balanced (β 0.25) windows",
     "tcn-s1": "TCN, initialisation seed + 1", "tcn-s2": "TCN, initialisation seed + 2",
@@ -197,7 +203,8 @@ def pretrain_dir(root: Path, over: dict, window: int, k: int) -> Path:
     embedding, model size and channel positional encoding)."""
     size = f"-{over['preset']}" if over.get("preset") else ""
     pos = "-vpos" if over.get("channel_pos", "scalar") != "scalar" else ""
-    return root / "runs" / f"pretrain-{over.get('embedding', 'tcn')}{size}{pos}-w{window}" / f"fold{k}"
+    warp = f"-warp{round(100 * over['pretrain_warp'])}" if over.get("pretrain_warp") else ""
+    return root / "runs" / f"pretrain-{over.get('embedding', 'tcn')}{size}{pos}{warp}-w{window}" / f"fold{k}"
 
 
 def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple, k: int, window: int,
@@ -214,10 +221,11 @@ def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple,
         pre_dir = pretrain_dir(root, over, window, k)
         if not (pre_dir / "metrics.json").exists():
             run(replace(base, out=str(pre_dir), mode="pretrain", arch="tctst", embedding=over.get("embedding", "tcn"),
-                        preset=over.get("preset"), channel_pos=over.get("channel_pos", "scalar")), ds)
+                        preset=over.get("preset"), channel_pos=over.get("channel_pos", "scalar"),
+                        time_warp=over.get("pretrain_warp", 0.0)), ds)
     run_dir = root / "runs" / f"{name}-w{window}" / f"fold{k}"
     if not (run_dir / "metrics.json").exists():
-        kw = {k_: v for k_, v in over.items() if k_ not in ("pretrain", "seed_offset")}
+        kw = {k_: v for k_, v in over.items() if k_ not in ("pretrain", "seed_offset", "pretrain_warp")}
         run(replace(base, out=str(run_dir), pretrain=str(pre_dir) if pre_dir else None,
                     seed=seed + over.get("seed_offset", 0), **kw), ds)
     # The run scored its test subjects on every sample when its budget evaluates at stride 1;

@@ -32,6 +32,14 @@ def _common(p: argparse.ArgumentParser, mode: str):
     p.add_argument("--mirror", action="store_true",
                    help="train also on each training session's mirror image (legs swapped, pelvis IMU "
                         "reflected, labelled with the other leg's phase): twice the strides per wearer")
+    p.add_argument("--time-warp", type=float, default=0.0, metavar="A",
+                   help="random per-window time scaling by U(1-A, 1+A), the target phase rate scaled with it "
+                        "(cadence differences; in pre-training the phase-state channels are warped with the "
+                        "signals); default 0 (off)")
+    p.add_argument("--warp-signals", choices=D.WARP_SIGNALS, default="resample",
+                   help="with --time-warp: 'resample' only resamples the channels; 'physical' also scales "
+                        "each as the same motion done faster would be (rates by s, the accelerometers' "
+                        "motion part by s^2); default resample")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, help="override the budget's epoch count")
     p.add_argument("--max-seconds", type=float, help="wall-clock cap on training")
@@ -47,10 +55,9 @@ def _run_config(a, mode: str):
         embedding=a.embedding, phase_channels=not a.no_phase_channels, channel_pos=a.channel_pos,
         train_subjects=a.train_subjects, val_subjects=a.val_subjects, test_subjects=a.test_subjects,
         seed=a.seed, mirror=a.mirror, epochs=a.epochs, max_seconds=a.max_seconds, threads=a.threads,
-        progress=not a.quiet,
+        progress=not a.quiet, time_warp=a.time_warp, warp_signals=a.warp_signals,
         **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,
-            "terrain_detach": a.terrain_detach, "augment": a.augment, "time_warp": a.time_warp,
-            "warp_signals": a.warp_signals,
+            "terrain_detach": a.terrain_detach, "augment": a.augment,
             "balance": a.balance, "ema": a.ema, "average_last": a.average_last, "keep_epochs": a.keep_epochs,
             "pretrain": a.pretrain} if mode == "fit" else
            {"mask_ratio": a.mask_ratio, "decoder": not a.no_decoder, "recon_target": a.target,
@@ -116,13 +123,6 @@ def main(argv=None) -> int:
     f.add_argument("--augment", type=float, default=0.0, metavar="A",
                    help="random per-window channel gain 1 + A·N(0,1) and offset A·σ·N(0,1) (wearer-to-wearer "
                         "sensor differences); default 0 (off)")
-    f.add_argument("--time-warp", type=float, default=0.0, metavar="A",
-                   help="random per-window time scaling by U(1-A, 1+A), the target phase rate scaled with it "
-                        "(cadence differences); default 0 (off)")
-    f.add_argument("--warp-signals", choices=D.WARP_SIGNALS, default="resample",
-                   help="with --time-warp: 'resample' only resamples the channels; 'physical' also scales "
-                        "each as the same motion done faster would be (rates by s, the accelerometers' "
-                        "motion part by s^2); default resample")
     f.add_argument("--balance", type=float, default=0.0, metavar="BETA",
                    help="terrain-balanced training windows: each drawn with probability ∝ (its terrain's "
                         "share)^-BETA; 1 gives every terrain the same share of an epoch; default 0 (uniform)")
@@ -200,7 +200,10 @@ def main(argv=None) -> int:
                                                  "with other initialisations tcn-s1 tcn-s2, with time-warped windows (--time-warp 0.2) "
                                                  "tcn-warp tcn-warp-s1 tctst-pre-vpos-avg-warp (±30 %%: tcn-warp3) and (--warp-signals "
                                                  "physical) tcn-pwarp "
-                                                 "tctst-pre-vpos-avg-pwarp, and ensembles "
+                                                 "tctst-pre-vpos-avg-pwarp, with the warp in pre-training as "
+                                                 "well tctst-prew-vpos-avg-warp, with the warp and β 0.25 "
+                                                 "(every epoch kept: --keep-epochs) tctst-pre-vpos-avg-warp-bal25, "
+                                                 "and ensembles "
                                                  "(G averaged over the members' fold models) ens-recipe-tcn2 "
                                                  "ens-bal25-tcn2")
     bm.add_argument("--windows", nargs="+", type=int, default=[100], help="look-back windows in samples")

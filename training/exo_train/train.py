@@ -95,8 +95,9 @@ class RunConfig:
     # random offset a·σ_c·N(0, 1) (σ_c the channel's training std): sensor placement and
     # calibration differ between wearers. 0 disables it.
     augment: float = 0.0
-    # Supervised training only: random time scaling of each window by s ~ U(1 − a, 1 + a), the
-    # target rate scaled with it (`batches`). 0 disables it.
+    # Random time scaling of each training window by s ~ U(1 − a, 1 + a), the target rate scaled
+    # with it (`batches`); in pre-training the phase-state channels are warped with the signals.
+    # 0 disables it.
     time_warp: float = 0.0
     # How a time-warped window's channels change (`batches`): "resample" resamples them only;
     # "physical" also scales each by s^(its derivative order) — rates by s, the accelerometers'
@@ -276,6 +277,11 @@ def batches(w: D.Windows, ends: np.ndarray, batch: int, with_g_window: bool = Fa
             g_end = g_end.clone()
             g_end[:, 2] *= s.to(g_end.dtype)
             gw = None
+            if with_g_window:
+                # The phase-state channels as observed signals (pre-training): resampled with
+                # the window, the rate scaled by s.
+                gw = (g_all[:, lo] * (1 - frac) + g_all[:, hi] * frac).permute(1, 0, 2).contiguous()
+                gw[:, 2] *= s.to(gw.dtype)[:, None]
         else:
             idx = e[:, None] + torch.from_numpy(off)[None, :]  # [B, L]
             x = x_all[:, idx].permute(1, 0, 2).contiguous()  # [B, C, L]
@@ -632,7 +638,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
                    disable=not cfg.progress, leave=False)
         aug_gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
         warp = (cfg.time_warp, torch.Generator().manual_seed(cfg.seed * 1000 + epoch + 7)) \
-            if cfg.time_warp > 0 and not pre else None
+            if cfg.time_warp > 0 else None
         for x, g, terr, gw in batches(wt, ends, b.batch, with_g_window=pre, warp=warp, warp_order=warp_order):
             if cfg.augment > 0 and not pre:
                 shape = (x.shape[0], x.shape[1], 1)

@@ -110,8 +110,9 @@ def test_each_pretraining_variant_has_its_own_folder():
     assert pre["tctst-pre-vpos"] == Path("R/runs/pretrain-tcn-vpos-w100/fold2")
     # A fit-only option (the weight average) shares its recipe's pre-training; anything that
     # changes the pre-trained model gets its own folder.
-    assert pre["tctst-pre-vpos-ema"] == pre["tctst-pre-vpos"]
-    model_keys = lambda m: tuple(METHODS[m][1].get(k) for k in ("embedding", "preset", "channel_pos"))
+    assert pre["tctst-pre-vpos-ema"] == pre["tctst-pre-vpos"] == pre["tctst-pre-vpos-avg-warp"]
+    assert pre["tctst-prew-vpos-avg-warp"] == Path("R/runs/pretrain-tcn-vpos-warp20-w100/fold2")
+    model_keys = lambda m: tuple(METHODS[m][1].get(k) for k in ("embedding", "preset", "channel_pos", "pretrain_warp"))
     assert len(set(pre.values())) == len({model_keys(m) for m in pre})
 
 

@@ -230,6 +230,33 @@ def test_time_warp_resamples_windows_inside_their_session_and_scales_the_rate():
     assert torch.equal(g[:, :2], torch.from_numpy(w.g[:2, w.ends].T.copy()))  # phase unchanged
 
 
+def test_time_warp_in_pretraining_warps_the_phase_state_window_with_the_signals(sim_hipexo, tmp_path):
+    from exo_train.train import batches
+
+    # A phase that advances 0.01 cycle per sample: the warped window's phase advances s × 0.01.
+    n, L = 400, 50
+    phi = (np.arange(n) * 0.01) % 1.0
+    x = np.stack([np.arange(n, dtype=np.float32)] * 2)
+    g = np.stack([np.cos(2 * np.pi * phi), np.sin(2 * np.pi * phi), np.full(n, 0.01)]).astype(np.float32)
+    z = np.zeros(n, dtype=bool)
+    ends = np.arange(L - 1 + 100, n)
+    w = D.Windows(x, g, np.zeros(n, np.int8), z, ~z, np.zeros(n, np.int16), ["S"], ends, L, np.zeros(n, np.int64))
+    (xw, ge, _, gw), = batches(w, ends, len(ends), with_g_window=True, warp=(0.3, torch.Generator().manual_seed(2)))
+    s = (xw[:, 0, 1:] - xw[:, 0, :-1]).double().mean(dim=1)  # the recorded samples per window sample
+    assert float(s.std()) > 0.05
+    assert gw.shape == (len(ends), 3, L)
+    assert torch.allclose(gw[:, :, -1], ge, atol=1e-6)  # the window's last sample is its target
+    assert torch.allclose(gw[:, 2].double(), 0.01 * s[:, None].expand(-1, L), atol=1e-6)
+    ph = torch.atan2(gw[:, 1], gw[:, 0]).double() / (2 * np.pi)
+    step = (ph[:, 1:] - ph[:, :-1] + 0.5) % 1.0 - 0.5
+    assert torch.allclose(step, 0.01 * s[:, None].expand_as(step), atol=2e-4)
+    # A pre-training run with it (the phase-state window is one of its observed signals).
+    m = run(RunConfig(data=[str(sim_hipexo)], out=str(tmp_path / "pre"), mode="pretrain", budget="ci", window=50,
+                      progress=False, train_subjects=["SIM001", "SIM002"], val_subjects=["SIM003"], epochs=1,
+                      time_warp=0.2))
+    assert m["epochs"] == 1 and np.isfinite(m["best_val_loss"])
+
+
 def test_physical_time_warp_scales_rates_by_s_and_motion_acceleration_by_s_squared():
     from exo_train.data import derivative_order
     from exo_train.train import batches
