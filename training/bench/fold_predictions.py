@@ -46,6 +46,9 @@ def cache(a) -> None:
     out.mkdir(parents=True, exist_ok=True)
     for k, f in enumerate(folds):
         d = Path(a.run) / f"fold{k}" / "ckpt"
+        if not (d.parent / "metrics.json").exists():
+            print(f"fold {k + 1}: its run has not finished (no metrics.json), skipped")
+            continue
         if not (d / a.checkpoint).exists():
             print(f"fold {k + 1}: no {a.checkpoint} in {d}, skipped")
             continue
