@@ -269,7 +269,10 @@ def batches(w: D.Windows, ends: np.ndarray, batch: int, with_g_window: bool = Fa
             frac = (pos - lo).to(x_all.dtype)
             lo = lo.to(torch.int64)
             hi = torch.minimum(lo + 1, e[:, None])
-            x = (x_all[:, lo] * (1 - frac) + x_all[:, hi] * frac).permute(1, 0, 2).contiguous()
+            def lerp(a: torch.Tensor) -> torch.Tensor:  # [C, N] at the warped positions → [B, C, L]
+                return (a[:, lo] * (1 - frac) + a[:, hi] * frac).permute(1, 0, 2).contiguous()
+
+            x = lerp(x_all)
             if order_t is not None:
                 sc = s.to(x.dtype)[:, None] ** order_t[None, :]  # [B, C]: s^order
                 m = x.mean(dim=2, keepdim=True) * (order_t == 2).to(x.dtype)[None, :, None]
@@ -280,7 +283,7 @@ def batches(w: D.Windows, ends: np.ndarray, batch: int, with_g_window: bool = Fa
             if with_g_window:
                 # The phase-state channels as observed signals (pre-training): resampled with
                 # the window, the rate scaled by s.
-                gw = (g_all[:, lo] * (1 - frac) + g_all[:, hi] * frac).permute(1, 0, 2).contiguous()
+                gw = lerp(g_all)
                 gw[:, 2] *= s.to(gw.dtype)[:, None]
         else:
             idx = e[:, None] + torch.from_numpy(off)[None, :]  # [B, L]
@@ -461,9 +464,15 @@ SELECTED = "selected.pt"
 EPOCHS = "epochs"
 
 
+def mean_weights(states: list[dict]) -> dict:
+    """The mean of state dicts of one model; integer buffers are the first's."""
+    return {n: sum(s[n] for s in states) / len(states) if v.is_floating_point() else v
+            for n, v in states[0].items()}
+
+
 def average_weights(a: dict, b: dict) -> dict:
     """The mean of two state dicts of one model; integer buffers are `a`'s."""
-    return {n: (v + b[n]) / 2 if v.is_floating_point() else v for n, v in a.items()}
+    return mean_weights([a, b])
 
 
 def epoch_average(ckpt: Path, how: str) -> dict:
@@ -486,9 +495,7 @@ def epoch_average(ckpt: Path, how: str) -> dict:
         epochs = sorted(e for _, e in by_loss[: int(how[3:])])
     else:
         raise ValueError(f"epoch average {how!r}: use 'tail' or 'topK' (K a positive integer)")
-    states = [load_checkpoint(kept[e])["model"] for e in epochs]
-    avg = {n: sum(s[n] for s in states) / len(states) if v.is_floating_point() else v
-           for n, v in states[0].items()}
+    avg = mean_weights([load_checkpoint(kept[e])["model"] for e in epochs])
     return {**sel, "model": avg, "averaged": {"epochs": epochs, "how": how}}
 
 
