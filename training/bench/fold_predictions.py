@@ -12,6 +12,9 @@ offset scored on the cache in seconds.
         --method tctst-pre-vpos --window 150       # against the benchmark's own per-subject results
     .venv/bin/python $P cache ... --run $R/tctst-pre-vpos-avg-warp-bal25-w200 --epoch-average tail
                                                    # a --keep-epochs run: the selected to the last epoch
+    .venv/bin/python $P cache ... --run $R/tctst-pre-vpos-avg-warp-w200 --soup $R/tctst-pre-vpos-avg-warp-bal25-w200
+                                                   # a weight soup: each fold's models of several runs
+                                                   # fitted from the same pre-training, weights averaged
 
 Phase RMSE in % of the cycle over walking samples, per subject and the mean over subjects.
 """
@@ -34,14 +37,16 @@ def cache(a) -> None:
     import torch
 
     from exo_train import data as D
-    from exo_train.train import average_weights, epoch_average, evaluate_model, load_checkpoint, model_from_checkpoint
+    from exo_train.train import (average_weights, epoch_average, evaluate_model, load_checkpoint, mean_weights,
+                                 model_from_checkpoint)
 
     torch.set_num_threads(1)
     folds = json.loads(Path(a.folds).read_text())
     if a.epoch_average and (a.average_last or a.checkpoint != "best.pt"):
         raise SystemExit("--epoch-average averages the kept epochs itself: no --average-last or --checkpoint")
     tag = ("-avg" if a.average_last else "") + (f"-{Path(a.checkpoint).stem}" if a.checkpoint != "best.pt" else "") \
-        + (f"-{a.epoch_average}" if a.epoch_average else "")
+        + (f"-{a.epoch_average}" if a.epoch_average else "") \
+        + "".join(f"-soup-{Path(r).name}" for r in a.soup)
     out = Path(a.out) / (Path(a.run).name + tag)
     out.mkdir(parents=True, exist_ok=True)
     for k, f in enumerate(folds):
@@ -58,6 +63,14 @@ def cache(a) -> None:
         if a.average_last:
             last = load_checkpoint(d / "last.pt")["model"]
             ck = {**ck, "model": average_weights(ck["model"], last)}
+        if a.soup:
+            others = [load_checkpoint(Path(r) / f"fold{k}" / "ckpt" / "best.pt") for r in a.soup]
+            bad = [r for r, o in zip(a.soup, others) if o["window"] != ck["window"]
+                   or o["model"].keys() != ck["model"].keys()]
+            if bad:
+                raise SystemExit(f"--soup: {bad} fold {k + 1} is not the same model as {a.run}'s")
+            ck = {**ck, "model": mean_weights([ck["model"]] + [o["model"] for o in others])}
+            print(f"fold {k + 1}: weights of {1 + len(others)} runs averaged", flush=True)
         for s in f["test"]:
             dst = out / f"{s}.npz"
             if dst.exists():
@@ -198,6 +211,9 @@ def main() -> None:
     c.add_argument("--checkpoint", default="best.pt",
                    help="which of each fold's ckpt/ files (default best.pt; selected.pt is the selected epoch's "
                         "weights of an --average-last run)")
+    c.add_argument("--soup", nargs="+", default=[], metavar="RUN",
+                   help="more run folders of the same model fitted from the same pre-training: each fold's "
+                        "best.pt weights averaged with --run's (a weight soup, one model's inference)")
     c.add_argument("--epoch-average", metavar="HOW",
                    help="a run made with --keep-epochs: its kept epochs averaged, 'tail' (the selected epoch to "
                         "the last) or 'topK' (the K of lowest validation loss)")
