@@ -64,9 +64,13 @@ def cache(a) -> None:
             last = load_checkpoint(d / "last.pt")["model"]
             ck = {**ck, "model": average_weights(ck["model"], last)}
         if a.soup:
+            missing = [r for r in a.soup if not (Path(r) / f"fold{k}" / "metrics.json").exists()]
+            if missing:
+                print(f"fold {k + 1}: the soup's {missing} have not finished this fold, skipped")
+                continue
             others = [load_checkpoint(Path(r) / f"fold{k}" / "ckpt" / "best.pt") for r in a.soup]
             bad = [r for r, o in zip(a.soup, others) if o["window"] != ck["window"]
-                   or o["model"].keys() != ck["model"].keys()]
+                   or o["model"].keys() != ck["model"].keys() or o["norm"] != ck["norm"]]
             if bad:
                 raise SystemExit(f"--soup: {bad} fold {k + 1} is not the same model as {a.run}'s")
             ck = {**ck, "model": mean_weights([ck["model"]] + [o["model"] for o in others])}
