@@ -49,11 +49,16 @@ def cache(a) -> None:
         + "".join(f"-soup-{Path(r).name}" for r in a.soup)
     out = Path(a.out) / (Path(a.run).name + tag)
     out.mkdir(parents=True, exist_ok=True)
+    runs = [Path(a.run), *map(Path, a.soup)]
     for k, f in enumerate(folds):
-        d = Path(a.run) / f"fold{k}" / "ckpt"
-        if not (d.parent / "metrics.json").exists():
-            print(f"fold {k + 1}: its run has not finished (no metrics.json), skipped")
+        todo = [s for s in f["test"] if not (out / f"{s}.npz").exists()]
+        if not todo:
             continue
+        unfinished = [str(r) for r in runs if not (r / f"fold{k}" / "metrics.json").exists()]
+        if unfinished:
+            print(f"fold {k + 1}: {unfinished} have not finished this fold (no metrics.json), skipped")
+            continue
+        d = runs[0] / f"fold{k}" / "ckpt"
         if not (d / a.checkpoint).exists():
             print(f"fold {k + 1}: no {a.checkpoint} in {d}, skipped")
             continue
@@ -64,26 +69,20 @@ def cache(a) -> None:
             last = load_checkpoint(d / "last.pt")["model"]
             ck = {**ck, "model": average_weights(ck["model"], last)}
         if a.soup:
-            missing = [r for r in a.soup if not (Path(r) / f"fold{k}" / "metrics.json").exists()]
-            if missing:
-                print(f"fold {k + 1}: the soup's {missing} have not finished this fold, skipped")
-                continue
-            others = [load_checkpoint(Path(r) / f"fold{k}" / "ckpt" / "best.pt") for r in a.soup]
+            others = [load_checkpoint(r / f"fold{k}" / "ckpt" / "best.pt") for r in runs[1:]]
             bad = [r for r, o in zip(a.soup, others) if o["window"] != ck["window"]
                    or o["model"].keys() != ck["model"].keys() or o["norm"] != ck["norm"]]
             if bad:
                 raise SystemExit(f"--soup: {bad} fold {k + 1} is not the same model as {a.run}'s")
             ck = {**ck, "model": mean_weights([ck["model"]] + [o["model"] for o in others])}
             print(f"fold {k + 1}: weights of {1 + len(others)} runs averaged", flush=True)
-        for s in f["test"]:
-            dst = out / f"{s}.npz"
-            if dst.exists():
-                continue
+        model = model_from_checkpoint(ck)
+        for s in todo:
             t0 = time.time()
             w = D.windows(D.load([a.data], [s]), ck["window"], 1)
-            _, g, _ = evaluate_model(model_from_checkpoint(ck), w)
+            _, g, _ = evaluate_model(model, w)
             e = w.ends
-            np.savez(dst, g=g, tg=w.g[:, e].T, walking=w.walking[e], ends=e)
+            np.savez(out / f"{s}.npz", g=g, tg=w.g[:, e].T, walking=w.walking[e], ends=e)
             print(f"fold {k + 1} {s}: {len(e)} windows, {time.time() - t0:.0f} s", flush=True)
     print(f"cached in {out}")
 
