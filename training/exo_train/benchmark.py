@@ -59,6 +59,13 @@ METHODS: dict[str, tuple[str, dict]] = {
     # other's; `../shared/data/gt-hipexo/README.md`).
     "tcn-warp": ("learned", {"arch": "tcn", "time_warp": 0.2}),
     "tcn-warp3": ("learned", {"arch": "tcn", "time_warp": 0.3}),
+    # Peak channels (`models.PeakFeatures`) of the labelled leg's angle: below its running
+    # maximum over 1 s, samples since it. The TCTST recipe's pre-training is the one without them
+    # (their tokens start from a zero position vector, `train.pretrained_backbone`).
+    "tcn-warp-peak": ("learned", {"arch": "tcn", "time_warp": 0.2, "peak_features": ["angle"]}),
+    "tcn-warp-peak50": ("learned", {"arch": "tcn", "time_warp": 0.2, "peak_features": ["angle"], "peak_window": 50}),
+    "tctst-pre-vpos-avg-warp-peak": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2,
+                                                 "peak_features": ["angle"]}),
     "tcn-warp-s1": ("learned", {"arch": "tcn", "time_warp": 0.2, "seed_offset": 1}),
     "tcn-pwarp": ("learned", {"arch": "tcn", "time_warp": 0.2, "warp_signals": "physical"}),
     "tctst-pre-vpos-avg-warp": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2}),
@@ -109,6 +116,10 @@ LABELS = {
     "tctst-pre-vpos-bal": "TCTST + pre-training, a vector per channel token, terrain-balanced windows (β 0.5)",
     "tcn-warp": "TCN, time-warped windows (resampled)",
     "tcn-warp3": "TCN, time-warped windows (resampled, ±30 %)",
+    "tcn-warp-peak": "TCN, time-warped windows (resampled), peak channels of the leg angle",
+    "tcn-warp-peak50": "TCN, time-warped windows (resampled), peak channels of the leg angle over 0.5 s",
+    "tctst-pre-vpos-avg-warp-peak": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
+                                    "time-warped windows (resampled), peak channels of the leg angle",
     "tcn-warp-s1": "TCN, time-warped windows (resampled), initialisation seed + 1",
     "tcn-pwarp": "TCN, time-warped windows (as faster or slower motion)",
     "tctst-pre-vpos-avg-warp": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "

@@ -40,6 +40,12 @@ def _common(p: argparse.ArgumentParser, mode: str):
                    help="with --time-warp: 'resample' only resamples the channels; 'physical' also scales "
                         "each as the same motion done faster would be (rates by s, the accelerometers' "
                         "motion part by s^2); default resample")
+    p.add_argument("--peak-features", nargs="+", metavar="CH",
+                   help="derived channels computed in the model for these sensor channels (layout names, or "
+                        "'angle' for the labelled leg's hip or thigh angle): how far below its maximum over "
+                        "the last --peak-window samples the channel is, and how long ago that maximum was")
+    p.add_argument("--peak-window", type=int, default=100, metavar="N",
+                   help="samples the peak channels' running maximum spans (default 100)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, help="override the budget's epoch count")
     p.add_argument("--max-seconds", type=float, help="wall-clock cap on training")
@@ -56,6 +62,7 @@ def _run_config(a, mode: str):
         train_subjects=a.train_subjects, val_subjects=a.val_subjects, test_subjects=a.test_subjects,
         seed=a.seed, mirror=a.mirror, epochs=a.epochs, max_seconds=a.max_seconds, threads=a.threads,
         progress=not a.quiet, time_warp=a.time_warp, warp_signals=a.warp_signals,
+        peak_features=a.peak_features, peak_window=a.peak_window,
         **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,
             "terrain_detach": a.terrain_detach, "augment": a.augment,
             "balance": a.balance, "ema": a.ema, "average_last": a.average_last, "keep_epochs": a.keep_epochs,

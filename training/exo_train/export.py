@@ -170,8 +170,10 @@ def architecture(mc: dict) -> str:
     with their look-backs: `ensemble[tctst-tcn-e96h4n4@200+tcn-tcn-e96h4n4@100]`."""
     if mc.get("arch") == "ensemble":
         return "ensemble[" + "+".join(f"{architecture(m)}@{m['window']}" for m in mc["members"]) + "]"
+    peaks = mc.get("peak_channels") or []
     return (f"{mc['arch']}-{mc['embedding']}-e{mc['emb_dim']}h{mc['n_heads']}n{mc['n_layers']}"
-            + ("-terrain" if mc.get("terrain_head") else ""))
+            + ("-terrain" if mc.get("terrain_head") else "")
+            + (f"-peak{mc.get('peak_window', 100)}c" + ".".join(map(str, peaks)) if peaks else ""))
 
 
 def manifest(ck: dict, sha: str, metrics: dict, training_data: dict, model_id: str, version: int,

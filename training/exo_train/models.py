@@ -44,10 +44,21 @@ class ModelConfig:
     lstm_layers: int = 4
     baseline_dim: int = 384
     patch_len: int = 10
+    # Peak channels (`PeakFeatures`): for each of these sensor channels (indices into the
+    # layout), two derived channels computed inside the model from the window itself: how far
+    # the channel is below its maximum over the last `peak_window` samples, and how many
+    # samples ago that maximum was. Empty: none (the paper's models).
+    peak_channels: list[int] = field(default_factory=list)
+    peak_window: int = 100
+
+    @property
+    def n_inputs(self) -> int:
+        """Channels the network reads: the sensors and the derived peak channels."""
+        return self.n_channels + 2 * len(self.peak_channels)
 
     @property
     def tokens(self) -> int:
-        return self.n_channels + (N_PHASE_STATE if self.phase_channels else 0)
+        return self.n_inputs + (N_PHASE_STATE if self.phase_channels else 0)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -87,6 +98,55 @@ class Normalise(nn.Module):
 
     def forward(self, x):  # [B, C, L]
         return (x - self.mean[None, :, None]) / self.std[None, :, None]
+
+
+class PeakFeatures(nn.Module):
+    """Derived channels of a few sensor channels, computed from the window in the graph: for
+    channel c at each sample t of the window, `drop` = max(z_c[t−W+1..t]) − z_c[t] and `age` =
+    (t − the latest sample where that maximum is reached) / W, W = `peak_window`, the maximum
+    taken over what the window holds (its first W − 1 samples see a shorter past).
+
+    The gait-phase labels of hip-exoskeleton recordings are often tied to an extreme of the hip
+    angle (in `hipexo10` every labelled heel strike is a local maximum of the left hip angle,
+    `docs/benchmark-hipexo10`): the two channels give the network the time since the last
+    extreme at sample resolution, which a convolution and max-pool stack reads only coarsely.
+    Causal (each value uses the past only), a function of the window (so training augmentations
+    that change the window, such as the time warp, change them consistently), and exported with
+    the model: the device's input contract stays the layout's sensor channels. Without channels
+    the module is the identity."""
+
+    BIG = 1.0e4
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.channels = [int(c) for c in cfg.peak_channels]
+        bad = [c for c in self.channels if not 0 <= c < cfg.n_channels]
+        if bad:
+            raise ValueError(f"peak channels {bad} outside the {cfg.n_channels} sensor channels")
+        w, L = int(cfg.peak_window), int(cfg.window)
+        if self.channels and not 2 <= w <= 4 * L:
+            raise ValueError(f"peak_window {w} must be between 2 and 4× the window ({L})")
+        self.w = w
+        if self.channels:
+            # idx[t, k]: sample t − k of the window in the series padded with W − 1 samples in front.
+            t = torch.arange(L)[:, None]
+            k = torch.arange(w)[None, :]
+            self.register_buffer("idx", (t + (w - 1) - k).reshape(-1), persistent=False)
+
+    def forward(self, z):  # [B, C, L] -> [B, C + 2·len(channels), L]
+        if not self.channels:
+            return z
+        b, _, L = z.shape
+        out = [z]
+        pad = torch.full((b, self.w - 1), -self.BIG, dtype=z.dtype, device=z.device)
+        for c in self.channels:
+            s = z[:, c, :]
+            # [B, L, W], k = 0 the newest; a Gather along one axis (tract runs it as a copy)
+            win = torch.index_select(torch.cat([pad, s], dim=1), 1, self.idx).reshape(b, L, self.w)
+            m = win.amax(dim=2)
+            age = win.argmax(dim=2).to(z.dtype)  # the first maximum: the newest sample reaching it
+            out += [(m - s)[:, None, :], (age / self.w)[:, None, :]]
+        return torch.cat(out, dim=1)
 
 
 class ChannelTCN(nn.Module):
@@ -186,6 +246,7 @@ class TCTSTBackbone(nn.Module):
             raise ValueError(f"unknown embedding {cfg.embedding!r}; choose one of {sorted(EMBEDDINGS)}")
         self.cfg = cfg
         self.norm = Normalise(cfg.n_channels)
+        self.peaks = PeakFeatures(cfg)
         self.embed = EMBEDDINGS[cfg.embedding](cfg.window, cfg.emb_dim)
         # The paper: a 1-D learnable parameter of size C', broadcast to [C', E] ("scalar"); or
         # one learnable E-vector per token ("vector").
@@ -197,8 +258,9 @@ class TCTSTBackbone(nn.Module):
             self.register_buffer("g_zeros", torch.zeros(1, N_PHASE_STATE, cfg.window), persistent=False)
 
     def tokens_input(self, x, g=None):
-        """[B, C, L] raw → [B, C', L] normalised, with G channels (zeros when `g` is None)."""
-        x = self.norm(x)
+        """[B, C, L] raw → [B, C', L] normalised, with the peak and G channels (G zeros when `g`
+        is None)."""
+        x = self.peaks(self.norm(x))
         if self.cfg.phase_channels:
             if g is None:
                 g = self.g_zeros.expand(x.shape[0], -1, -1)
@@ -209,8 +271,8 @@ class TCTSTBackbone(nn.Module):
         b, c, l = z.shape
         return self.embed(z.reshape(b * c, l)).reshape(b, c, -1) + self.pos
 
-    def sensor_tokens(self, x):  # [B, C, L] raw -> [B, C, E]: the sensor channels embedded
-        z = self.norm(x)
+    def sensor_tokens(self, x):  # [B, C, L] raw -> [B, C + peak channels, E]: the sensor channels embedded
+        z = self.peaks(self.norm(x))
         b, c, length = z.shape
         return self.embed(z.reshape(b * c, length)).reshape(b, c, -1)
 
@@ -332,12 +394,13 @@ class BiLSTM(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.norm = Normalise(cfg.n_channels)
-        self.lstm = nn.LSTM(cfg.n_channels, cfg.lstm_hidden, cfg.lstm_layers, batch_first=True,
+        self.peaks = PeakFeatures(cfg)
+        self.lstm = nn.LSTM(cfg.n_inputs, cfg.lstm_hidden, cfg.lstm_layers, batch_first=True,
                             bidirectional=True)
         self.head = head(2 * cfg.lstm_hidden, cfg.latent_dim, cfg.dropout, 3)
 
     def forward(self, x):
-        out, _ = self.lstm(self.norm(x).transpose(1, 2))  # [B, L, 2H]
+        out, _ = self.lstm(self.peaks(self.norm(x)).transpose(1, 2))  # [B, L, 2H]
         return self.head(out[:, -1])
 
 
@@ -349,16 +412,17 @@ class TCNBaseline(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.norm = Normalise(cfg.n_channels)
+        self.peaks = PeakFeatures(cfg)
         d = cfg.baseline_dim
         self.net = nn.Sequential(
-            nn.Conv1d(cfg.n_channels, 32, 3, padding=1), nn.ReLU(), nn.MaxPool1d(2),
+            nn.Conv1d(cfg.n_inputs, 32, 3, padding=1), nn.ReLU(), nn.MaxPool1d(2),
             nn.Conv1d(32, 64, 3, padding=1), nn.ReLU(), nn.MaxPool1d(2),
             nn.Flatten(), nn.Linear(64 * (cfg.window // 4), d),
         )
         self.head = head(d, cfg.latent_dim, cfg.dropout, 3)
 
     def forward(self, x):
-        return self.head(self.net(self.norm(x)))
+        return self.head(self.net(self.peaks(self.norm(x))))
 
 
 class PatchTST(nn.Module):
@@ -370,17 +434,18 @@ class PatchTST(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.norm = Normalise(cfg.n_channels)
+        self.peaks = PeakFeatures(cfg)
         self.p = cfg.patch_len
         self.n = cfg.window // self.p
         d = cfg.baseline_dim
-        self.proj = nn.Linear(cfg.n_channels * self.p, d)
+        self.proj = nn.Linear(cfg.n_inputs * self.p, d)
         self.pos = nn.Parameter(torch.zeros(1, self.n, d))
         sub = ModelConfig(**{**cfg.to_dict(), "emb_dim": d})
         self.encoder = encoder_layers(sub, cfg.n_layers)
         self.head = head(d, cfg.latent_dim, cfg.dropout, 3)
 
     def forward(self, x):
-        x = self.norm(x)[:, :, : self.n * self.p]  # [B, C, n·p]
+        x = self.peaks(self.norm(x))[:, :, : self.n * self.p]  # [B, C + peak channels, n·p]
         b, c, _ = x.shape
         patches = x.reshape(b, c, self.n, self.p).permute(0, 2, 1, 3).reshape(b, self.n, c * self.p)
         h = self.encoder(self.proj(patches) + self.pos)

@@ -126,6 +126,11 @@ class RunConfig:
     # NNN the 1-based epoch: what a study of weight averages over a run's epochs reads
     # (`epoch_average`). A few MB per epoch; the run's own model is unchanged.
     keep_epochs: bool = False
+    # Sensor channels (layout names; "angle" is the labelled leg's hip or thigh angle of the
+    # layout) that get the model's derived peak channels (`models.PeakFeatures`: below the
+    # running maximum, samples since it), over the last `peak_window` samples. None: none.
+    peak_features: list[str] | None = None
+    peak_window: int = 100
 
     def budget_(self) -> Budget:
         if self.budget not in BUDGETS:
@@ -391,12 +396,50 @@ def plot_curves(history: list[dict], path: Path, title: str):
     plt.close(fig)
 
 
+def peak_channel_indices(names: list[str] | None, layout: str) -> list[int]:
+    """The layout indices of `RunConfig.peak_features` ("angle": the labelled leg's angle)."""
+    from .baselines import ANGLE_CHANNEL
+
+    chans = D.LAYOUTS[layout]
+    out = []
+    for n in names or []:
+        c = ANGLE_CHANNEL.get(layout) if n == "angle" else n
+        if c not in chans:
+            raise ValueError(f"peak feature channel {n!r} is not a channel of layout {layout} ({', '.join(chans)})")
+        if chans.index(c) in out:
+            raise ValueError(f"peak feature channel {n!r} given twice")
+        out.append(chans.index(c))
+    return out
+
+
 def _model_config(cfg: RunConfig, ds: D.Dataset) -> ModelConfig:
     b = cfg.budget_()
     return preset(cfg.preset or b.preset, arch=cfg.arch, embedding=cfg.embedding,
                   n_channels=len(ds.channels), window=cfg.window, phase_channels=cfg.phase_channels,
                   terrain_head=cfg.terrain_head and cfg.arch == "tctst",
-                  terrain_detach=cfg.terrain_detach, channel_pos=cfg.channel_pos)
+                  terrain_detach=cfg.terrain_detach, channel_pos=cfg.channel_pos,
+                  peak_channels=peak_channel_indices(cfg.peak_features, ds.layout), peak_window=cfg.peak_window)
+
+
+def pretrained_backbone(ck: dict, mcfg: ModelConfig) -> dict:
+    """The backbone weights of a pre-training checkpoint for a fit of `mcfg` (normalisation
+    excluded). A pre-training without the fit's peak channels gives their tokens a zero
+    position vector, the sensor and phase-state tokens keeping theirs (the channel-wise
+    embedding and the encoder do not depend on the number of tokens)."""
+    pmc = ck.get("model_config", {})
+    bb = {k[len("backbone."):]: v for k, v in ck["model"].items()
+          if k.startswith("backbone.") and not k.startswith("backbone.norm.")}
+    have, want = list(pmc.get("peak_channels", [])), list(mcfg.peak_channels)
+    if have == want:
+        return bb
+    if have:
+        raise ValueError(f"the pre-training has peak channels {have}, this fit {want}: pre-train with the fit's")
+    pos = bb["pos"]
+    n = mcfg.n_channels
+    if pos.shape[0] != n + (mcfg.tokens - mcfg.n_inputs):
+        raise ValueError(f"pre-trained position encoding of {pos.shape[0]} tokens for {n} sensor channels")
+    bb["pos"] = torch.cat([pos[:n], pos.new_zeros(2 * len(want), pos.shape[1]), pos[n:]], dim=0)
+    return bb
 
 
 def load_checkpoint(path) -> dict:
@@ -593,8 +636,7 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
             if pre_pos != mcfg.channel_pos:
                 raise ValueError(f"--pretrain {cfg.pretrain} was made with --channel-pos {pre_pos}; "
                                  f"this fit has --channel-pos {mcfg.channel_pos}")
-            bb = {k[len("backbone."):]: v for k, v in ck["model"].items()
-                  if k.startswith("backbone.") and not k.startswith("backbone.norm.")}
+            bb = pretrained_backbone(ck, mcfg)
             missing, unexpected = model.backbone.load_state_dict(bb, strict=False)
             if unexpected or [k for k in missing if not k.startswith("norm.")]:
                 raise ValueError(f"pre-trained backbone does not fit: missing {missing}, unexpected {unexpected}")
