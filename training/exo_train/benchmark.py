@@ -66,6 +66,10 @@ METHODS: dict[str, tuple[str, dict]] = {
     "tcn-warp-peak50": ("learned", {"arch": "tcn", "time_warp": 0.2, "peak_features": ["angle"], "peak_window": 50}),
     "tctst-pre-vpos-avg-warp-peak": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2,
                                                  "peak_features": ["angle"]}),
+    # The same pre-trained with the peak channels as well (`pretrain_peaks`: its own pre-training
+    # folders, `pretrain-tcn-vpos-peak100angle-wL`).
+    "tctst-prepk-vpos-avg-warp-peak": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2,
+                                                   "peak_features": ["angle"], "pretrain_peaks": True}),
     "tcn-warp-s1": ("learned", {"arch": "tcn", "time_warp": 0.2, "seed_offset": 1}),
     "tcn-pwarp": ("learned", {"arch": "tcn", "time_warp": 0.2, "warp_signals": "physical"}),
     "tctst-pre-vpos-avg-warp": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2}),
@@ -118,6 +122,9 @@ LABELS = {
     "tcn-warp3": "TCN, time-warped windows (resampled, ±30 %)",
     "tcn-warp-peak": "TCN, time-warped windows (resampled), peak channels of the leg angle",
     "tcn-warp-peak50": "TCN, time-warped windows (resampled), peak channels of the leg angle over 0.5 s",
+    "tctst-prepk-vpos-avg-warp-peak": "TCTST + pre-training with the peak channels, a vector per channel token, best + "
+                                      "last epoch averaged, time-warped windows (resampled), peak channels of the leg "
+                                      "angle",
     "tctst-pre-vpos-avg-warp-peak": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
                                     "time-warped windows (resampled), peak channels of the leg angle",
     "tcn-warp-s1": "TCN, time-warped windows (resampled), initialisation seed + 1",
@@ -215,7 +222,9 @@ def pretrain_dir(root: Path, over: dict, window: int, k: int) -> Path:
     size = f"-{over['preset']}" if over.get("preset") else ""
     pos = "-vpos" if over.get("channel_pos", "scalar") != "scalar" else ""
     warp = f"-warp{round(100 * over['pretrain_warp'])}" if over.get("pretrain_warp") else ""
-    return root / "runs" / f"pretrain-{over.get('embedding', 'tcn')}{size}{pos}{warp}-w{window}" / f"fold{k}"
+    peaks = (f"-peak{over.get('peak_window', 100)}" + "-".join(over["peak_features"])
+             if over.get("pretrain_peaks") else "")
+    return root / "runs" / f"pretrain-{over.get('embedding', 'tcn')}{size}{pos}{warp}{peaks}-w{window}" / f"fold{k}"
 
 
 def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple, k: int, window: int,
@@ -233,10 +242,12 @@ def _learned(name: str, over: dict, data: list[str], ds: D.Dataset, fold: tuple,
         if not (pre_dir / "metrics.json").exists():
             run(replace(base, out=str(pre_dir), mode="pretrain", arch="tctst", embedding=over.get("embedding", "tcn"),
                         preset=over.get("preset"), channel_pos=over.get("channel_pos", "scalar"),
-                        time_warp=over.get("pretrain_warp", 0.0)), ds)
+                        time_warp=over.get("pretrain_warp", 0.0),
+                        **({"peak_features": over["peak_features"], "peak_window": over.get("peak_window", 100)}
+                           if over.get("pretrain_peaks") else {})), ds)
     run_dir = root / "runs" / f"{name}-w{window}" / f"fold{k}"
     if not (run_dir / "metrics.json").exists():
-        kw = {k_: v for k_, v in over.items() if k_ not in ("pretrain", "seed_offset", "pretrain_warp")}
+        kw = {k_: v for k_, v in over.items() if k_ not in ("pretrain", "seed_offset", "pretrain_warp", "pretrain_peaks")}
         run(replace(base, out=str(run_dir), pretrain=str(pre_dir) if pre_dir else None,
                     seed=seed + over.get("seed_offset", 0), **kw), ds)
     # The run scored its test subjects on every sample when its budget evaluates at stride 1;

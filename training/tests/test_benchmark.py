@@ -112,7 +112,11 @@ def test_each_pretraining_variant_has_its_own_folder():
     # changes the pre-trained model gets its own folder.
     assert pre["tctst-pre-vpos-ema"] == pre["tctst-pre-vpos"] == pre["tctst-pre-vpos-avg-warp"]
     assert pre["tctst-prew-vpos-avg-warp"] == Path("R/runs/pretrain-tcn-vpos-warp20-w100/fold2")
-    model_keys = lambda m: tuple(METHODS[m][1].get(k) for k in ("embedding", "preset", "channel_pos", "pretrain_warp"))
+    # peak channels in the fit only share the recipe's pre-training; in the pre-training too, their own
+    assert pre["tctst-pre-vpos-avg-warp-peak"] == pre["tctst-pre-vpos"]
+    assert pre["tctst-prepk-vpos-avg-warp-peak"] == Path("R/runs/pretrain-tcn-vpos-peak100angle-w100/fold2")
+    model_keys = lambda m: tuple(str(METHODS[m][1].get(k)) for k in ("embedding", "preset", "channel_pos",
+                                                                      "pretrain_warp", "pretrain_peaks"))
     assert len(set(pre.values())) == len({model_keys(m) for m in pre})
 
 
