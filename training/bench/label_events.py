@@ -26,13 +26,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from exo_train import data as D  # noqa: E402
-from exo_train.baselines import ANGLE_CHANNEL  # noqa: E402
+from exo_train.baselines import ANGLE_CHANNEL, true_events  # noqa: E402
 from exo_train.metrics import circ_err, g_to_phase  # noqa: E402
-
-
-def strikes(phase: np.ndarray) -> np.ndarray:
-    """Sample indices where the labelled phase wraps."""
-    return np.flatnonzero(np.diff(np.nan_to_num(phase)) < -0.5) + 1
 
 
 def events(a) -> dict:
@@ -41,7 +36,7 @@ def events(a) -> dict:
     rows: dict[str, list] = {}
     for s in ds.sessions:
         x = np.degrees(s.x[ch].astype(np.float64))
-        for h in strikes(s.phase):
+        for h in true_events(s):
             if h < a.span + 1 or h + a.span + 1 >= len(x) or not np.isfinite(x[h - a.span: h + a.span + 1]).all():
                 continue
             t = D.TERRAINS[s.terrain[h]]
