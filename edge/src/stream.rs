@@ -374,11 +374,20 @@ pub(crate) fn split(
     front_nodes.extend([sub, div]);
     let mut cur = g.node[div].output[0].clone();
     let mut extra = vec![];
-    if let Some(&c) = consumers_of(&cur, "Concat").first() {
+    // The normalised window may feed a concatenation with constant channels (the phase-state
+    // channels of an unfolded TCTST export) or, in an ensemble, also other members' own inputs
+    // (e.g. a concatenation with channels derived in the graph, `PeakFeatures`): the streamed
+    // path is a `[x, const]` concatenation if there is one, else a member's direct `Reshape`.
+    let concats = consumers_of(&cur, "Concat");
+    let x_const = concats.iter().copied().find(|&c| {
         let n = &g.node[c];
-        if n.input.len() != 2 || n.input[0] != cur {
-            return Err("the concatenation after the normalisation is not [x, const]".into());
-        }
+        n.input.len() == 2 && n.input[0] == cur && gr.consts.contains_key(n.input[1].as_str())
+    });
+    if x_const.is_none() && !concats.is_empty() && consumers_of(&cur, "Reshape").is_empty() {
+        return Err("the concatenation after the normalisation is not [x, const]".into());
+    }
+    if let Some(c) = x_const {
+        let n = &g.node[c];
         let (shape, v) = gr.consts_f32(&n.input[1])?;
         let [1, k, len] = shape.as_slice() else {
             return Err(format!("concatenated constant of shape {shape:?}"));

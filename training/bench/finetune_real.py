@@ -15,6 +15,9 @@ test.)
         --runs runs/bench-real/runs/tctst-vpos-w100 --folds docs/benchmark-hipexo10/folds.json \\
         --seconds 120 --out runs/ft-real/tctst-vpos-sessions
 
+With several `--runs`, each fold's models are combined into one ensemble first (the shipped
+`models/hipexo10` is such an ensemble) and fine-tuned as one model.
+
 Resumable: one JSON per subject in OUT; the relabelled folders and calibrations are kept in
 OUT/labels. Prints a Markdown table (and writes OUT/summary.json).
 """
@@ -32,7 +35,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from exo_train import data as D  # noqa: E402
 from exo_train.api import _split_recent, fine_tune, table_of  # noqa: E402
-from exo_train.train import evaluate_model, load_checkpoint, model_from_checkpoint  # noqa: E402
+from exo_train.train import ensemble_checkpoint, evaluate_model, load_checkpoint, model_from_checkpoint  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -59,7 +62,9 @@ def score(ck: dict, held_out: D.Windows) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", type=Path, required=True, help="the reference dataset folder")
-    p.add_argument("--runs", type=Path, required=True, help="a benchmark method's run folder (fold0, fold1, …)")
+    p.add_argument("--runs", type=Path, nargs="+", required=True,
+                   help="a benchmark method's run folder (fold0, fold1, …); several: each fold's models as one "
+                        "ensemble (`train.ensemble_checkpoint`), fine-tuned as one model")
     p.add_argument("--folds", type=Path, required=True, help="the benchmark's folds.json")
     p.add_argument("--seconds", type=float, default=120.0, help="fine-tuning wall-clock budget per model")
     p.add_argument("--split", choices=["sessions", "tail"], default="sessions",
@@ -83,7 +88,8 @@ def main() -> None:
                 rows.append(json.loads(res_p.read_text()))
                 continue
             t0 = time.time()
-            ck = load_checkpoint(a.runs / f"fold{k}" / "ckpt" / "best.pt")
+            cks = [load_checkpoint(r / f"fold{k}" / "ckpt" / "best.pt") for r in a.runs]
+            ck = cks[0] if len(cks) == 1 else ensemble_checkpoint(cks, [str(r) for r in a.runs])
             sessions = D.load(a.data, subjects=[s]).sessions
             if a.split == "tail":
                 _, te = _split_recent(sessions, 0.25)

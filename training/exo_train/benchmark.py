@@ -91,6 +91,9 @@ METHODS: dict[str, tuple[str, dict]] = {
     # member's fold run is made first when it is missing (and shared with that method's results).
     "ens-recipe-tcn2": ("ensemble", {"members": [("tctst-pre-vpos-avg", None), ("tcn-s1", 100), ("tcn-s2", 100)]}),
     "ens-bal25-tcn2": ("ensemble", {"members": [("tctst-pre-vpos-bal25", None), ("tcn-s1", 100), ("tcn-s2", 100)]}),
+    # The shipped model (`models/hipexo10`): the time-warp recipe with and without peak channels.
+    "ens-warp-peak": ("ensemble", {"members": [("tctst-pre-vpos-avg-warp", None),
+                                               ("tctst-pre-vpos-avg-warp-peak", None)]}),
     "tctst-rnn": ("learned", {"arch": "tctst", "embedding": "rnn"}),
     "tctst-mlp": ("learned", {"arch": "tctst", "embedding": "mlp"}),
     "tctst-patch": ("learned", {"arch": "tctst", "embedding": "patch"}),
@@ -142,6 +145,8 @@ LABELS = {
                        "and two TCNs (look-back 100)",
     "ens-bal25-tcn2": "ensemble: TCTST + pre-training, a vector per channel token, β 0.25, "
                       "and two TCNs (look-back 100)",
+    "ens-warp-peak": "ensemble: TCTST + pre-training, a vector per channel token, best + last averaged, "
+                     "time-warped windows, without and with peak channels of the leg angle",
     "tctst-rnn": "TCTST, RNN embedding", "tctst-mlp": "TCTST, MLP embedding",
     "tctst-patch": "TCTST, Patch embedding", "bilstm": "biLSTM", "tcn": "TCN", "patchtst": "PatchTST",
     "tbe": "time-based (real-time detector)", "tbe-oracle": "time-based (oracle heel strikes)",

@@ -210,9 +210,11 @@ def main(argv=None) -> int:
                                                  "tctst-pre-vpos-avg-pwarp, with the warp in pre-training as "
                                                  "well tctst-prew-vpos-avg-warp, with the warp and β 0.25 "
                                                  "(every epoch kept: --keep-epochs) tctst-pre-vpos-avg-warp-bal25, "
-                                                 "and ensembles "
+                                                 "with peak channels of the leg angle (--peak-features angle) "
+                                                 "tcn-warp-peak tcn-warp-peak50 tctst-pre-vpos-avg-warp-peak "
+                                                 "tctst-prepk-vpos-avg-warp-peak, and ensembles "
                                                  "(G averaged over the members' fold models) ens-recipe-tcn2 "
-                                                 "ens-bal25-tcn2")
+                                                 "ens-bal25-tcn2 ens-warp-peak")
     bm.add_argument("--windows", nargs="+", type=int, default=[100], help="look-back windows in samples")
     bm.add_argument("--folds", type=int, help="number of folds, 2 to the number of subjects (default: 5 for 10 subjects, 4 for 8; "
                          "one validation subject per fold, so 8 folds of 8 subjects train on 6)")
