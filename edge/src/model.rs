@@ -349,7 +349,9 @@ impl PhaseModel {
     /// and the copy; a new sample's columns come on top, in [`observe`](Self::observe)).
     pub fn profile(&mut self, runs: usize) -> Result<Vec<NodeTime>, ModelError> {
         let mut front_us = vec![];
-        let (state, input) = match (self.stream_on, self.stream.as_mut()) {
+        // The streamed remainder of an ensemble reads the window as well (its last contents,
+        // as `infer` left them).
+        let (state, input, window) = match (self.stream_on, self.stream.as_mut()) {
             (true, Some(s)) if s.front.covers_window() => {
                 for _ in 0..runs.max(1) {
                     let t0 = std::time::Instant::now();
@@ -360,23 +362,24 @@ impl PhaseModel {
                         .assemble(view.as_slice_mut::<f32>().map_err(tract_err)?);
                     front_us.push(t0.elapsed().as_secs_f64() * 1e6);
                 }
-                (&mut s.state, s.input.clone())
+                (&mut s.state, s.input.clone(), s.window.clone())
             }
-            _ => (&mut self.state, self.input.clone()),
+            _ => (&mut self.state, self.input.clone(), None),
         };
         let n = state.model().nodes().len();
         let mut times: Vec<Vec<f64>> = vec![Vec::with_capacity(runs); n];
         for _ in 0..runs.max(1) {
+            let mut inputs = tvec![TValue::from_const(input.clone())];
+            if let Some(w) = &window {
+                inputs.push(TValue::from_const(w.clone()));
+            }
             state
-                .run_plan_with_eval(
-                    tvec![TValue::from_const(input.clone())],
-                    |ctx, st, node, input| {
-                        let t0 = std::time::Instant::now();
-                        let r = tract_onnx::tract_core::plan::eval(ctx, st, node, input);
-                        times[node.id].push(t0.elapsed().as_secs_f64() * 1e6);
-                        r
-                    },
-                )
+                .run_plan_with_eval(inputs, |ctx, st, node, input| {
+                    let t0 = std::time::Instant::now();
+                    let r = tract_onnx::tract_core::plan::eval(ctx, st, node, input);
+                    times[node.id].push(t0.elapsed().as_secs_f64() * 1e6);
+                    r
+                })
                 .map_err(tract_err)?;
         }
         let model = state.model();

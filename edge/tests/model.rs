@@ -119,9 +119,27 @@ fn an_ensemble_streams_its_tctst_member_and_reproduces_torch() {
         man.architecture
     );
     let onnx = std::fs::read(dir.join("model.onnx")).unwrap();
-    let m = PhaseModel::load(&man, &onnx).unwrap();
+    let mut m = PhaseModel::load(&man, &onnx).unwrap();
     assert!(m.streaming(), "{}", m.streaming_note());
     assert_eq!(m.window(), 48);
+    // The profile runs the streamed remainder with both its inputs (the front's features and
+    // the window the TCN member reads), and the model infers as before after it.
+    let c = m.channels();
+    let mut w = RingWindow::new(c, 48);
+    for n in 0..60 {
+        let x: Vec<f32> = (0..c).map(|j| signal(&man, n, j, 0.0)).collect();
+        w.push(&x);
+        m.observe(&w);
+    }
+    let before = m.infer(&w).unwrap();
+    let nodes = m.profile(3).unwrap();
+    assert!(
+        nodes.iter().any(|n| n.op == "StreamFront"),
+        "{:?}",
+        nodes.iter().map(|n| &n.op).collect::<Vec<_>>()
+    );
+    let after = m.infer(&w).unwrap();
+    assert_eq!(before.g, after.g);
 }
 
 /// The models a user gets out of the box: the edge's default and the real-data `hipexo10`
