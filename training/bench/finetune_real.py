@@ -109,6 +109,7 @@ def main() -> None:
                 r = fine_tune(ck, table, layout, rate, seconds=a.seconds, holdout=holdout, threads=1)
                 tuned = torch.load(io.BytesIO(r["checkpoint"]), map_location="cpu", weights_only=False)
                 row[name] = {**score(tuned, held), "steps": r["steps"], "selected": r.get("selected"),
+                             "eval_seconds": r.get("eval_seconds"),
                              "train_windows": r["windows_train"]}
             row["wall_s"] = time.time() - t0
             res_p.write_text(json.dumps(row, indent=1))

@@ -133,14 +133,17 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     cover some terrains thinly): an L2-SP penalty `l2sp · Σ‖θ − θ_base‖²` keeps the weights near
     the base (Li et al., "Explicit inductive bias for transfer learning with convolutional
     networks", ICML 2018), and with `select` the last `inner_val` of the training part is an
-    inner validation set scored every `eval_every_s` seconds: the best weights on it are kept,
+    inner validation set scored every `eval_every_s` seconds, or after twice the last scoring's
+    time when that is longer (so scoring takes at most about a third of the budget, however
+    slow the model, e.g. an ensemble): the best weights on it are kept,
     the base's own included, so the candidate is never worse than the base there. The held-out
     part (`holdout`, the most recent walking) is only used for the before/after figures, scored at
     every `eval_stride`-th sample; with `holdout` 0 every sample trains and before/after are None
     (the caller scores the model on data of its own).
 
     Returns `{"checkpoint": bytes, "before": metrics, "after": metrics, "windows_train": n,
-    "seconds": s, "steps": k, "selected": "base" | "step <k>"}`.
+    "seconds": s, "steps": k, "selected": "base" | "step <k>", "eval_seconds": time spent scoring
+    the inner validation set within the budget}`.
     """
     torch.set_num_threads(max(1, threads))
     torch.manual_seed(seed)
@@ -175,7 +178,7 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     best = (inner_score(), None, "base") if wv is not None else None
     t0 = time.time()
     next_eval = t0 + eval_every_s
-    steps = 0
+    steps, eval_s = 0, 0.0
     while time.time() - t0 < seconds:
         model.train()
         for x, g, terr, _ in batches(wt, rng.permutation(wt.ends), 128):
@@ -192,10 +195,13 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
                 progress(min(1.0, (time.time() - t0) / seconds))
             done = time.time() - t0 >= seconds
             if best is not None and (time.time() >= next_eval or done):
+                te = time.time()
                 v = inner_score()
                 if v < best[0]:
                     best = (v, {k: t.detach().clone() for k, t in model.state_dict().items()}, f"step {steps}")
-                next_eval = time.time() + eval_every_s
+                took = time.time() - te
+                eval_s += took
+                next_eval = time.time() + max(eval_every_s, 2.0 * took)
                 model.train()
             if done:
                 break
@@ -210,11 +216,11 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     state = {**{k: v for k, v in ck.items() if k not in ("optim", "sched", "history", "epoch")},
              "model": model.state_dict(), "mode": "fit",
              "finetune": {"steps": steps, "seconds": time.time() - t0, "holdout": holdout, "selected": selected,
-                          "windows_train": int(len(wt.ends))}}
+                          "windows_train": int(len(wt.ends)), "eval_seconds": eval_s}}
     buf = io.BytesIO()
     torch.save(state, buf)
     return {"checkpoint": buf.getvalue(), "before": before, "after": after, "windows_train": int(len(wt.ends)),
-            "steps": steps, "seconds": time.time() - t0, "selected": selected}
+            "steps": steps, "seconds": time.time() - t0, "selected": selected, "eval_seconds": eval_s}
 
 
 def table_of(ds: D.Dataset) -> pa.Table:

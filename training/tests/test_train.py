@@ -365,6 +365,28 @@ def test_finetune_without_holdout_trains_on_everything(fitted, sim_hipexo):
     tuned = torch.load(io.BytesIO(r0["checkpoint"]), weights_only=False)["model"]
     assert r0["steps"] > 0
     assert any(not torch.equal(tuned[k], v) for k, v in ck["model"].items())
+    assert r0["eval_seconds"] == 0.0  # no inner validation without `select`
+
+
+def test_finetune_selection_reports_its_scoring_time_within_the_budget(fitted, sim_hipexo):
+    """With the inner validation scored as often as allowed (`eval_every_s` 0), the steps go on
+    between scorings and the time spent scoring is reported as part of the budget."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from exo_train.api import fine_tune
+    out, _ = fitted
+    ck = load_checkpoint(out / "ckpt" / "best.pt")
+    files = sorted((sim_hipexo / "subject=SIM005").glob("session=*/*.parquet"))
+    table = pa.concat_tables([pq.read_table(f) for f in files])
+    r = fine_tune(ck, table, "hipexo10", 100.0, seconds=2, holdout=0.25, eval_every_s=0.0)
+    assert r["steps"] > 0
+    assert r["selected"] == "base" or r["selected"].startswith("step ")
+    assert 0.0 < r["eval_seconds"] <= r["seconds"]
+    rec = torch.load(io.BytesIO(r["checkpoint"]), weights_only=False)["finetune"]
+    assert rec["eval_seconds"] == r["eval_seconds"]
 
 
 def test_train_seconds_sum_over_the_sessions_of_a_resumed_run():
