@@ -26,3 +26,14 @@ def simulate(out: Path, layout: str, subjects: int, minutes: float, seed: int, r
 def sim_hipexo(tmp_path_factory):
     """6 simulated hipexo10 subjects × 1.5 min at 100 Hz."""
     return simulate(tmp_path_factory.mktemp("sim_hipexo"), "hipexo10", 6, 1.5, 11)
+
+
+@pytest.fixture(scope="session")
+def sim005_table(sim_hipexo):
+    """One wearer's stored walking (`sim_hipexo`'s SIM005) as the Arrow table the cloud hands to
+    `api.fine_tune`."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    files = sorted((sim_hipexo / "subject=SIM005").glob("session=*/*.parquet"))
+    return pa.concat_tables([pq.read_table(f) for f in files])

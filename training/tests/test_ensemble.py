@@ -6,8 +6,6 @@ import json
 import subprocess
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
 import torch
 
@@ -118,16 +116,14 @@ def test_the_exported_ensemble_matches_torch_and_runs_on_the_edge(members, sim_h
     assert b["iters"] == 30 and 0 < b["p50_us"] <= b["max_us"]
 
 
-def test_an_ensemble_fine_tunes_as_one_model(members, sim_hipexo):
+def test_an_ensemble_fine_tunes_as_one_model(members, sim005_table):
     """The cloud's per-wearer fine-tuning (`api.fine_tune`) starts from an ensemble checkpoint as
     from any other, trains every member through the mean, and returns an ensemble checkpoint."""
     from exo_train.api import fine_tune
 
     cks = [load_checkpoint(members[k] / "ckpt" / "best.pt") for k in ("tcn", "tctst")]
     ck = ensemble_checkpoint(cks)
-    files = sorted((sim_hipexo / "subject=SIM005").glob("session=*/*.parquet"))
-    table = pa.concat_tables([pq.read_table(f) for f in files])
-    r = fine_tune(ck, table, "hipexo10", 100.0, seconds=2, holdout=0.25, select=False)
+    r = fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=2, holdout=0.25, select=False)
     assert r["steps"] > 0 and r["windows_train"] > 0
     assert np.isfinite(r["before"]["phase_rmse_pct"]) and np.isfinite(r["after"]["phase_rmse_pct"])
     tuned = torch.load(io.BytesIO(r["checkpoint"]), weights_only=False)

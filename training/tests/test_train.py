@@ -345,21 +345,16 @@ def test_finetune_on_one_held_out_subject_of_a_folder(fitted, sim_hipexo, tmp_pa
     assert "no subject AB99" in capsys.readouterr().err
 
 
-def test_finetune_without_holdout_trains_on_everything(fitted, sim_hipexo):
+def test_finetune_without_holdout_trains_on_everything(fitted, sim005_table):
     """`api.fine_tune(holdout=0)`: every sample trains (the caller scores on data of its own),
     no before/after figures."""
     import io
 
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     from exo_train.api import fine_tune
     out, _ = fitted
     ck = load_checkpoint(out / "ckpt" / "best.pt")
-    files = sorted((sim_hipexo / "subject=SIM005").glob("session=*/*.parquet"))
-    table = pa.concat_tables([pq.read_table(f) for f in files])
-    r0 = fine_tune(ck, table, "hipexo10", 100.0, seconds=1, holdout=0.0, select=False)
-    r1 = fine_tune(ck, table, "hipexo10", 100.0, seconds=1, holdout=0.25, select=False)
+    r0 = fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=1, holdout=0.0, select=False)
+    r1 = fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=1, holdout=0.25, select=False)
     assert r0["before"] is None and r0["after"] is None
     assert r0["windows_train"] > r1["windows_train"] > 0
     tuned = torch.load(io.BytesIO(r0["checkpoint"]), weights_only=False)["model"]
@@ -368,20 +363,15 @@ def test_finetune_without_holdout_trains_on_everything(fitted, sim_hipexo):
     assert r0["eval_seconds"] == 0.0  # no inner validation without `select`
 
 
-def test_finetune_selection_reports_its_scoring_time_within_the_budget(fitted, sim_hipexo):
+def test_finetune_selection_reports_its_scoring_time_within_the_budget(fitted, sim005_table):
     """With the inner validation scored as often as allowed (`eval_every_s` 0), the steps go on
     between scorings and the time spent scoring is reported as part of the budget."""
     import io
 
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     from exo_train.api import fine_tune
     out, _ = fitted
     ck = load_checkpoint(out / "ckpt" / "best.pt")
-    files = sorted((sim_hipexo / "subject=SIM005").glob("session=*/*.parquet"))
-    table = pa.concat_tables([pq.read_table(f) for f in files])
-    r = fine_tune(ck, table, "hipexo10", 100.0, seconds=2, holdout=0.25, eval_every_s=0.0)
+    r = fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=2, holdout=0.25, eval_every_s=0.0)
     assert r["steps"] > 0
     assert r["selected"] == "base" or r["selected"].startswith("step ")
     assert 0.0 < r["eval_seconds"] <= r["seconds"]
