@@ -1,7 +1,8 @@
 //! Analytics with Polars over the stored Parquet: built-in queries and ad-hoc SQL.
 //!
 //! Tables (registered for SQL under these names, when they hold data):
-//! `samples_<layout>` (and `samples` when the store holds one layout), `estimates`,
+//! `samples_<layout>` and `samples` (every layout's samples: with several layouts, every
+//! layout's columns, null where a layout has no such channel), `estimates`,
 //! `events`, `status`, `sessions`, plus `models` and `templates` once the registry has
 //! entries. Hive partition columns (`fleet`, `device`, `date`, `session`) are strings.
 //!
@@ -150,6 +151,55 @@ fn has_parquet(dir: &Path) -> bool {
     })
 }
 
+/// Registers `samples`: the one layout's table, or the union of several (below).
+fn register_samples(frames: &mut BTreeMap<String, LazyFrame>) -> Result<(), CloudError> {
+    let parts: Vec<LazyFrame> = frames
+        .iter()
+        .filter(|(k, _)| k.starts_with("samples_"))
+        .map(|(_, v)| v.clone())
+        .collect();
+    let lf = match parts.len() {
+        0 => return Ok(()),
+        1 => parts.into_iter().next().expect("one"),
+        _ => union_of_layouts(&parts)?,
+    };
+    frames.insert("samples".into(), lf);
+    Ok(())
+}
+
+/// The samples of several layouts as one frame: every layout's columns in order of first
+/// appearance, null where a layout has no such channel (its type from the first layout that
+/// has it).
+fn union_of_layouts(frames: &[LazyFrame]) -> Result<LazyFrame, CloudError> {
+    let mut schemas = Vec::with_capacity(frames.len());
+    let mut columns: Vec<(PlSmallStr, DataType)> = Vec::new();
+    for lf in frames {
+        let s = lf.clone().collect_schema().map_err(pe("samples"))?;
+        for (name, dt) in s.iter() {
+            if !columns.iter().any(|(c, _)| c == name) {
+                columns.push((name.clone(), dt.clone()));
+            }
+        }
+        schemas.push(s);
+    }
+    let parts: Vec<LazyFrame> = frames
+        .iter()
+        .zip(&schemas)
+        .map(|(lf, s)| {
+            let exprs: Vec<Expr> = columns
+                .iter()
+                .map(|(name, dt)| match s.get(name) {
+                    Some(have) if have == dt => col(name.clone()),
+                    Some(_) => col(name.clone()).cast(dt.clone()),
+                    None => lit(NULL).cast(dt.clone()).alias(name.clone()),
+                })
+                .collect();
+            lf.clone().select(exprs)
+        })
+        .collect();
+    concat(parts, UnionArgs::default()).map_err(pe("samples"))
+}
+
 impl Tables {
     /// Registers every table of the store at `root` that holds data.
     pub fn open(root: &Path) -> Result<Tables, CloudError> {
@@ -203,10 +253,7 @@ impl Tables {
             .cloned()
             .collect();
         let sample_dirs = layouts.iter().map(|l| tables.join(l)).collect();
-        if layouts.len() == 1 {
-            let lf = frames[&layouts[0]].clone();
-            frames.insert("samples".into(), lf);
-        }
+        register_samples(&mut frames)?;
         Ok(Tables {
             root: root.to_path_buf(),
             frames,
@@ -230,7 +277,9 @@ impl Tables {
             let t = Tables::open(r)?;
             sample_dirs.extend(t.sample_dirs);
             for (name, lf) in t.frames {
-                parts.entry(name).or_default().push(lf);
+                if name != "samples" {
+                    parts.entry(name).or_default().push(lf);
+                }
             }
         }
         let mut frames = BTreeMap::new();
@@ -242,6 +291,7 @@ impl Tables {
             };
             frames.insert(name, lf);
         }
+        register_samples(&mut frames)?;
         Ok(Tables {
             root: first.clone(),
             frames,

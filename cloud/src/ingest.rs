@@ -12,8 +12,17 @@
 //! than `gap_timeout_s` (the device dropped those batches under its spool cap, or they were
 //! rejected as malformed) is given up on: counted in `gaps_skipped`, recorded in the session's
 //! `skipped` set, and acknowledged so that the device's spool does not stall; a batch of the
-//! gap that still arrives later is stored. A duplicate is not stored again and is answered
-//! with the current watermark (its ack was probably lost).
+//! gap that still arrives later is stored. The timeout runs while the gap stays the same: a gap
+//! that is being filled (its ends move) is never given up on, so a stray batch far ahead of a
+//! streaming device cannot make the cloud acknowledge batches the device has not sent yet. A
+//! duplicate is not stored again and is answered with the current watermark (its ack was
+//! probably lost).
+//!
+//! # Refused batches
+//! A batch whose layout or sample rate differs from its session's (the session's first stored
+//! batch decides), or whose seq is more than `max_seq_ahead` past the session's highest stored
+//! seq, is refused and counted (`session_mismatch`, `seq_ahead`); it is not stored and earns
+//! no ack. Seq sets are sets of ranges, so no operation costs more for a larger seq.
 
 use crate::store::{now_ms, SessionKey, SessionMeta, Store, StoreLock, StoreState};
 use crate::wal::{self, RecordKind, SegmentWriter};
@@ -54,6 +63,10 @@ pub struct IngestConfig {
     /// Labeller calibration file (`exo-cloud labels calibrate`); default: fitted on simulated
     /// data of the session's layout.
     pub label_calibration: Option<std::path::PathBuf>,
+    /// Refuse a batch whose seq is more than this past its session's highest stored seq (the
+    /// first batch of a session: past 0). The default, 10⁷ batches, is more than 11 days of
+    /// walking at 10 batches a second: far beyond what a device's spool drops in an outage.
+    pub max_seq_ahead: u64,
 }
 
 impl Default for IngestConfig {
@@ -70,6 +83,7 @@ impl Default for IngestConfig {
             label: true,
             label_after_quiet_s: 60.0,
             label_calibration: None,
+            max_seq_ahead: 10_000_000,
         }
     }
 }
@@ -94,6 +108,9 @@ impl IngestConfig {
         }
         if self.max_group == 0 || self.queue == 0 {
             return bad("max_group/queue", "must be positive");
+        }
+        if self.max_seq_ahead == 0 {
+            return bad("max_seq_ahead", "must be positive");
         }
         Ok(())
     }
@@ -164,6 +181,16 @@ pub struct Counters {
     pub labelled_sessions: AtomicU64,
     /// Labelling failures (logged; the session keeps its unlabelled samples).
     pub label_errors: AtomicU64,
+    /// Batches refused because their layout or rate differs from their session's.
+    pub session_mismatch: AtomicU64,
+    /// Batches refused because their seq is too far ahead of their session's.
+    pub seq_ahead: AtomicU64,
+    /// Batches set aside at compaction (`quarantine/`): a segment held a batch that does not
+    /// fit its session (written before the check above existed).
+    pub quarantined: AtomicU64,
+    /// Panics caught in the service's worker threads (compactor, queries, rollout,
+    /// fine-tuning): the job failed, the thread went on.
+    pub worker_panics: AtomicU64,
 }
 
 impl Counters {
@@ -189,12 +216,38 @@ impl Counters {
             ("torn_bytes", g(&self.torn_bytes)),
             ("labelled_sessions", g(&self.labelled_sessions)),
             ("label_errors", g(&self.label_errors)),
+            ("session_mismatch", g(&self.session_mismatch)),
+            ("seq_ahead", g(&self.seq_ahead)),
+            ("quarantined", g(&self.quarantined)),
+            ("worker_panics", g(&self.worker_panics)),
         ])
     }
 }
 
 fn bump(a: &AtomicU64, n: u64) {
     a.fetch_add(n, Ordering::Relaxed);
+}
+
+/// Runs `f`, turning a panic into an error (counted in `worker_panics`): a worker thread's job
+/// fails, the thread does not.
+pub fn catch_panic<T>(
+    what: &str,
+    counters: &Counters,
+    f: impl FnOnce() -> Result<T, CloudError>,
+) -> Result<T, CloudError> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(p) => {
+            bump(&counters.worker_panics, 1);
+            let msg = p
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "a panic".into());
+            tracing::error!(what, panic = %msg, "worker job panicked; the thread goes on");
+            Err(CloudError::Thread(format!("{what} panicked: {msg}")))
+        }
+    }
 }
 
 /// What [`Ingestor::accept`] did with a message.
@@ -204,6 +257,8 @@ pub enum Accepted {
     Stored,
     /// Already stored; not stored again.
     Duplicate,
+    /// Refused: does not fit its session, or too far ahead (see the module docs); counted.
+    Refused,
 }
 
 enum Job {
@@ -269,7 +324,9 @@ impl Ingestor {
                     .entry(key.clone())
                     .or_insert_with(|| SessionMeta::new(&key, r.received_ms, "live"));
                 if let crate::store::Decoded::Imu(b) = &d {
-                    if !m.seqs.contains(b.seq) {
+                    // A batch that does not fit its session (a WAL written before the check
+                    // at acceptance) is quarantined by the compaction, never recorded.
+                    if !m.seqs.contains(b.seq) && m.batch_mismatch(b).is_none() {
                         m.add_batch(b, r.received_ms);
                     }
                 }
@@ -355,6 +412,7 @@ impl Ingestor {
     /// Appends a message to the WAL (durable at the next [`commit`](Self::commit)).
     pub fn accept(&mut self, msg: Incoming, received_ms: u64) -> Result<Accepted, CloudError> {
         let key = msg.session();
+        let fresh = !self.sessions.contains_key(&key);
         let source_live = "live";
         let meta = self
             .sessions
@@ -362,10 +420,31 @@ impl Ingestor {
             .or_insert_with(|| SessionMeta::new(&key, received_ms, source_live));
         let (kind, bytes, batch) = match msg {
             Incoming::Imu(b, bytes) => {
+                if let Some(why) = meta.batch_mismatch(&b) {
+                    tracing::warn!(
+                        fleet = %key.0, device = %key.1, session = %key.2, reason = %why,
+                        "batch refused: it does not fit its session"
+                    );
+                    bump(&self.counters.session_mismatch, 1);
+                    return Ok(self.refused(&key, fresh));
+                }
                 if meta.seqs.contains(b.seq) {
                     bump(&self.counters.duplicates, 1);
                     self.touched.insert(key, true);
                     return Ok(Accepted::Duplicate);
+                }
+                let limit = meta
+                    .seqs
+                    .max()
+                    .unwrap_or(0)
+                    .saturating_add(self.cfg.max_seq_ahead);
+                if b.seq > limit {
+                    tracing::warn!(
+                        fleet = %key.0, device = %key.1, session = %key.2, seq = b.seq, limit,
+                        "batch refused: seq too far ahead of its session"
+                    );
+                    bump(&self.counters.seq_ahead, 1);
+                    return Ok(self.refused(&key, fresh));
                 }
                 (RecordKind::Imu, bytes, Some(b))
             }
@@ -394,6 +473,15 @@ impl Ingestor {
             }
         }
         Ok(Accepted::Stored)
+    }
+
+    /// A refused batch leaves no trace in the session state (a session it would have opened
+    /// is forgotten again).
+    fn refused(&mut self, key: &SessionKey, fresh: bool) -> Accepted {
+        if fresh {
+            self.sessions.remove(key);
+        }
+        Accepted::Refused
     }
 
     /// Makes everything accepted so far durable (one `fdatasync`) and returns the `Ack`s it
@@ -543,21 +631,29 @@ fn ack_of(key: &SessionKey, seq: u64) -> Ack {
 
 fn skip_stale_gap(m: &mut SessionMeta, now: u64, timeout_ms: u64, counters: &Counters) {
     let gap = m.covered().first_gap();
-    match gap {
-        None => m.gap_since_ms = None,
-        Some((lo, hi)) => match m.gap_since_ms {
-            None => m.gap_since_ms = Some(now),
-            Some(since) if now.saturating_sub(since) >= timeout_ms => {
-                tracing::warn!(
-                    device = %m.device, session = %m.session, from = lo, to = hi,
-                    "gap older than the gap timeout: given up on and acknowledged"
-                );
-                m.skipped.insert_range(lo, hi);
-                bump(&counters.gaps_skipped, hi - lo + 1);
-                m.gap_since_ms = None;
-            }
-            Some(_) => {}
-        },
+    let Some((lo, hi)) = gap else {
+        m.gap_since_ms = None;
+        m.gap_seen = None;
+        return;
+    };
+    // A new gap, or one whose ends moved (it is being filled): its timeout starts now.
+    let since = match m.gap_since_ms {
+        Some(since) if m.gap_seen == Some((lo, hi)) => since,
+        _ => {
+            m.gap_since_ms = Some(now);
+            m.gap_seen = Some((lo, hi));
+            return;
+        }
+    };
+    if now.saturating_sub(since) >= timeout_ms {
+        tracing::warn!(
+            device = %m.device, session = %m.session, from = lo, to = hi,
+            "gap unchanged for the gap timeout: given up on and acknowledged"
+        );
+        m.skipped.insert_range(lo, hi);
+        bump(&counters.gaps_skipped, (hi - lo).saturating_add(1));
+        m.gap_since_ms = None;
+        m.gap_seen = None;
     }
 }
 
@@ -581,10 +677,13 @@ fn compactor_loop(
                     if stuck {
                         break;
                     }
-                    match store.compact_segment(segment, &state) {
+                    match catch_panic("compaction", &counters, || {
+                        store.compact_segment(segment, &state)
+                    }) {
                         Ok(r) => {
                             tracing::debug!(?r, "compacted");
                             bump(&counters.compacted_segments, 1);
+                            bump(&counters.quarantined, r.quarantined);
                             break;
                         }
                         Err(e) => {
@@ -605,26 +704,28 @@ fn compactor_loop(
             }
             Job::Label { sessions } if !stuck => {
                 let _span = tracing::info_span!("label", sessions = sessions.len()).entered();
-                let r = crate::labels::label_sessions(
-                    &store,
-                    &sessions,
-                    |layout, rate| {
-                        let key = format!("{layout}@{rate}");
-                        if let Some(c) = cals.get(&key) {
-                            return Ok(c.clone());
-                        }
-                        let c = match &calibration {
-                            Some(p) => crate::labels::Calibration::read(p)?,
-                            None => crate::labels::Calibration::from_simulation(
-                                layout, rate, 424_242, 6, 10.0,
-                            )?,
-                        };
-                        cals.insert(key, c.clone());
-                        Ok(c)
-                    },
-                    false,
-                    |_, _, _| {},
-                );
+                let r = catch_panic("labelling", &counters, || {
+                    crate::labels::label_sessions(
+                        &store,
+                        &sessions,
+                        |layout, rate| {
+                            let key = format!("{layout}@{rate}");
+                            if let Some(c) = cals.get(&key) {
+                                return Ok(c.clone());
+                            }
+                            let c = match &calibration {
+                                Some(p) => crate::labels::Calibration::read(p)?,
+                                None => crate::labels::Calibration::from_simulation(
+                                    layout, rate, 424_242, 6, 10.0,
+                                )?,
+                            };
+                            cals.insert(key, c.clone());
+                            Ok(c)
+                        },
+                        false,
+                        |_, _, _| {},
+                    )
+                });
                 match r {
                     Ok(rep) => bump(&counters.labelled_sessions, rep.sessions),
                     Err(e) => {

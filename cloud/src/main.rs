@@ -761,7 +761,7 @@ fn serve(cfg: CloudConfig, seconds: Option<f64>) -> Result<()> {
     Ok(())
 }
 
-/// Sets `flag` on SIGINT or SIGTERM (a small thread waits for them).
+/// Sets `flag` on SIGINT or SIGTERM (a small thread waits for them); a second one exits.
 fn watch_signals(flag: Arc<AtomicBool>) -> Result<()> {
     std::thread::Builder::new()
         .name("signals".into())
@@ -785,6 +785,14 @@ fn watch_signals(flag: Arc<AtomicBool>) -> Result<()> {
                     _ = term.recv() => {}
                 }
                 flag.store(true, Ordering::SeqCst);
+                // A second signal while stopping ends the process at once: everything
+                // acknowledged is in the WAL, which the next start replays.
+                tokio::select! {
+                    _ = int.recv() => {}
+                    _ = term.recv() => {}
+                }
+                eprintln!("exo-cloud: second signal, exiting without compaction");
+                std::process::exit(130);
             });
         })?;
     Ok(())

@@ -10,7 +10,7 @@
 //! `format=arrow`, an Arrow IPC stream; a failing query gets an error reply with the reason.
 
 use crate::analytics::{self, Format, QueryParams, Tables};
-use crate::ingest::{Counters, Incoming, IngestConfig, Ingestor};
+use crate::ingest::{catch_panic, Counters, Incoming, IngestConfig, Ingestor};
 use crate::store::{now_ms, Store};
 use crate::CloudError;
 use exo_schemas::keys::{self, parse_device_key, Stream};
@@ -274,17 +274,21 @@ impl Service {
                     Duration::from_secs_f64(cfg.repush_interval_s.max(0.0)),
                 );
                 let s = session.clone();
+                let c = counters.clone();
                 Some(
                     std::thread::Builder::new()
                         .name("rollout".into())
                         .spawn(move || {
                             for st in status_rx {
-                                if let Err(e) = rec.on_status(&s, &st.fleet, &st.device, st.model_version) {
-                                    tracing::warn!(device = %st.device, error = %e, "re-push failed");
-                                }
-                                if let Err(e) = rec.on_templates(&s, &st.fleet, &st.device, &st.template_versions) {
-                                    tracing::warn!(device = %st.device, error = %e, "template re-push failed");
-                                }
+                                let _ = catch_panic("rollout", &c, || {
+                                    if let Err(e) = rec.on_status(&s, &st.fleet, &st.device, st.model_version) {
+                                        tracing::warn!(device = %st.device, error = %e, "re-push failed");
+                                    }
+                                    if let Err(e) = rec.on_templates(&s, &st.fleet, &st.device, &st.template_versions) {
+                                        tracing::warn!(device = %st.device, error = %e, "template re-push failed");
+                                    }
+                                    Ok(())
+                                });
                             }
                         })
                         .map_err(|e| CloudError::Thread(e.to_string()))?,
@@ -358,10 +362,11 @@ impl Service {
         #[cfg(feature = "trainer")]
         let worker = if cfg.finetune.enabled {
             let (st, s, stop, c) = (store.clone(), session.clone(), stop.clone(), cfg.clone());
+            let counters = counters.clone();
             Some(
                 std::thread::Builder::new()
                     .name("finetune".into())
-                    .spawn(move || finetune_worker(st, s, stop, c))
+                    .spawn(move || finetune_worker(st, s, stop, c, counters))
                     .map_err(|e| CloudError::Thread(e.to_string()))?,
             )
         } else {
@@ -475,7 +480,13 @@ fn refit_and_push(
 /// Every `period_s`: each labelled live wearer goes through the fine-tuning policy (from their
 /// deployed personal model, else the fleet base), and a deployed model is signed and pushed.
 #[cfg(feature = "trainer")]
-fn finetune_worker(store: Store, session: zenoh::Session, stop: Arc<AtomicBool>, cfg: CloudConfig) {
+fn finetune_worker(
+    store: Store,
+    session: zenoh::Session,
+    stop: Arc<AtomicBool>,
+    cfg: CloudConfig,
+    counters: Arc<Counters>,
+) {
     use crate::finetune::{run_policy, BaseModel};
     let w = &cfg.finetune;
     let key = match cfg
@@ -545,7 +556,10 @@ fn finetune_worker(store: Store, session: zenoh::Session, stop: Arc<AtomicBool>,
         }
         for ((fleet, device), data) in &datas {
             let (fleet, device) = (fleet.as_str(), device.as_str());
-            refit_and_push(&store, &session, &key, fleet, device, data, &priors);
+            let _ = catch_panic("template refit", &counters, || {
+                refit_and_push(&store, &session, &key, fleet, device, data, &priors);
+                Ok(())
+            });
             if stop.load(Ordering::SeqCst) {
                 break;
             }
@@ -577,17 +591,19 @@ fn finetune_worker(store: Store, session: zenoh::Session, stop: Arc<AtomicBool>,
                 );
                 continue;
             };
-            match run_policy(
-                &store,
-                t,
-                &key,
-                Some(&session),
-                fleet,
-                device,
-                data,
-                &base,
-                &w.policy,
-            ) {
+            match catch_panic("fine-tune", &counters, || {
+                run_policy(
+                    &store,
+                    t,
+                    &key,
+                    Some(&session),
+                    fleet,
+                    device,
+                    data,
+                    &base,
+                    &w.policy,
+                )
+            }) {
                 Ok(Some(r)) => {
                     tracing::info!(device, version = r.version, decision = %r.decision, reason = %r.reason, "fine-tune")
                 }
@@ -709,7 +725,8 @@ fn query_loop(rx: Receiver<zenoh::query::Query>, root: PathBuf, counters: Arc<Co
             device: params.get("device").map(String::from),
             session: params.get("session").map(String::from),
         };
-        let result: Result<Vec<u8>, CloudError> = match name.as_str() {
+        // A panic inside a query (a bug, or the query engine's) fails that query only.
+        let result = catch_panic("query", &counters, || match name.as_str() {
             "ingest" => serde_json::to_vec_pretty(&counters.snapshot())
                 .map_err(|e| CloudError::query("ingest", e)),
             "tables" => {
@@ -727,7 +744,7 @@ fn query_loop(rx: Receiver<zenoh::query::Query>, root: PathBuf, counters: Arc<Co
             _ => Tables::open(&root)
                 .and_then(|t| t.builtin(&name, &p))
                 .and_then(render),
-        };
+        });
         let r = match result {
             Ok(text) => q.reply(q.key_expr().clone(), text).wait(),
             Err(e) => q.reply_err(e.to_string()).wait(),

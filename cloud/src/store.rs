@@ -7,6 +7,7 @@
 //! STORE/.lock                                       writer lock (ingest or import)
 //! STORE/wal/seg-*.wal                               the write-ahead log (crate::wal)
 //! STORE/state/sessions.json                         sessions, their stored seqs, compacted-through segment
+//! STORE/quarantine/fleet=F/device=D/session=S/seg-<N>-seq-<seq>.arrows   batches set aside
 //! STORE/tables/samples_<layout>/fleet=F/device=D/date=YYYY-MM-DD/session=S/part-*.parquet
 //! STORE/tables/estimates/fleet=F/device=D/date=…/session=S/part-*.parquet
 //! STORE/tables/events/fleet=F/device=D/date=…/session=S/part-*.parquet
@@ -56,30 +57,41 @@ impl SeqSet {
 
     /// Adds `seq`; false if it was already there.
     pub fn insert(&mut self, seq: u64) -> bool {
-        let i = self.0.partition_point(|r| r.1 < seq);
-        if i < self.0.len() && self.0[i].0 <= seq {
+        if self.contains(seq) {
             return false;
         }
-        let joins_prev = i > 0 && self.0[i - 1].1 + 1 == seq;
-        let joins_next = i < self.0.len() && seq + 1 == self.0[i].0;
-        match (joins_prev, joins_next) {
-            (true, true) => {
-                self.0[i - 1].1 = self.0[i].1;
-                self.0.remove(i);
-            }
-            (true, false) => self.0[i - 1].1 = seq,
-            (false, true) => self.0[i].0 = seq,
-            (false, false) => self.0.insert(i, (seq, seq)),
-        }
+        self.insert_range(seq, seq);
         true
     }
 
-    /// Adds every seq of `lo..=hi`.
+    /// Adds every seq of `lo..=hi` (one merge of ranges, whatever the width of the range).
     pub fn insert_range(&mut self, lo: u64, hi: u64) {
-        // Ranges here are short (gaps of a few batches), so seq by seq is fine.
-        for s in lo..=hi {
-            self.insert(s);
+        if lo > hi {
+            return;
         }
+        // The ranges that overlap or touch lo..=hi are i..j; they merge into one.
+        let i = self.0.partition_point(|r| r.1.saturating_add(1) < lo);
+        let j = self.0.partition_point(|r| r.0 <= hi.saturating_add(1));
+        if i >= j {
+            self.0.insert(i, (lo, hi));
+            return;
+        }
+        let merged = (lo.min(self.0[i].0), hi.max(self.0[j - 1].1));
+        self.0.splice(i..j, [merged]);
+    }
+
+    /// The union of two sets (a merge of their ranges).
+    pub fn union(&self, other: &SeqSet) -> SeqSet {
+        let mut out = self.clone();
+        for &(lo, hi) in &other.0 {
+            out.insert_range(lo, hi);
+        }
+        out
+    }
+
+    /// The highest seq in the set.
+    pub fn max(&self) -> Option<u64> {
+        self.0.last().map(|r| r.1)
     }
 
     /// The highest seq h such that 0..=h are all in the set.
@@ -89,7 +101,10 @@ impl SeqSet {
 
     /// Number of seqs in the set.
     pub fn len(&self) -> u64 {
-        self.0.iter().map(|r| r.1 - r.0 + 1).sum()
+        self.0
+            .iter()
+            .map(|r| (r.1 - r.0).saturating_add(1))
+            .fold(0, u64::saturating_add)
     }
 
     /// Whether the set is empty.
@@ -138,9 +153,13 @@ pub struct SessionMeta {
     pub t_first_s: Option<f64>,
     /// Time of the last stored sample.
     pub t_last_s: Option<f64>,
-    /// Since when (Unix ms) the lowest gap has been open.
+    /// Since when (Unix ms) the lowest gap has been open unchanged.
     #[serde(default)]
     pub gap_since_ms: Option<u64>,
+    /// That gap (first and last missing seq) when it was last looked at: a gap that shrinks is
+    /// still being filled, and its timeout starts again.
+    #[serde(default)]
+    pub gap_seen: Option<(u64, u64)>,
 }
 
 impl SessionMeta {
@@ -162,6 +181,7 @@ impl SessionMeta {
             t_first_s: None,
             t_last_s: None,
             gap_since_ms: None,
+            gap_seen: None,
         }
     }
 
@@ -170,11 +190,26 @@ impl SessionMeta {
         if self.skipped.is_empty() {
             return std::borrow::Cow::Borrowed(&self.seqs);
         }
-        let mut all = self.seqs.clone();
-        for &(lo, hi) in &self.skipped.0 {
-            all.insert_range(lo, hi);
+        std::borrow::Cow::Owned(self.seqs.union(&self.skipped))
+    }
+
+    /// Why `b` cannot belong to this session (another layout or sample rate than the batches
+    /// stored so far), if it cannot.
+    pub fn batch_mismatch(&self, b: &ImuBatch) -> Option<String> {
+        let l = self.layout.as_deref()?;
+        if l != b.layout {
+            return Some(format!(
+                "a {} batch in a {l} session (seq {})",
+                b.layout, b.seq
+            ));
         }
-        std::borrow::Cow::Owned(all)
+        if self.rate_hz != b.sample_rate_hz as f64 {
+            return Some(format!(
+                "a {} Hz batch in a {} Hz session (seq {})",
+                b.sample_rate_hz, self.rate_hz, b.seq
+            ));
+        }
+        None
     }
 
     /// The highest seq that may be acknowledged (stored or given up on, with all below).
@@ -424,15 +459,16 @@ impl Store {
             torn_bytes: read.torn_bytes,
             ..Default::default()
         };
-        // Each record decoded once, grouped by session and kind.
-        let mut groups: BTreeMap<(SessionKey, RecordKind), (u64, Vec<Decoded>)> = BTreeMap::new();
-        for r in &read.records {
+        // Each record decoded once, grouped by session and kind (with its index, so that a
+        // quarantined batch keeps the bytes it arrived with).
+        let mut groups: BTreeMap<(SessionKey, RecordKind), Group> = BTreeMap::new();
+        for (i, r) in read.records.iter().enumerate() {
             match Decoded::of(r) {
                 Ok(d) => {
                     let e = groups
                         .entry((d.session(), r.kind))
                         .or_insert_with(|| (r.received_ms, Vec::new()));
-                    e.1.push(d);
+                    e.1.push((d, i));
                 }
                 Err(_) => report.undecodable += 1,
             }
@@ -451,7 +487,7 @@ impl Store {
                 ($variant:path) => {
                     records
                         .into_iter()
-                        .filter_map(|d| match d {
+                        .filter_map(|(d, _)| match d {
                             $variant(m) => Some(m),
                             _ => None,
                         })
@@ -460,14 +496,33 @@ impl Store {
             }
             let (table, batch) = match kind {
                 RecordKind::Imu => {
-                    let batches = pick!(Decoded::Imu);
+                    let mut batches = Vec::with_capacity(records.len());
+                    // The session's layout and rate are those of its first stored batch (the
+                    // state's, else this segment's first); a batch of another shape is set
+                    // aside, never squeezed into the session's columns.
+                    let mut shape = meta.clone();
+                    for (d, i) in records {
+                        let Decoded::Imu(b) = d else { continue };
+                        if shape.layout.is_none() {
+                            shape.layout = Some(b.layout.clone());
+                            shape.rate_hz = b.sample_rate_hz as f64;
+                        }
+                        match shape.batch_mismatch(&b) {
+                            Some(why) => {
+                                self.quarantine(id, &key, &b, &read.records[i].payload, &why)?;
+                                report.quarantined += 1;
+                            }
+                            None => batches.push(b),
+                        }
+                    }
                     let Some(first) = batches.first() else {
                         continue;
                     };
+                    let layout = first.layout.clone();
                     report.samples += batches.iter().map(|b| b.n_samples() as u64).sum::<u64>();
                     (
-                        format!("samples_{}", first.layout),
-                        samples_batch(&first.layout.clone(), &batches)?,
+                        format!("samples_{layout}"),
+                        samples_batch(&layout, &batches)?,
                     )
                 }
                 RecordKind::Phase => {
@@ -483,7 +538,7 @@ impl Store {
                 RecordKind::Status => {
                     let v: Vec<(u64, DeviceStatus)> = records
                         .into_iter()
-                        .filter_map(|d| match d {
+                        .filter_map(|(d, _)| match d {
                             Decoded::Status(t, m) => Some((t, m)),
                             _ => None,
                         })
@@ -506,7 +561,44 @@ impl Store {
         wal::sync_dir(&self.wal_dir())?;
         Ok(report)
     }
+
+    /// `STORE/quarantine`: batches a segment held that do not fit their session.
+    pub fn quarantine_dir(&self) -> PathBuf {
+        self.root.join("quarantine")
+    }
+
+    /// Sets a batch aside: its bytes as received (an Arrow IPC stream any reader opens) and a
+    /// line saying why, under `quarantine/fleet=F/device=D/session=S/`. Named by segment and
+    /// seq, so that compacting the segment again writes the same files.
+    fn quarantine(
+        &self,
+        segment: u64,
+        key: &SessionKey,
+        b: &ImuBatch,
+        payload: &[u8],
+        why: &str,
+    ) -> Result<(), CloudError> {
+        let dir = self
+            .quarantine_dir()
+            .join(format!("fleet={}", key.0))
+            .join(format!("device={}", key.1))
+            .join(format!("session={}", key.2));
+        let stem = format!("seg-{segment:010}-seq-{}", b.seq);
+        tracing::warn!(
+            fleet = %key.0, device = %key.1, session = %key.2, seq = b.seq, reason = why,
+            "batch quarantined at compaction"
+        );
+        write_atomic(&dir.join(format!("{stem}.arrows")), payload)?;
+        write_atomic(
+            &dir.join(format!("{stem}.txt")),
+            format!("{why}\n").as_bytes(),
+        )
+    }
 }
+
+/// A segment's records of one session and kind: the first reception time, and each record
+/// decoded with its index in the segment.
+type Group = (u64, Vec<(Decoded, usize)>);
 
 /// What compacting one segment wrote.
 #[derive(Debug, Default, Clone, PartialEq, Serialize)]
@@ -525,6 +617,8 @@ pub struct CompactReport {
     pub statuses: u64,
     /// Records that no longer decode (never expected: they were validated on ingest).
     pub undecodable: u64,
+    /// Batches set aside in `quarantine/` (another layout or rate than their session's).
+    pub quarantined: u64,
     /// Bytes of a torn tail.
     pub torn_bytes: u64,
 }
@@ -663,6 +757,21 @@ pub fn samples_from_columns(
 pub fn samples_batch(layout_id: &str, batches: &[ImuBatch]) -> Result<RecordBatch, CloudError> {
     let l = layout(layout_id)?;
     let c = l.n_channels();
+    if let Some(b) = batches
+        .iter()
+        .find(|b| b.layout != layout_id || b.samples.len() != b.n_samples() * c)
+    {
+        return Err(CloudError::format(
+            Path::new(&format!("samples_{layout_id}")),
+            format!(
+                "batch seq {} is {} with {} values for {} samples, not {layout_id}",
+                b.seq,
+                b.layout,
+                b.samples.len(),
+                b.n_samples()
+            ),
+        ));
+    }
     let mut sorted: Vec<&ImuBatch> = batches.iter().collect();
     sorted.sort_by_key(|b| b.seq);
     let n: usize = sorted.iter().map(|b| b.n_samples()).sum();
@@ -863,6 +972,67 @@ mod tests {
         late.insert(3);
         assert_eq!(late.watermark(), None);
         assert_eq!(late.first_gap(), Some((0, 2)));
+    }
+
+    /// Ranges against a plain set of seqs, over random inserts of seqs and ranges.
+    #[test]
+    fn seq_sets_match_a_plain_set() {
+        let mut rng = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = |m: u64| {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            rng % m
+        };
+        for _ in 0..200 {
+            let mut s = SeqSet::default();
+            let mut plain = std::collections::BTreeSet::new();
+            for _ in 0..30 {
+                let lo = next(60);
+                let hi = lo + next(5);
+                if next(2) == 0 {
+                    assert_eq!(s.insert(lo), plain.insert(lo));
+                } else {
+                    s.insert_range(lo, hi);
+                    plain.extend(lo..=hi);
+                }
+                assert_eq!(s.len(), plain.len() as u64);
+                for w in s.0.windows(2) {
+                    assert!(
+                        w[0].1 + 1 < w[1].0,
+                        "disjoint, non-adjacent, sorted: {:?}",
+                        s.0
+                    );
+                }
+                for q in 0..70 {
+                    assert_eq!(s.contains(q), plain.contains(&q));
+                }
+            }
+            let mut other = SeqSet::default();
+            other.insert_range(next(60), 70);
+            let u = s.union(&other);
+            for q in 0..80 {
+                assert_eq!(u.contains(q), s.contains(q) || other.contains(q));
+            }
+        }
+    }
+
+    /// The widest ranges cost one merge: seq sets never loop over seqs.
+    #[test]
+    fn huge_ranges_are_one_merge() {
+        let mut s = SeqSet::default();
+        s.insert(u64::MAX - 1);
+        s.insert_range(0, u64::MAX - 2);
+        assert_eq!(s.0, vec![(0, u64::MAX - 1)]);
+        assert_eq!(s.watermark(), Some(u64::MAX - 1));
+        s.insert(u64::MAX);
+        assert_eq!(s.len(), u64::MAX, "saturates instead of overflowing");
+        let k = ("f".into(), "d".into(), "s".into());
+        let mut m = SessionMeta::new(&k, 0, "live");
+        m.seqs.insert(0);
+        m.seqs.insert(1 << 52);
+        m.skipped.insert_range(1, (1 << 52) - 1);
+        assert_eq!(m.ack_watermark(), Some(1 << 52));
     }
 
     #[test]

@@ -7,7 +7,10 @@
 //! * The control messages are JSON objects with `"kind"` and `"v"` fields (see [`JsonMessage`]).
 //! * [`ModelUpdate`] frames a [`ModelManifest`] with the ONNX bytes it describes.
 //!
-//! Decoders cap the payload size before parsing and validate every field after it.
+//! Decoders cap the payload size before parsing and validate every field after it; they are
+//! strict: a JSON message with an unknown or repeated field, or nested deeper than
+//! [`MAX_JSON_DEPTH`], is refused, and an `ImuBatch` must be an IPC stream of metadata version 5
+//! holding exactly one schema and one record batch, with canonical integers in its header.
 
 use crate::{keys, layout, SchemaError};
 use arrow_array::{Array, ArrayRef, Float32Array, Float64Array, RecordBatch};
@@ -232,7 +235,9 @@ pub trait JsonMessage: Serialize + DeserializeOwned {
         Ok(bytes)
     }
 
-    /// Parses untrusted bytes: size cap, kind, version, fields, then [`validate`](Self::validate).
+    /// Parses untrusted bytes: size cap, nesting (at most [`MAX_JSON_DEPTH`] levels), kind,
+    /// version, no field the message does not define, no field twice, then
+    /// [`validate`](Self::validate).
     fn decode(bytes: &[u8]) -> Result<Self, SchemaError> {
         if bytes.len() > Self::MAX_BYTES {
             return Err(SchemaError::Oversized {
@@ -241,43 +246,116 @@ pub trait JsonMessage: Serialize + DeserializeOwned {
                 max: Self::MAX_BYTES,
             });
         }
-        #[derive(Deserialize)]
-        struct Header {
-            kind: Option<String>,
-            v: Option<u64>,
-        }
-        let h: Header =
+        // A tree first: serde_json's recursion limit (128) bounds the parse, and the checks
+        // below see every field, including those the struct would skip.
+        let tree: serde_json::Value =
             serde_json::from_slice(bytes).map_err(|e| SchemaError::Json(e.to_string()))?;
-        match h.kind.as_deref() {
-            Some(k) if k == Self::KIND => {}
-            Some(k) => {
+        check_json_depth(&tree, MAX_JSON_DEPTH)?;
+        let serde_json::Value::Object(obj) = &tree else {
+            return Err(SchemaError::Json("not a JSON object".into()));
+        };
+        match obj.get("kind").map(|k| k.as_str()) {
+            Some(Some(k)) if k == Self::KIND => {}
+            Some(Some(k)) => {
                 return Err(SchemaError::WrongKind {
                     expected: Self::KIND,
                     found: k.chars().take(40).collect(),
                 })
             }
-            None => {
+            Some(None) | None => {
                 return Err(SchemaError::WrongKind {
                     expected: Self::KIND,
                     found: "<no kind field>".into(),
                 })
             }
         }
-        match h.v {
-            Some(v) if v == u64::from(Self::VERSION) => {}
+        match obj.get("v").map(|v| v.as_u64()) {
+            Some(Some(v)) if v == u64::from(Self::VERSION) => {}
             found => {
                 return Err(SchemaError::UnknownVersion {
                     kind: Self::KIND,
-                    found: found.unwrap_or(0),
+                    found: found.flatten().unwrap_or(0),
                     supported: Self::VERSION,
                 })
             }
         }
+        if let Some(fields) = struct_fields::<Self>() {
+            if let Some(k) = obj
+                .keys()
+                .find(|k| *k != "kind" && *k != "v" && !fields.contains(&k.as_str()))
+            {
+                return Err(SchemaError::Invalid {
+                    field: "message",
+                    reason: format!(
+                        "unknown field `{}` in a {} message",
+                        k.chars().take(40).collect::<String>(),
+                        Self::KIND
+                    ),
+                });
+            }
+        }
+        // The struct from the bytes themselves, so that a repeated field is an error.
         let msg: Self =
             serde_json::from_slice(bytes).map_err(|e| SchemaError::Json(e.to_string()))?;
         msg.validate()?;
         Ok(msg)
     }
+}
+
+/// Deepest nesting of arrays and objects a JSON message may have (the messages themselves
+/// need 3; free-form maps such as a manifest's `training_data` get some room).
+pub const MAX_JSON_DEPTH: usize = 16;
+
+/// Refuses a JSON tree nested deeper than `max` (iteratively: no recursion on untrusted input).
+fn check_json_depth(v: &serde_json::Value, max: usize) -> Result<(), SchemaError> {
+    let mut stack = vec![(v, 1usize)];
+    while let Some((v, d)) = stack.pop() {
+        let children: Box<dyn Iterator<Item = &serde_json::Value>> = match v {
+            serde_json::Value::Array(a) => Box::new(a.iter()),
+            serde_json::Value::Object(o) => Box::new(o.values()),
+            _ => continue,
+        };
+        if d > max {
+            return Err(SchemaError::Invalid {
+                field: "message",
+                reason: format!("nested deeper than {max} levels"),
+            });
+        }
+        stack.extend(children.map(|c| (c, d + 1)));
+    }
+    Ok(())
+}
+
+/// The field names a derived `Deserialize` struct accepts (`None` for a type that does not
+/// deserialise as a struct, e.g. one with flattened fields).
+fn struct_fields<T: DeserializeOwned>() -> Option<&'static [&'static str]> {
+    use serde::de::{Error as _, Visitor};
+    type E = serde::de::value::Error;
+    /// A deserializer that only records the fields a struct asks for, then stops.
+    struct Fields<'a>(&'a mut Option<&'static [&'static str]>);
+    impl<'de> serde::Deserializer<'de> for Fields<'_> {
+        type Error = E;
+        fn deserialize_any<V: Visitor<'de>>(self, _: V) -> Result<V::Value, E> {
+            Err(E::custom("not a struct"))
+        }
+        fn deserialize_struct<V: Visitor<'de>>(
+            self,
+            _: &'static str,
+            fields: &'static [&'static str],
+            _: V,
+        ) -> Result<V::Value, E> {
+            *self.0 = Some(fields);
+            Err(E::custom("fields recorded"))
+        }
+        serde::forward_to_deserialize_any! {
+            bool i8 i16 i32 i64 i128 u8 u16 u32 u64 u128 f32 f64 char str string bytes
+            byte_buf option unit unit_struct newtype_struct seq tuple tuple_struct map enum
+            identifier ignored_any
+        }
+    }
+    let mut out = None;
+    let _ = T::deserialize(Fields(&mut out));
+    out
 }
 
 /// One phase estimate of the reference (left) leg, produced every sample.
@@ -459,6 +537,7 @@ impl JsonMessage for Ack {
 
 /// Outcome of the last model or template update a device processed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct UpdateOutcome {
     /// `model` or `template`.
     pub what: String,
@@ -803,6 +882,9 @@ pub const MAX_IMU_BATCH_BYTES: usize = 4 * 1024 * 1024;
 pub const MAX_BATCH_SAMPLES: usize = 10_000;
 /// Largest magnitude a sample may have (beyond it a value is treated as corrupt).
 pub const MAX_SAMPLE_ABS: f32 = 1.0e4;
+/// Largest batch seq (2^53 − 1: exact as a JSON number for every client). A device at 100
+/// batches a second reaches it after 2.8 million years.
+pub const MAX_SEQ: u64 = (1 << 53) - 1;
 
 /// A block of consecutive samples of one device session.
 ///
@@ -854,6 +936,12 @@ impl ImuBatch {
         keys::validate_origin(&self.fleet, &self.device, &self.session)?;
         let l = layout(&self.layout)?;
         in_range("sample_rate_hz", self.sample_rate_hz as f64, 1.0, 10_000.0)?;
+        if self.seq > MAX_SEQ {
+            return Err(SchemaError::Invalid {
+                field: "seq",
+                reason: format!("{} is beyond the largest seq {MAX_SEQ}", self.seq),
+            });
+        }
         let n = self.t_s.len();
         if n == 0 {
             return Err(SchemaError::Invalid {
@@ -970,7 +1058,122 @@ impl ImuBatch {
     }
 }
 
+/// Checks the framing of an IPC stream before the decoder sees it: every message carries the
+/// continuation marker and metadata version 5 (what Arrow writers have produced since 1.0),
+/// the stream is one `Schema` message, one `RecordBatch` message and the end-of-stream marker,
+/// with nothing after it. Other header types (`NONE`, dictionaries, tensors) are refused.
+fn check_ipc_stream(bytes: &[u8]) -> Result<(), SchemaError> {
+    use arrow_ipc::{MessageHeader, MetadataVersion};
+    let bad = |reason: String| SchemaError::Arrow(reason);
+    let (mut pos, mut schemas, mut batches) = (0usize, 0u32, 0u32);
+    loop {
+        let rest = &bytes[pos..];
+        if rest.len() < 8 {
+            return Err(SchemaError::Truncated {
+                what: IMU_KIND,
+                len: bytes.len(),
+            });
+        }
+        let word = |i: usize| u32::from_le_bytes([rest[i], rest[i + 1], rest[i + 2], rest[i + 3]]);
+        if word(0) != 0xFFFF_FFFF {
+            return Err(bad(format!(
+                "message at byte {pos} has no continuation marker (legacy or not an IPC stream)"
+            )));
+        }
+        let len = word(4) as usize;
+        if len == 0 {
+            pos += 8;
+            break;
+        }
+        if len > rest.len() - 8 || !len.is_multiple_of(8) {
+            return Err(bad(format!(
+                "message at byte {pos}: metadata length {len} does not fit or is not 8-aligned"
+            )));
+        }
+        let msg = arrow_ipc::root_as_message(&rest[8..8 + len])
+            .map_err(|e| bad(format!("message at byte {pos}: {e}")))?;
+        if msg.version() != MetadataVersion::V5 {
+            return Err(bad(format!(
+                "message at byte {pos}: metadata version {:?}, this build reads V5",
+                msg.version()
+            )));
+        }
+        match msg.header_type() {
+            MessageHeader::Schema if schemas == 0 && batches == 0 => schemas += 1,
+            MessageHeader::RecordBatch if schemas == 1 && batches == 0 => batches += 1,
+            h => {
+                return Err(bad(format!(
+                    "message at byte {pos}: header type {h:?} where the stream needs {}",
+                    if schemas == 0 {
+                        "Schema"
+                    } else if batches == 0 {
+                        "RecordBatch"
+                    } else {
+                        "the end-of-stream marker"
+                    }
+                )))
+            }
+        }
+        let body = usize::try_from(msg.bodyLength())
+            .ok()
+            .filter(|b| *b <= rest.len() - 8 - len)
+            .ok_or_else(|| {
+                bad(format!(
+                    "message at byte {pos}: body length {} does not fit",
+                    msg.bodyLength()
+                ))
+            })?;
+        pos += 8 + len + body;
+    }
+    if pos != bytes.len() {
+        return Err(bad(format!(
+            "{} bytes after the end-of-stream marker",
+            bytes.len() - pos
+        )));
+    }
+    if batches != 1 {
+        return Err(bad("no record batch".into()));
+    }
+    Ok(())
+}
+
+/// A non-negative integer written canonically (decimal digits, no sign, no leading zero).
+fn canonical_u64(field: &'static str, s: &str) -> Result<u64, SchemaError> {
+    let ok = !s.is_empty()
+        && s.len() <= 20
+        && s.bytes().all(|b| b.is_ascii_digit())
+        && (s == "0" || !s.starts_with('0'));
+    ok.then(|| s.parse().ok())
+        .flatten()
+        .ok_or(SchemaError::Invalid {
+            field,
+            reason: format!(
+                "`{}` is not a canonical non-negative integer",
+                s.chars().take(24).collect::<String>()
+            ),
+        })
+}
+
+/// A positive decimal number written plainly (`100`, `200.5`: digits with at most one point).
+fn plain_decimal(field: &'static str, s: &str) -> Result<f32, SchemaError> {
+    let mut parts = s.splitn(2, '.');
+    let int = parts.next().unwrap_or("");
+    let frac = parts.next();
+    let digits = |p: &str| !p.is_empty() && p.len() <= 24 && p.bytes().all(|b| b.is_ascii_digit());
+    let ok = digits(int) && frac.is_none_or(digits);
+    ok.then(|| s.parse().ok())
+        .flatten()
+        .ok_or(SchemaError::Invalid {
+            field,
+            reason: format!(
+                "`{}` is not a plain decimal number",
+                s.chars().take(24).collect::<String>()
+            ),
+        })
+}
+
 fn decode_imu(bytes: &[u8]) -> Result<ImuBatch, SchemaError> {
+    check_ipc_stream(bytes)?;
     let arrow = |e: arrow_schema::ArrowError| SchemaError::Arrow(e.to_string());
     let mut decoder = StreamDecoder::new();
     let mut buf = Buffer::from(bytes.to_vec());
@@ -1011,10 +1214,7 @@ fn decode_imu(bytes: &[u8]) -> Result<ImuBatch, SchemaError> {
             found: kind.chars().take(40).collect(),
         });
     }
-    let v: u64 = get("exo.v")?.parse().map_err(|_| SchemaError::Invalid {
-        field: "exo.v",
-        reason: "not an integer".into(),
-    })?;
+    let v = canonical_u64("exo.v", get("exo.v")?)?;
     if v != u64::from(IMU_BATCH_VERSION) {
         return Err(SchemaError::UnknownVersion {
             kind: IMU_KIND,
@@ -1093,16 +1293,8 @@ fn decode_imu(bytes: &[u8]) -> Result<ImuBatch, SchemaError> {
             samples[i * c + j] = *x;
         }
     }
-    let seq = get("exo.seq")?.parse().map_err(|_| SchemaError::Invalid {
-        field: "exo.seq",
-        reason: "not an integer".into(),
-    })?;
-    let sample_rate_hz = get("exo.sample_rate_hz")?
-        .parse()
-        .map_err(|_| SchemaError::Invalid {
-            field: "exo.sample_rate_hz",
-            reason: "not a number".into(),
-        })?;
+    let seq = canonical_u64("exo.seq", get("exo.seq")?)?;
+    let sample_rate_hz = plain_decimal("exo.sample_rate_hz", get("exo.sample_rate_hz")?)?;
     let b = ImuBatch {
         fleet: get("exo.fleet")?.into(),
         device: get("exo.device")?.into(),

@@ -24,7 +24,7 @@ fn imu_batch() -> impl Strategy<Value = ImuBatch> {
         ids(),
         ids(),
         ids(),
-        any::<u64>(),
+        0..=exo_schemas::messages::MAX_SEQ,
         prop_oneof![Just("paper21"), Just("hipexo10")],
         1usize..40,
         0.0f64..1e5,
@@ -560,6 +560,189 @@ fn json_faults_are_typed() {
         PhaseEstimate::decode(nan_phase.as_bytes()),
         Err(SchemaError::Invalid { field: "phase", .. })
     ));
+}
+
+/// The JSON envelope is strict: unknown fields, deep nesting and repeated fields are refused,
+/// whatever the struct would have skipped.
+#[test]
+fn json_decoding_is_strict() {
+    let a = Ack {
+        fleet: "f".into(),
+        device: "d".into(),
+        session: "s".into(),
+        seq: 1,
+    };
+    let text = String::from_utf8(a.encode().unwrap()).unwrap();
+    assert_eq!(Ack::decode(text.as_bytes()).unwrap(), a);
+    let with = |extra: &str| text.replacen('{', &format!("{{{extra},"), 1);
+    for (what, bytes) in [
+        ("an unknown field", with(r#""x":1"#)),
+        ("a repeated field", with(r#""seq":2"#)),
+        (
+            "a nested unknown field",
+            with(&format!("\"x\":{}1{}", "[".repeat(20), "]".repeat(20))),
+        ),
+    ] {
+        match Ack::decode(bytes.as_bytes()) {
+            Err(SchemaError::Invalid { .. }) | Err(SchemaError::Json(_)) => {}
+            other => panic!("{what}: expected a refusal, got {other:?}"),
+        }
+    }
+    // 20,000 levels under an unknown field, inside the size cap of a heartbeat.
+    let st = status()
+        .new_tree(&mut proptest::test_runner::TestRunner::deterministic())
+        .unwrap()
+        .current();
+    let t = String::from_utf8(st.encode().unwrap()).unwrap();
+    let deep = t.replacen(
+        '{',
+        &format!("{{\"pad\":{}{},", "[".repeat(20_000), "]".repeat(20_000)),
+        1,
+    );
+    assert!(deep.len() <= DeviceStatus::MAX_BYTES);
+    assert!(DeviceStatus::decode(deep.as_bytes()).is_err());
+    // Nested within the recursion limit but past MAX_JSON_DEPTH, in a known free-form field.
+    let m = manifest(b"onnx");
+    let mt = String::from_utf8(m.encode().unwrap()).unwrap();
+    let nested = mt.replacen(
+        "\"training_data\":{",
+        &format!(
+            "\"training_data\":{{\"deep\":{}1{},",
+            "[".repeat(40),
+            "]".repeat(40)
+        ),
+        1,
+    );
+    assert_ne!(nested, mt);
+    match ModelManifest::decode(nested.as_bytes()) {
+        Err(SchemaError::Invalid { reason, .. }) => assert!(reason.contains("nested"), "{reason}"),
+        other => panic!("expected a nesting refusal, got {other:?}"),
+    }
+    // An unknown field inside a nested struct of a heartbeat.
+    let mut st2 = st.clone();
+    st2.last_update = Some(exo_schemas::messages::UpdateOutcome {
+        what: "model".into(),
+        version: 2,
+        accepted: true,
+        reason: "ok".into(),
+    });
+    let t2 = String::from_utf8(st2.encode().unwrap()).unwrap();
+    assert!(DeviceStatus::decode(t2.as_bytes()).is_ok());
+    let t2x = t2.replace("\"what\":\"model\"", "\"what\":\"model\",\"evil\":true");
+    assert_ne!(t2x, t2);
+    assert!(DeviceStatus::decode(t2x.as_bytes()).is_err());
+}
+
+/// The Arrow header fields are canonical, and the IPC framing is checked before decoding:
+/// metadata version 5, one schema, one record batch, the end-of-stream marker, nothing else.
+#[test]
+fn imu_batch_decoding_is_strict() {
+    use arrow_ipc::writer::{IpcWriteOptions, StreamWriter};
+    let b = golden_batch();
+    let good = b.encode().unwrap();
+    assert!(ImuBatch::decode(&good).is_ok());
+    // The same batch through a writer with other options or metadata.
+    let write = |opts: IpcWriteOptions, meta: &[(&str, &str)]| {
+        let mut bytes = Vec::new();
+        let mut fields = vec![arrow_schema::Field::new(
+            "t_s",
+            arrow_schema::DataType::Float64,
+            false,
+        )];
+        let l = layout(&b.layout).unwrap();
+        let mut cols: Vec<arrow_array::ArrayRef> = vec![std::sync::Arc::new(
+            arrow_array::Float64Array::from(b.t_s.clone()),
+        )];
+        let c = l.n_channels();
+        for (j, ch) in l.channels.iter().enumerate() {
+            fields.push(arrow_schema::Field::new(
+                &ch.name,
+                arrow_schema::DataType::Float32,
+                false,
+            ));
+            let col: Vec<f32> = (0..b.n_samples()).map(|i| b.samples[i * c + j]).collect();
+            cols.push(std::sync::Arc::new(arrow_array::Float32Array::from(col)));
+        }
+        let mut md: std::collections::HashMap<String, String> = [
+            ("exo.kind", "ImuBatch".to_string()),
+            ("exo.v", "1".into()),
+            ("exo.fleet", b.fleet.clone()),
+            ("exo.device", b.device.clone()),
+            ("exo.session", b.session.clone()),
+            ("exo.seq", b.seq.to_string()),
+            ("exo.sample_rate_hz", b.sample_rate_hz.to_string()),
+            ("exo.layout", b.layout.clone()),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        for (k, v) in meta {
+            md.insert(k.to_string(), v.to_string());
+        }
+        let schema = std::sync::Arc::new(arrow_schema::Schema::new_with_metadata(fields, md));
+        let batch = arrow_array::RecordBatch::try_new(schema.clone(), cols).unwrap();
+        let mut w = StreamWriter::try_new_with_options(&mut bytes, &schema, opts).unwrap();
+        w.write(&batch).unwrap();
+        w.finish().unwrap();
+        drop(w);
+        bytes
+    };
+    let v5 = IpcWriteOptions::default();
+    assert_eq!(ImuBatch::decode(&write(v5.clone(), &[])).unwrap(), b);
+    for (field, value) in [
+        ("exo.seq", "+41"),
+        ("exo.seq", "041"),
+        ("exo.seq", " 41"),
+        ("exo.seq", "9007199254740992"),
+        ("exo.v", "+1"),
+        ("exo.v", "01"),
+        ("exo.sample_rate_hz", "+100"),
+        ("exo.sample_rate_hz", "1e2"),
+        ("exo.sample_rate_hz", "inf"),
+    ] {
+        let r = ImuBatch::decode(&write(v5.clone(), &[(field, value)]));
+        assert!(r.is_err(), "{field} = {value:?} was accepted");
+    }
+    let v4 = IpcWriteOptions::try_new(8, false, arrow_ipc::MetadataVersion::V4).unwrap();
+    match ImuBatch::decode(&write(v4, &[])) {
+        Err(SchemaError::Arrow(r)) => assert!(r.contains("metadata version"), "{r}"),
+        other => panic!("a V4 stream: {other:?}"),
+    }
+    let legacy = IpcWriteOptions::try_new(8, true, arrow_ipc::MetadataVersion::V4).unwrap();
+    assert!(
+        ImuBatch::decode(&write(legacy, &[])).is_err(),
+        "legacy framing"
+    );
+    // A message of header type NONE between the schema and the batch.
+    let mut fb = flatbuffers::FlatBufferBuilder::new();
+    let mut mb = arrow_ipc::MessageBuilder::new(&mut fb);
+    mb.add_version(arrow_ipc::MetadataVersion::V5);
+    mb.add_header_type(arrow_ipc::MessageHeader::NONE);
+    mb.add_bodyLength(0);
+    let root = mb.finish();
+    fb.finish(root, None);
+    let mut none_msg = fb.finished_data().to_vec();
+    while !none_msg.len().is_multiple_of(8) {
+        none_msg.push(0);
+    }
+    let schema_len = 8 + u32::from_le_bytes(good[4..8].try_into().unwrap()) as usize;
+    let mut spliced = good[..schema_len].to_vec();
+    spliced.extend_from_slice(&0xFFFF_FFFFu32.to_le_bytes());
+    spliced.extend_from_slice(&(none_msg.len() as u32).to_le_bytes());
+    spliced.extend_from_slice(&none_msg);
+    spliced.extend_from_slice(&good[schema_len..]);
+    match ImuBatch::decode(&spliced) {
+        Err(SchemaError::Arrow(r)) => assert!(r.contains("header type"), "{r}"),
+        other => panic!("a NONE message: {other:?}"),
+    }
+    // Bytes after the end-of-stream marker.
+    let mut trailing = good.clone();
+    trailing.extend_from_slice(&[0u8; 8]);
+    assert!(ImuBatch::decode(&trailing).is_err());
+    // A seq past MAX_SEQ does not encode either.
+    let mut far = b.clone();
+    far.seq = exo_schemas::messages::MAX_SEQ + 1;
+    assert!(far.encode().is_err());
 }
 
 #[test]
