@@ -15,7 +15,7 @@ export EXO_VENV := $(CURDIR)/$(VENV)
 export RUSTC_WORKSPACE_WRAPPER := $(shell rustc --print sysroot)/bin/clippy-driver
 export CLIPPY_ARGS := -D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__
 
-.PHONY: venv edge-bin test test-rust test-python lint demo clean
+.PHONY: venv edge-bin test test-rust test-python lint demo clean fuzz
 
 venv: $(VENV)/.installed
 
@@ -43,6 +43,10 @@ test-python: venv edge-bin
 test: lint
 	$(MAKE) --no-print-directory -j2 venv edge-bin
 	$(MAKE) --no-print-directory test-rust test-python
+
+# The long fuzzing run: 10^6 inputs per wire and file decoder (`make test` runs a few thousand each).
+fuzz:
+	EXO_FUZZ_ITERS=$${EXO_FUZZ_ITERS:-1000000} cargo test --locked -p exo-schemas -p exo-cloud --test fuzz -- --nocapture --test-threads 2
 
 demo: venv edge-bin
 	$(CARGO_TARGET_DIR)/debug/exo-fleet demo --out out/demo

@@ -240,6 +240,13 @@ enum KeysCmd {
     },
 }
 
+/// `--decimation` of `import gt-hipexo`.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum DecimationArg {
+    ZeroPhase,
+    Causal,
+}
+
 #[derive(Subcommand)]
 enum ImportCmd {
     /// The gt-hipexo hip-exoskeleton recordings (layout hipexo10).
@@ -250,9 +257,14 @@ enum ImportCmd {
         /// Output dataset folder.
         #[arg(long)]
         out: PathBuf,
-        /// Output rate: 200 (native) or lower through an anti-aliasing FIR.
+        /// Output rate: 200 (native) or lower through an anti-aliasing low-pass.
         #[arg(long, default_value_t = 200.0)]
         rate: f64,
+        /// The low-pass before decimation: zero-phase (a 63-tap FIR that also sees later
+        /// samples) or causal (the mean of the samples since the last kept one: the past only,
+        /// as a device sees it).
+        #[arg(long, value_enum, default_value_t = DecimationArg::ZeroPhase)]
+        decimation: DecimationArg,
     },
     /// A user's own CSV or Parquet files (one session each) through a channel-mapping file
     /// (see `exo_sim::generic` and training/README.md).
@@ -477,10 +489,19 @@ fn main() -> Result<()> {
                 out,
             )
         }
-        Cmd::Import(ImportCmd::GtHipexo { src, out, rate }) => {
+        Cmd::Import(ImportCmd::GtHipexo {
+            src,
+            out,
+            rate,
+            decimation,
+        }) => {
             let files = import::gt_hipexo_files(&src)?;
             let pb = bar(files.len() as u64, "importing gt-hipexo");
-            let info = import::import_gt_hipexo(&src, &out, rate, |_| pb.inc(1))?;
+            let how = match decimation {
+                DecimationArg::ZeroPhase => import::Decimation::ZeroPhase,
+                DecimationArg::Causal => import::Decimation::Causal,
+            };
+            let info = import::import_gt_hipexo(&src, &out, rate, how, |_| pb.inc(1))?;
             pb.finish();
             println!(
                 "imported {} subjects at {} Hz into {}",

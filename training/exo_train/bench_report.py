@@ -456,6 +456,56 @@ def _transition_plot(out: Path, ds: D.Dataset, proposed: str, window: int, dest:
     return "fig_transition.png"
 
 
+def selection_lines(methods: list[str], table: dict, choices: dict, labels: dict) -> list[str]:
+    """How each figure was chosen: a nested method's per-fold choice (on the fold's validation
+    subjects) and, for every other learned method, the warning that choosing it among the others
+    by these figures is choosing on test subjects."""
+    nested = [m for m in methods if table.get(m, ("",))[0] == "nested" and m in choices]
+    lines = ["## How each figure was selected", "",
+             "A **nested** method is a set of candidates; in each outer fold the candidate with the lowest phase "
+             "RMSE on that fold's validation subject(s) is chosen and only then are the fold's test subjects scored, "
+             "once. Every other row is one fixed method: its own figure is honest, but picking the best of these "
+             "rows by their figures is a choice made on the test subjects (the historical rows of this report "
+             "were chosen among many so), and such a pick is labelled *selected on test subjects* wherever it "
+             "is quoted.", ""]
+    for m in nested:
+        for w, by_k in sorted(choices[m].items(), key=lambda x: int(x[0])):
+            lines += [f"### {labels.get(m, m)}, look-back {w}: the choice per fold", "",
+                      "| fold | validation | test | chosen | validation phase RMSE % of each candidate |",
+                      "|---|---|---|---|---|"]
+            for k, c in sorted(by_k.items(), key=lambda x: int(x[0])):
+                vals = ", ".join(f"{n} {v:.2f}" for n, v in c["validation_phase_rmse_pct"].items())
+                lines.append(f"| {int(k) + 1} | {' '.join(c['validation_subjects'])} | {' '.join(c['test'])} | "
+                             f"{c['choice']} | {vals} |")
+            lines.append("")
+    return lines
+
+
+def seed_lines(results: dict, families: dict, windows: list[int], labels: dict) -> list[str]:
+    """A recipe retrained with several seeds: its mean over subjects per seed, the mean and
+    spread over seeds, beside the spread over subjects (a difference inside the seed spread is
+    no difference)."""
+    lines = []
+    for fam, members in families.items():
+        for w in windows:
+            have = [m for m in members if w in results.get(m, {})]
+            if len(have) < 2:
+                continue
+            subjects = sorted(set.intersection(*[set(results[m][w]) for m in have]))
+            if not subjects:
+                continue
+            per_seed = [float(np.mean([results[m][w][s]["phase_rmse_pct"] for s in subjects])) for m in have]
+            per_subj = [float(np.mean([results[m][w][s]["phase_rmse_pct"] for m in have])) for s in subjects]
+            if not lines:
+                lines = ["## Spread over seeds", "",
+                         "| recipe | look-back | seeds | subjects | mean over seeds | std over seeds | std over "
+                         "subjects (seed mean) | per seed |", "|---|---|---|---|---|---|---|---|"]
+            lines.append(f"| {labels.get(fam, fam)} | {w} | {len(have)} | {len(subjects)} | {np.mean(per_seed):.2f} | "
+                         f"{np.std(per_seed, ddof=1):.2f} | {np.std(per_subj, ddof=1) if len(per_subj) > 1 else 0:.2f} | "
+                         f"{', '.join(f'{v:.2f}' for v in per_seed)} |")
+    return lines + [""] if lines else []
+
+
 def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], windows: list[int], budget: str,
                  seconds: float, proposed: str = "tctst-pre", bar_pct: float | None = None,
                  dest: Path | None = None) -> None:
@@ -538,6 +588,10 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
                           "over test subjects)."]
         lines.append("")
     lines += lookback_lines(sm["lookback"], windows, names, methods)
+    from .benchmark import METHODS, SEED_FAMILIES, nested_choices
+
+    lines += selection_lines(methods, METHODS, nested_choices(out), names)
+    lines += seed_lines(results, SEED_FAMILIES, windows, names)
     if files:
         lines += ["## Figures", ""]
         for f in files:

@@ -94,6 +94,25 @@ METHODS: dict[str, tuple[str, dict]] = {
     # The shipped model (`models/hipexo10`): the time-warp recipe with and without peak channels.
     "ens-warp-peak": ("ensemble", {"members": [("tctst-pre-vpos-avg-warp", None),
                                                ("tctst-pre-vpos-avg-warp-peak", None)]}),
+    # The shipped recipe again with other initialisations (seed + 1, + 2; same folds and
+    # pre-training): the spread over seeds beside the spread over subjects (`seed_families`).
+    "tctst-pre-vpos-avg-warp-s1": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2, "seed_offset": 1}),
+    "tctst-pre-vpos-avg-warp-s2": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2, "seed_offset": 2}),
+    # Wearer-shift augmentation of the training windows (`RunConfig.shift_aug`: hip offsets and
+    # gains, pelvis IMU mounting rotations and biases; the recipe's own pre-training), against
+    # the wearer differences 8 subjects do not span (`exo-train robustness`).
+    "tctst-pre-vpos-avg-warp-shift": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2, "shift_aug": 1.0}),
+    "tcn-warp-shift": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0}),
+    # Nested selection (`_nested`): a method that is a set of candidates (recipes, look-backs,
+    # ensembles, settings). In each outer fold the candidate with the lowest phase RMSE on that
+    # fold's validation subject(s) is chosen — never on its test subjects — and the test subjects
+    # are scored once, with it; the result records each fold's choice and validation figures.
+    # What v5 was chosen among: the time-warp recipe with and without peak channels and their
+    # ensemble.
+    "nested-v5": ("nested", {"candidates": [("tctst-pre-vpos-avg-warp", None), ("tctst-pre-vpos-avg-warp-peak", None),
+                                            ("ens-warp-peak", None)]}),
+    # The small set the `ci` tests use (TCN and TCTST at the benchmark's look-back).
+    "nested-ci": ("nested", {"candidates": [("tcn", None), ("tctst", None)]}),
     "tctst-rnn": ("learned", {"arch": "tctst", "embedding": "rnn"}),
     "tctst-mlp": ("learned", {"arch": "tctst", "embedding": "mlp"}),
     "tctst-patch": ("learned", {"arch": "tctst", "embedding": "patch"}),
@@ -104,8 +123,14 @@ METHODS: dict[str, tuple[str, dict]] = {
     "tbe-oracle": ("tbe-oracle", {}),
     "ao": ("ao", {}),
 }
-LEARNED = ("learned", "ensemble")
-"""The kinds of method that learn from the training subjects (an ensemble's members do)."""
+LEARNED = ("learned", "ensemble", "nested")
+"""The kinds of method that learn from the training subjects (an ensemble's members and a nested
+method's candidates do)."""
+
+SEED_FAMILIES = {"tctst-pre-vpos-avg-warp": ["tctst-pre-vpos-avg-warp", "tctst-pre-vpos-avg-warp-s1",
+                                             "tctst-pre-vpos-avg-warp-s2"],
+                 "tcn": ["tcn", "tcn-s1", "tcn-s2"]}
+"""A recipe → its runs with other seeds (the report's spread over seeds)."""
 DEFAULT_METHODS = ["tctst-pre", "tctst", "bilstm", "tcn", "patchtst", "tbe", "tbe-oracle", "ao"]
 LABELS = {
     "tctst-pre": "TCTST + pre-training (proposed)", "tctst": "TCTST, no pre-training",
@@ -147,6 +172,16 @@ LABELS = {
                       "and two TCNs (look-back 100)",
     "ens-warp-peak": "ensemble: TCTST + pre-training, a vector per channel token, best + last averaged, "
                      "time-warped windows, without and with peak channels of the leg angle",
+    "tctst-pre-vpos-avg-warp-s1": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
+                                  "time-warped windows (resampled), initialisation seed + 1",
+    "tctst-pre-vpos-avg-warp-s2": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
+                                  "time-warped windows (resampled), initialisation seed + 2",
+    "tctst-pre-vpos-avg-warp-shift": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
+                                     "time-warped windows (resampled), wearer-shift augmentation",
+    "tcn-warp-shift": "TCN, time-warped windows (resampled), wearer-shift augmentation",
+    "nested-v5": "nested: the time-warp recipe without or with peak channels, or both as an ensemble, chosen per "
+                 "fold on its validation subject",
+    "nested-ci": "nested: TCN or TCTST, chosen per fold on its validation subject",
     "tctst-rnn": "TCTST, RNN embedding", "tctst-mlp": "TCTST, MLP embedding",
     "tctst-patch": "TCTST, Patch embedding", "bilstm": "biLSTM", "tcn": "TCN", "patchtst": "PatchTST",
     "tbe": "time-based (real-time detector)", "tbe-oracle": "time-based (oracle heel strikes)",
@@ -289,6 +324,89 @@ def _ensemble(over: dict, data: list[str], ds: D.Dataset, fold: tuple, k: int, w
     return {s: evaluate_checkpoint(ck, ds.select([s])) for s in fold[2]}
 
 
+def _fold_checkpoint(m: str, w: int, k: int, root: Path) -> dict:
+    """The model a learned or ensemble method made on fold `k` (its run folders must be on disk)."""
+    from .train import ensemble_checkpoint, load_checkpoint
+
+    kind, over = METHODS[m]
+    if kind == "learned":
+        p = root / "runs" / f"{m}-w{w}" / f"fold{k}" / "ckpt" / "best.pt"
+        if not p.exists():
+            raise ValueError(f"{p}: {m}'s fold {k + 1} model is not on disk; a nested selection scores it on the "
+                             "fold's validation subjects (rerun the method without its result file)")
+        return load_checkpoint(p)
+    if kind == "ensemble":
+        cks = [_fold_checkpoint(mm, mw or w, k, root) for mm, mw in over["members"]]
+        return ensemble_checkpoint(cks, [f"{mm}@{mw or w}" for mm, mw in over["members"]])
+    raise ValueError(f"{m}: a {kind} method cannot be a nested candidate")
+
+
+def _nested(over: dict, data: list[str], ds: D.Dataset, fold: tuple, k: int, window: int, budget: str,
+            root: Path, threads: int, seed: int, epochs: int | None = None, log=print) -> tuple[dict, dict]:
+    """A nested method's result on fold `k`: every candidate's fold result (made when missing,
+    and shared with that method's own results), each candidate's model scored on the fold's
+    validation subject(s), the one lowest there chosen; returns (its test results, the choice
+    and every candidate's validation figures). Test subjects play no part in the choice."""
+    from .api import evaluate_checkpoint
+
+    _, val, test = fold
+    val_pct, tests = {}, {}
+    for m, mw in over["candidates"]:
+        mw = mw or window
+        rec = method_result(m, mw, k, fold, data, ds, budget, root, threads, seed, epochs, log)
+        ck = _fold_checkpoint(m, mw, k, root)
+        v = [evaluate_checkpoint(ck, ds.select([s]))["phase_rmse_pct"] for s in val]
+        name = f"{m}@{mw}"
+        val_pct[name] = float(np.mean(v))
+        tests[name] = rec["subjects"]
+    choice = min(val_pct, key=val_pct.get)
+    log(f"[benchmark]   nested choice on validation {', '.join(val)}: {choice} "
+        f"({', '.join(f'{n} {v:.2f} %' for n, v in val_pct.items())})")
+    return {s: tests[choice][s] for s in test}, {"choice": choice, "validation_subjects": list(val),
+                                                   "validation_phase_rmse_pct": val_pct}
+
+
+def method_result(m: str, w: int, k: int, fold: tuple, data: list[str], ds: D.Dataset, budget: str, out: Path,
+                  threads: int, seed: int, epochs: int | None = None, log=print) -> dict:
+    """Method `m`'s result record on fold `k` at look-back `w`: read from `out/results/` when
+    there, else made (runs trained as needed) and written there."""
+    p = Path(out) / "results" / f"{m}-w{w}-fold{k}.json"
+    if p.exists():
+        return json.loads(p.read_text())
+    kind, over = METHODS[m]
+    t1 = time.time()
+    log(f"[benchmark] {m} window {w} fold {k + 1} (test {', '.join(fold[2])})")
+    extra = {}
+    if kind == "learned":
+        res = _learned(m, over, data, ds, fold, k, w, budget, out, threads, seed, epochs)
+    elif kind == "ensemble":
+        res = _ensemble(over, data, ds, fold, k, w, budget, out, threads, seed, epochs, log)
+    elif kind == "nested":
+        res, extra = _nested(over, data, ds, fold, k, w, budget, out, threads, seed, epochs, log)
+    else:
+        res = _non_learned(kind, ds, fold[0], fold[2], w)
+    rec = {"method": m, "window": w, "fold": k, "seconds": time.time() - t1, "subjects": res, **extra}
+    if kind == "learned":
+        rec["cost"] = run_cost(out, m, w, k)
+        if epochs is not None and rec["cost"] is not None:
+            rec["cost"]["epochs_cap"] = epochs
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(rec, default=float, indent=1))
+    return rec
+
+
+def nested_choices(out: Path) -> dict:
+    """method → window → fold → {choice, validation figures}, from the nested result files."""
+    res: dict = {}
+    for p in sorted((Path(out) / "results").glob("*.json")):
+        r = json.loads(p.read_text())
+        if "choice" in r:
+            res.setdefault(r["method"], {}).setdefault(str(r["window"]), {})[str(r["fold"])] = {
+                "choice": r["choice"], "validation_subjects": r.get("validation_subjects", []),
+                "validation_phase_rmse_pct": r.get("validation_phase_rmse_pct", {}), "test": sorted(r["subjects"])}
+    return res
+
+
 def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list[str] | None = None,
                   windows: list[int] | None = None, threads: int = 1, seed: int = 0, folds: int | None = None,
                   log=print, epochs: int | None = None, bar_pct: float | None = None,
@@ -325,25 +443,10 @@ def run_benchmark(data: list[str], out: Path, budget: str = "cpu", methods: list
     t0 = time.time()
     for w in ([] if report_only else windows):
         for m in methods:
-            kind, over = METHODS[m]
             for k, fold in enumerate(cv):
-                p = out / "results" / f"{m}-w{w}-fold{k}.json"
-                if p.exists() or (only_folds is not None and k not in only_folds):
+                if only_folds is not None and k not in only_folds:
                     continue
-                t1 = time.time()
-                log(f"[benchmark] {m} window {w} fold {k + 1}/{len(cv)} (test {', '.join(fold[2])})")
-                if kind == "learned":
-                    res = _learned(m, over, data, ds, fold, k, w, budget, out, threads, seed, epochs)
-                elif kind == "ensemble":
-                    res = _ensemble(over, data, ds, fold, k, w, budget, out, threads, seed, epochs, log)
-                else:
-                    res = _non_learned(kind, ds, fold[0], fold[2], w)
-                rec = {"method": m, "window": w, "fold": k, "seconds": time.time() - t1, "subjects": res}
-                if kind == "learned":
-                    rec["cost"] = run_cost(out, m, w, k)
-                    if epochs is not None and rec["cost"] is not None:
-                        rec["cost"]["epochs_cap"] = epochs
-                p.write_text(json.dumps(rec, default=float, indent=1))
+                method_result(m, w, k, fold, data, ds, budget, out, threads, seed, epochs, log)
     results = collect(out)
     from .bench_report import write_report
 

@@ -1,4 +1,4 @@
-"""The `exo-train` command line: fit, pretrain, export, ensemble, evaluate, benchmark, finetune."""
+"""The `exo-train` command line: fit, pretrain, export, ensemble, evaluate, benchmark, robustness, finetune."""
 from __future__ import annotations
 
 import argparse
@@ -40,6 +40,10 @@ def _common(p: argparse.ArgumentParser, mode: str):
                    help="with --time-warp: 'resample' only resamples the channels; 'physical' also scales "
                         "each as the same motion done faster would be (rates by s, the accelerometers' "
                         "motion part by s^2); default resample")
+    p.add_argument("--shift-aug", type=float, default=0.0, metavar="A",
+                   help="wearer-shift augmentation of the training windows at strength A (1 = hip offsets up to "
+                        "±0.4 rad, gains ±20 %%, pelvis IMU rotated up to ±20° about each axis, gyro and "
+                        "accelerometer biases of 0.05 rad/s and 0.3 m/s²; see exo-train robustness); default 0")
     p.add_argument("--peak-features", nargs="+", metavar="CH",
                    help="derived channels computed in the model for these sensor channels (layout names, or "
                         "'angle' for the labelled leg's hip or thigh angle): how far below its maximum over "
@@ -62,7 +66,7 @@ def _run_config(a, mode: str):
         train_subjects=a.train_subjects, val_subjects=a.val_subjects, test_subjects=a.test_subjects,
         seed=a.seed, mirror=a.mirror, epochs=a.epochs, max_seconds=a.max_seconds, threads=a.threads,
         progress=not a.quiet, time_warp=a.time_warp, warp_signals=a.warp_signals,
-        peak_features=a.peak_features, peak_window=a.peak_window,
+        peak_features=a.peak_features, peak_window=a.peak_window, shift_aug=a.shift_aug,
         **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,
             "terrain_detach": a.terrain_detach, "augment": a.augment,
             "balance": a.balance, "ema": a.ema, "average_last": a.average_last, "keep_epochs": a.keep_epochs,
@@ -239,6 +243,27 @@ def main(argv=None) -> int:
                     help="seed results/ from an earlier report folder (summary.json + folds.json, e.g. "
                          "docs/benchmark-hipexo10) when the run folder was lost; same folds only")
 
+    rb = sub.add_parser("robustness", help="wearer-shift robustness: models and time-based estimation scored on "
+                                            "recordings with hip offsets, gains, IMU rotations, biases, cadence, "
+                                            "noise and dead channels (resumable; report.md + plot)")
+    rb.add_argument("--data", nargs="+", required=True, help="dataset folder(s)")
+    rb.add_argument("--subjects", nargs="+", help="the subjects scored (default: every subject of the data)")
+    rb.add_argument("--model", nargs="+", default=[], metavar="NAME=PATH",
+                    help="a model scored on every subject: an exported model folder (its checkpoint.pt), a fit "
+                         "run folder or a checkpoint file")
+    rb.add_argument("--fold-model", nargs="+", default=[], metavar="NAME=DIR",
+                    help="a model per fold: DIR/fold<k> are fit runs, fold k's scoring its test subjects "
+                         "(needs --folds)")
+    rb.add_argument("--folds", help="folds.json of the benchmark (list of {train, val, test})")
+    rb.add_argument("--in-sample", nargs="+", default=[], metavar="NAME",
+                    help="rows whose models were trained on the scored subjects (labelled so in the report)")
+    rb.add_argument("--no-reference", action="store_true", help="leave out the time-based reference rows")
+    rb.add_argument("--only", nargs="+", help="only these shifts (keys or groups; the clean row is always scored)")
+    rb.add_argument("--stride", type=int, default=4, help="score every STRIDE-th sample (default 4)")
+    rb.add_argument("--threads", type=int, default=1)
+    rb.add_argument("--seed", type=int, default=0, help="seed of the added noise")
+    rb.add_argument("--out", required=True, help="report folder (results/ per row and shift, report.md)")
+
     ft = sub.add_parser("finetune", help="per-user fine-tuning of a model on one user's labelled data")
     ft.add_argument("--init", required=True, help="checkpoint (a run's ckpt/best.pt) to start from")
     ft.add_argument("--data", nargs="+", required=True, help="the user's dataset folder(s)")
@@ -307,6 +332,39 @@ def main(argv=None) -> int:
                 print(subject_table(m))
             else:
                 print("\n".join(f"{k}: {v:.4f}" for k, v in m.items() if isinstance(v, float)))
+        elif a.cmd == "robustness":
+            from .robustness import Scored, resolve_checkpoint, run_robustness
+
+            rows = []
+            ds_subjects = a.subjects
+            for spec in a.model:
+                name, _, path = spec.partition("=")
+                if not path:
+                    raise ValueError(f"--model {spec!r}: expected NAME=PATH")
+                ck = resolve_checkpoint(Path(path))
+                subj = ds_subjects or D.load(a.data).subjects
+                rows.append(Scored(name, "model", {s_: ck for s_ in subj}, name in a.in_sample))
+            for spec in a.fold_model:
+                name, _, path = spec.partition("=")
+                if not path or not a.folds:
+                    raise ValueError(f"--fold-model {spec!r}: expected NAME=DIR, with --folds")
+                folds = json.loads(Path(a.folds).read_text())
+                cks = {t: resolve_checkpoint(Path(path) / f"fold{k + 1}")
+                       for k, f in enumerate(folds) for t in f["test"]
+                       if (Path(path) / f"fold{k + 1}").exists()}
+                rows.append(Scored(name, "model", cks, name in a.in_sample))
+            if not a.no_reference:
+                rows += [Scored("tbe-oracle", "tbe-oracle"), Scored("tbe", "tbe")]
+            if not rows:
+                raise ValueError("nothing to score: give --model, --fold-model or leave the reference rows on")
+            summary = run_robustness(rows, a.data, ds_subjects, Path(a.out), a.stride, a.threads, a.seed, a.only,
+                                     progress=sys.stderr.isatty())
+            heads = [ln for ln in summary["table"] if ln["headline"]]
+            for r in rows:
+                ok = sum(ln["rows"][r.name]["relative_pct"] <= summary["bar_relative_pct"] for ln in heads)
+                print(f"{r.name}: clean {summary['table'][0]['rows'][r.name]['phase_rmse_pct']:.2f} %, "
+                      f"{ok}/{len(heads)} headline shifts within +{summary['bar_relative_pct']:.0f} %")
+            print(f"report: {a.out}/report.md")
         elif a.cmd == "finetune":
             from .api import fine_tune_dirs
 

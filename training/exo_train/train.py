@@ -22,6 +22,7 @@ from tqdm import tqdm
 from . import data as D
 from .metrics import summarise
 from .models import TERRAINS, ModelConfig, Pretrainer, build, build_ensemble, n_params, preset
+from .robustness import random_shifts
 
 
 @dataclass
@@ -95,6 +96,13 @@ class RunConfig:
     # random offset a·σ_c·N(0, 1) (σ_c the channel's training std): sensor placement and
     # calibration differ between wearers. 0 disables it.
     augment: float = 0.0
+    # Wearer-shift augmentation (`robustness.random_shifts`), training windows only, in
+    # pre-training and fitting: each window's hip angles get an offset (common to both hips up
+    # to ±0.3·A rad, plus up to ±0.1·A rad per hip) and a gain (1 ± 0.2·A, the joint velocities
+    # with them); the pelvis IMU a mounting rotation (up to ±20·A° about each axis, accelerometer
+    # and gyroscope together) and biases (N(0, 0.05·A) rad/s, N(0, 0.3·A) m/s² per axis): the
+    # ways real wearers differ that 8 subjects do not span. 0 disables it.
+    shift_aug: float = 0.0
     # Random time scaling of each training window by s ~ U(1 − a, 1 + a), the target rate scaled
     # with it (`batches`); in pre-training the phase-state channels are warped with the signals.
     # 0 disables it.
@@ -686,9 +694,12 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         bar = tqdm(total=len(ends), desc=f"{cfg.mode} epoch {epoch + 1}/{n_epochs}", unit="win",
                    disable=not cfg.progress, leave=False)
         aug_gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
+        shift_gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch + 13)
         warp = (cfg.time_warp, torch.Generator().manual_seed(cfg.seed * 1000 + epoch + 7)) \
             if cfg.time_warp > 0 else None
         for x, g, terr, gw in batches(wt, ends, b.batch, with_g_window=pre, warp=warp, warp_order=warp_order):
+            if cfg.shift_aug > 0:
+                x = random_shifts(x, ds.layout, cfg.shift_aug, shift_gen)
             if cfg.augment > 0 and not pre:
                 shape = (x.shape[0], x.shape[1], 1)
                 gain = 1.0 + cfg.augment * torch.randn(shape, generator=aug_gen)

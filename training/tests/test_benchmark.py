@@ -383,3 +383,31 @@ def test_an_ensemble_method_averages_its_members_fold_models(tmp_path, sim_hipex
     run_benchmark([str(sim_hipexo)], out, budget="ci", methods=["ens-recipe-tcn2"], windows=[100], folds=2,
                   log=lambda m: None, epochs=1)
     assert {p.name: p.stat().st_mtime for p in (out / "results").glob("*.json")} == before
+
+
+def test_a_nested_method_chooses_each_fold_on_its_validation_subject_only(tmp_path, sim_hipexo):
+    """`nested-ci` (TCN or TCTST): both candidates' fold runs are made (and are their methods'
+    own results), each candidate's fold model is scored on the fold's validation subject, the
+    lower one is chosen, and the test subjects get that candidate's figures — whatever the
+    candidates score on the test subjects."""
+    from exo_train.api import evaluate_run
+    from exo_train.benchmark import nested_choices
+
+    out = tmp_path / "bench"
+    res = run_benchmark([str(sim_hipexo)], out, budget="ci", methods=["nested-ci"], windows=[100], folds=2,
+                        log=lambda m: None, epochs=1)
+    folds = json.loads((out / "folds.json").read_text())
+    choices = nested_choices(out)["nested-ci"]["100"]
+    for k, f in enumerate(folds):
+        c = choices[str(k)]
+        assert c["validation_subjects"] == f["val"] and c["test"] == sorted(f["test"])
+        val = {m: evaluate_run(out / "runs" / f"{m}-w100" / f"fold{k}", [str(sim_hipexo)], f["val"])["phase_rmse_pct"]
+               for m in ("tcn", "tctst")}
+        assert c["validation_phase_rmse_pct"] == pytest.approx({f"{m}@100": v for m, v in val.items()})
+        chosen = min(val, key=val.get)
+        assert c["choice"] == f"{chosen}@100"
+        own = json.loads((out / "results" / f"{chosen}-w100-fold{k}.json").read_text())["subjects"]
+        for s in f["test"]:
+            assert res["nested-ci"][100][s] == own[s]
+    report = (out / "report.md").read_text()
+    assert "## How each figure was selected" in report and "the choice per fold" in report

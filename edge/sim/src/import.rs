@@ -211,10 +211,48 @@ pub fn lowpass_fir(fc: f64, taps: usize) -> Vec<f64> {
     h
 }
 
+/// How a recording is low-passed before it is decimated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Decimation {
+    /// Zero-phase anti-aliasing FIR (Hamming-windowed sinc, 63 taps, cut-off at 80 % of the new
+    /// Nyquist frequency): each kept sample also sees the samples after it, which no device can.
+    #[default]
+    ZeroPhase,
+    /// Causal: each kept sample is the mean of the input samples since the last kept one (a
+    /// boxcar of `factor` taps ending at it, as a sensor averaging over its output period does),
+    /// so it depends on the past only; (factor − 1)/2 input samples of delay (2.5 ms at 200 →
+    /// 100 Hz).
+    Causal,
+}
+
+impl Decimation {
+    /// As written in a dataset's notes.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Decimation::ZeroPhase => {
+                "zero-phase Hamming FIR, 63 taps, cut-off 0.8 x new Nyquist, then decimation"
+            }
+            Decimation::Causal => {
+                "causal: mean of the input samples since the last kept one (boxcar of the factor's taps ending at the kept sample)"
+            }
+        }
+    }
+}
+
 /// Resamples a recording by an integer factor: zero-phase anti-aliasing FIR (cut-off at 80 %
 /// of the new Nyquist frequency, 63 taps), then decimation; labels are taken at the kept
 /// samples and heel strikes, rates and transitions recomputed at the new rate.
 pub fn decimate(rec: &Recording, new_rate: f64) -> Result<Recording, SimError> {
+    decimate_with(rec, new_rate, Decimation::ZeroPhase)
+}
+
+/// [`decimate`] with the low-pass of `how`.
+pub fn decimate_with(
+    rec: &Recording,
+    new_rate: f64,
+    how: Decimation,
+) -> Result<Recording, SimError> {
     let factor = rec.rate_hz / new_rate;
     if (factor - factor.round()).abs() > 1e-9 || factor < 1.0 {
         return Err(SimError::Invalid(format!(
@@ -226,8 +264,15 @@ pub fn decimate(rec: &Recording, new_rate: f64) -> Result<Recording, SimError> {
     if f == 1 {
         return Ok(rec.clone());
     }
-    let h = lowpass_fir(0.8 * 0.5 / f as f64, 63);
-    let half = h.len() / 2;
+    let (h, half) = match how {
+        Decimation::ZeroPhase => {
+            let h = lowpass_fir(0.8 * 0.5 / f as f64, 63);
+            let half = h.len() / 2;
+            (h, half)
+        }
+        // Taps at offsets −(f − 1) … 0: the kept sample and the f − 1 before it.
+        Decimation::Causal => (vec![1.0 / f as f64; f], f - 1),
+    };
     let n = rec.len();
     let keep: Vec<usize> = (0..n).step_by(f).collect();
     let filt = |x: &[f32]| -> Vec<f32> {
@@ -287,13 +332,14 @@ pub fn import_gt_hipexo(
     src: &Path,
     out: &Path,
     rate_hz: f64,
+    how: Decimation,
     mut progress: impl FnMut(&str),
 ) -> Result<DatasetInfo, SimError> {
     let mut subjects = Vec::new();
     for f in gt_hipexo_files(src)? {
         let recs = read_gt_hipexo_subject(&f)?;
         for rec in recs {
-            let rec = decimate(&rec, rate_hz)?;
+            let rec = decimate_with(&rec, rate_hz, how)?;
             if !subjects.contains(&rec.subject) {
                 subjects.push(rec.subject.clone());
             }
@@ -314,7 +360,7 @@ pub fn import_gt_hipexo(
             "walk_mode": {"0": "ST", "1": "LW", "2": "SLA", "3": "SLD", "4": "SA", "5": "SD"},
             "phase": "atan2(phase_l_sin, phase_l_cos) / 2pi mod 1",
             "toe_off": "not labelled in the source (null)",
-            "resampling": if rate_hz < 200.0 { "zero-phase Hamming FIR, 63 taps, cut-off 0.8 x new Nyquist, then decimation" } else { "none (native 200 Hz)" },
+            "resampling": if rate_hz < 200.0 { how.describe() } else { "none (native 200 Hz)" },
         }),
     };
     info.write(out)?;

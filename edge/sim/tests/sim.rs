@@ -379,3 +379,31 @@ fn mapped_import_names_the_mis_scaled_channel() {
         .to_string();
     assert!(err.contains("column `gyro_x` not found"), "{err}");
 }
+
+/// The causal decimation sees the past only: each kept sample is the mean of the input samples
+/// since the last kept one, and changing later samples changes nothing before them.
+#[test]
+fn causal_decimation_depends_on_the_past_only() {
+    let r = &exo_sim::simulate_sessions("hipexo10", 200.0, 5, 0..1, 0.2).unwrap()[0];
+    let d = import::decimate_with(r, 100.0, import::Decimation::Causal).unwrap();
+    assert_eq!(d.len(), r.len().div_ceil(2));
+    for k in [1usize, 10, 100, d.len() - 1] {
+        let want = (r.channels[0][2 * k - 1] as f64 + r.channels[0][2 * k] as f64) / 2.0;
+        assert!((d.channels[0][k] as f64 - want).abs() < 1e-6, "sample {k}");
+    }
+    let mut later = r.clone();
+    let cut = 2 * 50;
+    for c in &mut later.channels {
+        for v in &mut c[cut + 1..] {
+            *v += 1.0;
+        }
+    }
+    let d2 = import::decimate_with(&later, 100.0, import::Decimation::Causal).unwrap();
+    for c in 0..d.channels.len() {
+        assert_eq!(d.channels[c][..=50], d2.channels[c][..=50], "channel {c}");
+    }
+    // The zero-phase filter, by contrast, reads ahead.
+    let z = import::decimate(r, 100.0).unwrap();
+    let z2 = import::decimate(&later, 100.0).unwrap();
+    assert_ne!(z.channels[0][..=50], z2.channels[0][..=50]);
+}
