@@ -46,7 +46,7 @@ test: lint
 
 # The long fuzzing run: 10^6 inputs per wire and file decoder (`make test` runs a few thousand each).
 fuzz:
-	EXO_FUZZ_ITERS=$${EXO_FUZZ_ITERS:-1000000} cargo test --locked -p exo-schemas -p exo-cloud --test fuzz -- --nocapture --test-threads 2
+	EXO_FUZZ_ITERS=$${EXO_FUZZ_ITERS:-1000000} cargo test --workspace --locked --test fuzz -- --nocapture --test-threads 2
 
 demo: venv edge-bin
 	$(CARGO_TARGET_DIR)/debug/exo-fleet demo --out out/demo
