@@ -103,6 +103,9 @@ METHODS: dict[str, tuple[str, dict]] = {
     # the wearer differences 8 subjects do not span (`exo-train robustness`).
     "tctst-pre-vpos-avg-warp-shift": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2, "shift_aug": 1.0}),
     "tcn-warp-shift": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0}),
+    "tcn-warp-shift-s1": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0, "seed_offset": 1}),
+    "tcn-warp-shift-s2": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0, "seed_offset": 2}),
+    "tcn-warp-s2": ("learned", {"arch": "tcn", "time_warp": 0.2, "seed_offset": 2}),
     # Nested selection (`_nested`): a method that is a set of candidates (recipes, look-backs,
     # ensembles, settings). In each outer fold the candidate with the lowest phase RMSE on that
     # fold's validation subject(s) is chosen — never on its test subjects — and the test subjects
@@ -129,7 +132,9 @@ method's candidates do)."""
 
 SEED_FAMILIES = {"tctst-pre-vpos-avg-warp": ["tctst-pre-vpos-avg-warp", "tctst-pre-vpos-avg-warp-s1",
                                              "tctst-pre-vpos-avg-warp-s2"],
-                 "tcn": ["tcn", "tcn-s1", "tcn-s2"]}
+                 "tcn": ["tcn", "tcn-s1", "tcn-s2"],
+                 "tcn-warp": ["tcn-warp", "tcn-warp-s1", "tcn-warp-s2"],
+                 "tcn-warp-shift": ["tcn-warp-shift", "tcn-warp-shift-s1", "tcn-warp-shift-s2"]}
 """A recipe → its runs with other seeds (the report's spread over seeds)."""
 DEFAULT_METHODS = ["tctst-pre", "tctst", "bilstm", "tcn", "patchtst", "tbe", "tbe-oracle", "ao"]
 LABELS = {
@@ -179,6 +184,9 @@ LABELS = {
     "tctst-pre-vpos-avg-warp-shift": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
                                      "time-warped windows (resampled), wearer-shift augmentation",
     "tcn-warp-shift": "TCN, time-warped windows (resampled), wearer-shift augmentation",
+    "tcn-warp-shift-s1": "TCN, time-warped windows (resampled), wearer-shift augmentation, initialisation seed + 1",
+    "tcn-warp-shift-s2": "TCN, time-warped windows (resampled), wearer-shift augmentation, initialisation seed + 2",
+    "tcn-warp-s2": "TCN, time-warped windows (resampled), initialisation seed + 2",
     "nested-v5": "nested: the time-warp recipe without or with peak channels, or both as an ensemble, chosen per "
                  "fold on its validation subject",
     "nested-ci": "nested: TCN or TCTST, chosen per fold on its validation subject",

@@ -322,7 +322,10 @@ def run_robustness(rows: list[Scored], data_dirs, subjects: list[str] | None, ou
         for ck in (r.checkpoints or {}).values():
             lmax = max(lmax, int(load_checkpoint(ck)["window"]))
     todo = [None] + [s for s in shifts(ds.layout) if only is None or s.key in only or s.group in only]
-    event_phase = B.calibrate_event_phase(ds.sessions, ds.layout, ds.rate_hz)
+    # The causal detector's event phase, calibrated on the scored subjects' clean recordings
+    # (only when that row is scored: the detector runs over every sample in Python).
+    event_phase = B.calibrate_event_phase(ds.sessions, ds.layout, ds.rate_hz) \
+        if any(r.kind == "tbe" for r in rows) else 0.0
     res: dict[str, dict[str, dict]] = {}
     jobs = [(r, s) for s in todo for r in rows]
     bar = tqdm(total=len(jobs), desc="robustness", unit="run", disable=not progress)
@@ -392,7 +395,9 @@ def write_report(summary: dict, out: Path) -> None:
         else:
             lines.append(f"- `{r['name']}`: " + ("time-based estimation from the true heel strikes (labels, so "
                                                 "only the cadence warp moves it)" if r["kind"] == "tbe-oracle"
-                                                else "time-based estimation from a causal hip-angle peak detector"))
+                                                else "time-based estimation from a causal hip-angle peak detector "
+                                                     "(its event phase calibrated on these subjects' clean "
+                                                     "recordings)"))
     lines += ["", "| shift | size | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     worst: dict[str, tuple[float, str]] = {}
     for line in summary["table"]:
