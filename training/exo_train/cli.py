@@ -252,8 +252,8 @@ def main(argv=None) -> int:
                     help="a model scored on every subject: an exported model folder (its checkpoint.pt), a fit "
                          "run folder or a checkpoint file")
     rb.add_argument("--fold-model", nargs="+", default=[], metavar="NAME=DIR",
-                    help="a model per fold: DIR/fold<k> are fit runs, fold k's scoring its test subjects "
-                         "(needs --folds)")
+                    help="a model per fold: DIR/fold0, fold1, … are fit runs (a benchmark's runs/<method>-w<L>), "
+                         "fold k's scoring the test subjects of folds.json's k-th fold (needs --folds)")
     rb.add_argument("--folds", help="folds.json of the benchmark (list of {train, val, test})")
     rb.add_argument("--in-sample", nargs="+", default=[], metavar="NAME",
                     help="rows whose models were trained on the scored subjects (labelled so in the report)")
@@ -349,9 +349,12 @@ def main(argv=None) -> int:
                 if not path or not a.folds:
                     raise ValueError(f"--fold-model {spec!r}: expected NAME=DIR, with --folds")
                 folds = json.loads(Path(a.folds).read_text())
-                cks = {t: resolve_checkpoint(Path(path) / f"fold{k + 1}")
-                       for k, f in enumerate(folds) for t in f["test"]
-                       if (Path(path) / f"fold{k + 1}").exists()}
+                # The benchmark's run folders: `runs/<method>-w<L>/fold<k>`, k from 0 as in
+                # folds.json's order.
+                missing = [f"fold{k}" for k in range(len(folds)) if not (Path(path) / f"fold{k}").exists()]
+                if missing:
+                    raise ValueError(f"--fold-model {spec!r}: {path} has no {', '.join(missing)}")
+                cks = {t: resolve_checkpoint(Path(path) / f"fold{k}") for k, f in enumerate(folds) for t in f["test"]}
                 rows.append(Scored(name, "model", cks, name in a.in_sample))
             if not a.no_reference:
                 rows += [Scored("tbe-oracle", "tbe-oracle"), Scored("tbe", "tbe")]

@@ -163,3 +163,21 @@ def test_a_fit_with_wearer_shift_augmentation_runs_and_records_it(sim_hipexo, tm
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["run"]["shift_aug"] == 1.0
     assert load_checkpoint(out / "ckpt" / "best.pt")["model"]
+
+
+def test_fold_models_score_each_subject_with_the_model_that_never_saw_it(sim_hipexo, tmp_path):
+    """`--fold-model` over a benchmark's run folders: on the clean recordings, every sample, each
+    subject's figure is the benchmark's own held-out figure for it."""
+    from exo_train.benchmark import run_benchmark
+    from exo_train.cli import main
+
+    bench = tmp_path / "bench"
+    res = run_benchmark([str(sim_hipexo)], bench, budget="ci", methods=["tcn"], windows=[100], folds=2,
+                        log=lambda m: None, epochs=1)
+    out = tmp_path / "rob"
+    assert main(["robustness", "--data", str(sim_hipexo), "--fold-model", f"tcn={bench / 'runs' / 'tcn-w100'}",
+                 "--folds", str(bench / "folds.json"), "--no-reference", "--only", "gyro-bias-0.05", "--stride", "1",
+                 "--out", str(out)]) == 0
+    clean = json.loads((out / "robustness.json").read_text())["table"][0]["rows"]["tcn"]["by_subject"]
+    want = {s: m["phase_rmse_pct"] for s, m in res["tcn"][100].items()}
+    assert clean == pytest.approx(want, rel=1e-6)
