@@ -11,16 +11,18 @@ use exo_cloud::ingest::{Accepted, Counters, Incoming, IngestConfig, Ingestor};
 use exo_cloud::store::Store;
 use exo_cloud::wal::{self, RecordKind, SegmentWriter};
 use exo_schemas::keys::{device_key, Stream};
-use exo_schemas::messages::JsonMessage;
 use exo_schemas::messages::MAX_SEQ;
-use exo_schemas::{layout, Ack, ImuBatch};
+use exo_schemas::{layout, ImuBatch};
 use polars::prelude::DataType;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::sync::atomic::Ordering;
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
+
+mod common;
+use common::{ack_watch, free_port, peer};
 
 const N: usize = 10;
 
@@ -257,28 +259,6 @@ fn a_segment_holding_a_batch_of_another_layout_is_compacted_with_it_quarantined(
 // ---------------------------------------------------------------------------------------------
 // The black-box run on the real service.
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-fn peer(connect: u16) -> zenoh::Session {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", r#""peer""#).unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    c.insert_json5("scouting/gossip/enabled", "false").unwrap();
-    c.insert_json5(
-        "connect/endpoints",
-        &format!(r#"["tcp/127.0.0.1:{connect}"]"#),
-    )
-    .unwrap();
-    zenoh::open(c).wait().unwrap()
-}
-
 fn put(s: &zenoh::Session, key: &str, bytes: Vec<u8>) {
     s.put(key, bytes)
         .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -428,19 +408,7 @@ fn hostile_messages_beside_an_honest_device_stop_nothing_and_store_nothing_hosti
     };
     let mut cloud = spawn();
     let dev = peer(port);
-    let acks: Arc<Mutex<BTreeMap<String, u64>>> = Arc::default();
-    let a2 = acks.clone();
-    let _sub = dev
-        .declare_subscriber("exo/*/*/ack")
-        .callback(move |smp| {
-            if let Ok(a) = Ack::decode(&smp.payload().to_bytes()) {
-                let mut m = a2.lock().unwrap();
-                let e = m.entry(format!("{}/{}", a.device, a.session)).or_insert(0);
-                *e = (*e).max(a.seq);
-            }
-        })
-        .wait()
-        .unwrap();
+    let (acks, _sub) = ack_watch(&dev);
     let honest = device_key("f1", "h1", Stream::Imu).unwrap();
     let t = Instant::now();
     while !acks.lock().unwrap().contains_key("h1/s1") {

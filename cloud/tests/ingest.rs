@@ -9,7 +9,7 @@ use exo_cloud::service::{CloudConfig, Service};
 use exo_cloud::store::Store;
 use exo_schemas::keys::{device_key, Stream};
 use exo_schemas::messages::JsonMessage;
-use exo_schemas::{Ack, DeviceStatus, ImuBatch, PhaseEstimate, PhaseFlags};
+use exo_schemas::{DeviceStatus, ImuBatch, PhaseEstimate, PhaseFlags};
 use polars::prelude::*;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -17,6 +17,9 @@ use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
+
+mod common;
+use common::{ack_watch, free_port, peer};
 
 const N: usize = 10;
 
@@ -43,30 +46,6 @@ fn batch(device: &str, session: &str, seq: u64) -> ImuBatch {
 fn incoming(b: ImuBatch) -> Incoming {
     let bytes = b.encode().unwrap();
     Incoming::Imu(Box::new(b), bytes)
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// A device-side peer connected to one service only: no multicast and no gossip, so that the
-/// services of tests running in parallel in this process never mesh with each other.
-fn peer(connect: u16) -> zenoh::Session {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", r#""peer""#).unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    c.insert_json5("scouting/gossip/enabled", "false").unwrap();
-    c.insert_json5(
-        "connect/endpoints",
-        &format!(r#"["tcp/127.0.0.1:{connect}"]"#),
-    )
-    .unwrap();
-    zenoh::open(c).wait().unwrap()
 }
 
 /// (session, seq) → number of stored samples, read back from the Parquet tables with SQL.
@@ -203,28 +182,6 @@ fn wait_for(what: &str, secs: f64, mut ok: impl FnMut() -> bool) {
         );
         std::thread::sleep(Duration::from_millis(20));
     }
-}
-
-fn ack_watch(
-    s: &zenoh::Session,
-) -> (
-    Arc<Mutex<BTreeMap<String, u64>>>,
-    zenoh::pubsub::Subscriber<()>,
-) {
-    let acks: Arc<Mutex<BTreeMap<String, u64>>> = Arc::default();
-    let a2 = acks.clone();
-    let sub = s
-        .declare_subscriber("exo/*/*/ack")
-        .callback(move |smp| {
-            if let Ok(a) = Ack::decode(&smp.payload().to_bytes()) {
-                let mut m = a2.lock().unwrap();
-                let e = m.entry(format!("{}/{}", a.device, a.session)).or_insert(0);
-                *e = (*e).max(a.seq);
-            }
-        })
-        .wait()
-        .unwrap();
-    (acks, sub)
 }
 
 fn phase(device: &str, t: f64) -> PhaseEstimate {
