@@ -336,14 +336,11 @@ def main(argv=None) -> int:
             from .robustness import Scored, resolve_checkpoint, run_robustness
 
             rows = []
-            ds_subjects = a.subjects
             for spec in a.model:
                 name, _, path = spec.partition("=")
                 if not path:
                     raise ValueError(f"--model {spec!r}: expected NAME=PATH")
-                ck = resolve_checkpoint(Path(path))
-                subj = ds_subjects or D.load(a.data).subjects
-                rows.append(Scored(name, "model", {s_: ck for s_ in subj}, name in a.in_sample))
+                rows.append(Scored(name, "model", {"*": resolve_checkpoint(Path(path))}, name in a.in_sample))
             for spec in a.fold_model:
                 name, _, path = spec.partition("=")
                 if not path or not a.folds:
@@ -360,7 +357,7 @@ def main(argv=None) -> int:
                 rows += [Scored("tbe-oracle", "tbe-oracle"), Scored("tbe", "tbe")]
             if not rows:
                 raise ValueError("nothing to score: give --model, --fold-model or leave the reference rows on")
-            summary = run_robustness(rows, a.data, ds_subjects, Path(a.out), a.stride, a.threads, a.seed, a.only,
+            summary = run_robustness(rows, a.data, a.subjects, Path(a.out), a.stride, a.threads, a.seed, a.only,
                                      progress=sys.stderr.isatty())
             heads = [ln for ln in summary["table"] if ln["headline"]]
             for r in rows:

@@ -235,7 +235,8 @@ class Scored:
 
     name: str
     kind: str  # "model" | "tbe-oracle" | "tbe"
-    checkpoints: dict[str, Path] | None = None  # subject → checkpoint (None: reference estimator)
+    # subject → checkpoint, "*" for every subject (None: a reference estimator)
+    checkpoints: dict[str, Path] | None = None
     in_sample: bool = False  # the scored subjects were among its training subjects
 
 
@@ -318,9 +319,8 @@ def run_robustness(rows: list[Scored], data_dirs, subjects: list[str] | None, ou
     ds = D.load(data_dirs, subjects)
     subjects = ds.subjects
     lmax = 1
-    for r in rows:
-        for ck in (r.checkpoints or {}).values():
-            lmax = max(lmax, int(load_checkpoint(ck)["window"]))
+    for ck in {c for r in rows for c in (r.checkpoints or {}).values()}:  # each file read once
+        lmax = max(lmax, int(load_checkpoint(ck)["window"]))
     todo = [None] + [s for s in shifts(ds.layout) if only is None or s.key in only or s.group in only]
     # The causal detector's event phase, calibrated on the scored subjects' clean recordings
     # (only when that row is scored: the detector runs over every sample in Python).
@@ -341,7 +341,8 @@ def run_robustness(rows: list[Scored], data_dirs, subjects: list[str] | None, ou
             t0 = time.time()
             dss = cache[1]
             if r.kind == "model":
-                per = _score_model({k: v for k, v in r.checkpoints.items() if k in subjects}, dss, stride, lmax,
+                cks = {k: r.checkpoints.get(k, r.checkpoints.get("*")) for k in subjects}
+                per = _score_model({k: v for k, v in cks.items() if v is not None}, dss, stride, lmax,
                                    threads)
             else:
                 per = _score_reference(r.kind, dss, lmax, event_phase)
