@@ -40,7 +40,14 @@ pub struct Policy {
     pub holdout: f64,
     /// Torch threads.
     pub threads: usize,
+    /// What the wearer's data may change: `all` (every weight, L2-SP), `head`, `norm-bias`,
+    /// `input` (a per-channel input calibration folded into the model's normalisation) or
+    /// `input+head` (`exo_train.api.fine_tune`).
+    pub adapt: String,
 }
+
+/// The fine-tune kinds `Policy::adapt` accepts (`exo_train.api.ADAPT`).
+pub const ADAPT: [&str; 5] = ["all", "head", "norm-bias", "input", "input+head"];
 
 impl Default for Policy {
     fn default() -> Self {
@@ -53,6 +60,7 @@ impl Default for Policy {
             seconds: 60.0,
             holdout: 0.25,
             threads: 1,
+            adapt: "all".into(),
         }
     }
 }
@@ -191,6 +199,7 @@ pub fn run_policy(
         version,
         parent_version: Some(base.version),
         threads: policy.threads,
+        adapt: policy.adapt.clone(),
     };
     let mut record = ModelRecord {
         t_ms: now_ms(),
@@ -202,7 +211,7 @@ pub fn run_policy(
         sha256: String::new(),
         decision: "failed".into(),
         reason: String::new(),
-        details: serde_json::json!({"strides": data.strides, "new_strides": new}),
+        details: serde_json::json!({"strides": data.strides, "new_strides": new, "adapt": policy.adapt}),
     };
     match trainer.fine_tune(req) {
         Err(e) => {

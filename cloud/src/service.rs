@@ -175,6 +175,16 @@ impl CloudConfig {
                 reason: format!("{} is not a positive training budget", p.seconds),
             });
         }
+        if !crate::finetune::ADAPT.contains(&p.adapt.as_str()) {
+            return Err(CloudError::Config {
+                field: "finetune.policy.adapt".into(),
+                reason: format!(
+                    "{:?} is not one of {}",
+                    p.adapt,
+                    crate::finetune::ADAPT.join(", ")
+                ),
+            });
+        }
         if self.stats_period_s.is_nan() || self.stats_period_s <= 0.0 {
             return Err(CloudError::Config {
                 field: "stats_period_s".into(),

@@ -41,6 +41,9 @@ pub struct FineTuneRequest {
     pub parent_version: Option<u64>,
     /// Torch threads.
     pub threads: usize,
+    /// What the wearer's data may change (`exo_train.api.ADAPT`: `all`, `head`, `norm-bias`,
+    /// `input`, `input+head`).
+    pub adapt: String,
 }
 
 /// What a fine-tuning job returns.
@@ -125,6 +128,7 @@ fn run_fine_tune(py: Python<'_>, r: &FineTuneRequest) -> Result<FineTuneResult, 
         kw.set_item("model_id", &r.model_id)?;
         kw.set_item("version", r.version)?;
         kw.set_item("parent_version", r.parent_version)?;
+        kw.set_item("adapt", r.adapt.as_str())?;
         let base = pyo3::types::PyBytes::new(py, &r.base_checkpoint);
         let out = api
             .getattr("fine_tune_onnx")?

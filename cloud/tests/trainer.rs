@@ -79,6 +79,7 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
             version: 2,
             parent_version: Some(1),
             threads: 1,
+            adapt: "all".into(),
         })
         .unwrap();
     assert!(r.onnx.len() > 10_000);
@@ -94,6 +95,44 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
         "fine-tuning did not improve: {before} → {after}"
     );
     assert!(!r.checkpoint.is_empty());
+
+    // An input calibration only: the same export contract, the kind in the manifest's record.
+    let c = trainer
+        .fine_tune(FineTuneRequest {
+            base_checkpoint: r.checkpoint.clone(),
+            samples: batch.clone(),
+            layout: "hipexo10".into(),
+            rate_hz: 100.0,
+            seconds: 3.0,
+            holdout: 0.25,
+            model_id: "exo-7".into(),
+            version: 3,
+            parent_version: Some(2),
+            threads: 1,
+            adapt: "input".into(),
+        })
+        .unwrap();
+    assert_eq!(c.manifest.version, 3);
+    let record = serde_json::to_value(&c.manifest.training_data).unwrap();
+    assert_eq!(record["finetune"]["adapt"], "input", "{record}");
+    // An unknown kind is a typed Python error, not a crash.
+    let bad = trainer.fine_tune(FineTuneRequest {
+        base_checkpoint: r.checkpoint.clone(),
+        samples: batch.clone(),
+        layout: "hipexo10".into(),
+        rate_hz: 100.0,
+        seconds: 1.0,
+        holdout: 0.25,
+        model_id: "exo-7".into(),
+        version: 4,
+        parent_version: Some(3),
+        threads: 1,
+        adapt: "everything".into(),
+    });
+    assert!(
+        matches!(&bad, Err(CloudError::Python { kind, .. }) if kind == "ValueError"),
+        "{bad:?}"
+    );
 
     // Samples of another layout: the package raises; the error carries type and traceback.
     let e = trainer

@@ -126,8 +126,14 @@ def _split_recent(sessions: list[D.Session], holdout: float):
 def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: float, seconds: float = 60.0,
               holdout: float = 0.25, threads: int = 1, lr: float = 5e-5, seed: int = 0,
               progress=None, l2sp: float = 1e-3, select: bool = True, inner_val: float = 0.15,
-              eval_every_s: float = 5.0, eval_stride: int = 2) -> dict:
+              eval_every_s: float = 5.0, eval_stride: int = 2, adapt: str = "all") -> dict:
     """Fine-tunes a base model on one user's labelled samples within `seconds`.
+
+    `adapt` is what the wearer's data may change (`ADAPT`): "all" the weights; "head" the output
+    head only; "norm-bias" the normalisation layers and every bias; "input" a per-wearer input
+    calibration only — an offset and a gain per sensor channel (encoder zeros, ranges of motion,
+    IMU biases), folded into the model's input normalisation when done, so the model's graph,
+    size and cost are the base's; "input+head" both of the last two.
 
     Guards against forgetting what the base model knows (a wearer's few minutes of walking
     cover some terrains thinly): an L2-SP penalty `l2sp · Σ‖θ − θ_base‖²` keeps the weights near
@@ -166,9 +172,13 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
         wv = None
     model = model_from_checkpoint(ck)
     before = evaluate_model(model, we)[0] if we is not None else None
-    base_params = [p.detach().clone() for p in model.parameters()]
+    params, calib = adapted_parameters(model, adapt)
+    base_params = [p.detach().clone() for p in params]
     tw = float(ck.get("model_config", {}).get("terrain_weight", 0.05) or 0.05)
-    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.0)
+    # The calibration's few parameters move in input units, not in weights' small steps.
+    groups = [{"params": [p for p in params if not any(p is c for c in calib)], "lr": lr},
+              {"params": calib, "lr": CALIBRATION_LR}]
+    opt = torch.optim.AdamW([g for g in groups if g["params"]], weight_decay=0.0)
     mse, ce = nn.MSELoss(), nn.CrossEntropyLoss()
     rng = np.random.default_rng(seed)
 
@@ -185,10 +195,10 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
             out = model(x)
             loss = mse(out[0], g) + tw * ce(out[1], terr) if isinstance(out, tuple) else mse(out, g)
             if l2sp > 0:
-                loss = loss + l2sp * sum(((p - p0) ** 2).sum() for p, p0 in zip(model.parameters(), base_params))
+                loss = loss + l2sp * sum(((p - p0) ** 2).sum() for p, p0 in zip(params, base_params))
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            nn.utils.clip_grad_norm_(params, 1.0)
             opt.step()
             steps += 1
             if progress:
@@ -209,18 +219,79 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     if best is not None:
         selected = best[2]
         if best[1] is None:
-            model.load_state_dict(model_from_checkpoint(ck).state_dict())
+            model.load_state_dict(model_from_checkpoint(ck).state_dict(), strict=False)
+            for c in calib:
+                c.data.zero_()
         else:
             model.load_state_dict(best[1])
+    fold_calibration(model)
     after = evaluate_model(model, we)[0] if we is not None else None
     state = {**{k: v for k, v in ck.items() if k not in ("optim", "sched", "history", "epoch")},
              "model": model.state_dict(), "mode": "fit",
              "finetune": {"steps": steps, "seconds": time.time() - t0, "holdout": holdout, "selected": selected,
+                          "adapt": adapt,
                           "windows_train": int(len(wt.ends)), "eval_seconds": eval_s}}
     buf = io.BytesIO()
     torch.save(state, buf)
     return {"checkpoint": buf.getvalue(), "before": before, "after": after, "windows_train": int(len(wt.ends)),
-            "steps": steps, "seconds": time.time() - t0, "selected": selected, "eval_seconds": eval_s}
+            "steps": steps, "seconds": time.time() - t0, "selected": selected, "eval_seconds": eval_s,
+            "adapt": adapt}
+
+
+ADAPT = ("all", "head", "norm-bias", "input", "input+head")
+"""What a fine-tune may change (`fine_tune`'s `adapt`)."""
+
+CALIBRATION_LR = 3e-3
+"""Learning rate of the input calibration's offsets and log-gains (normalised units)."""
+
+
+def adapted_parameters(model: nn.Module, adapt: str) -> tuple[list, list]:
+    """The parameters a fine-tune of kind `adapt` trains (the rest frozen), and among them the
+    input calibration's (`calibrate_inputs`)."""
+    if adapt not in ADAPT:
+        raise ValueError(f"adapt {adapt!r}: expected one of {', '.join(ADAPT)}")
+    named = list(model.named_parameters())
+    if adapt == "all":
+        return [p for _, p in named], []
+    keep = []
+    if adapt in ("head", "input+head"):
+        keep = [p for n, p in named if n.startswith("head.") or ".head." in n]
+    elif adapt == "norm-bias":
+        keep = [p for n, p in named if n.endswith(".bias") or "norm" in (n.split(".")[-2:-1] or [""])[0]]
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in keep:
+        p.requires_grad_(True)
+    calib = calibrate_inputs(model) if adapt.startswith("input") else []
+    return keep + calib, calib
+
+
+def calibrate_inputs(model: nn.Module) -> list:
+    """Gives every input normalisation of `model` (`models.Normalise`, one per ensemble member)
+    a trainable offset and log-gain per channel, in normalised units, starting at the identity:
+    (x − mean − off·std) / (std·e^lg). `fold_calibration` writes them into mean and std."""
+    from .models import Normalise
+
+    out = []
+    for m in model.modules():
+        if isinstance(m, Normalise):
+            m.cal_off = nn.Parameter(torch.zeros_like(m.mean))
+            m.cal_lg = nn.Parameter(torch.zeros_like(m.std))
+            out += [m.cal_off, m.cal_lg]
+    return out
+
+
+def fold_calibration(model: nn.Module) -> None:
+    """Writes each input calibration (`calibrate_inputs`) into its normalisation's mean and std
+    and removes it: the same outputs, the base model's graph and state-dict keys."""
+    from .models import Normalise
+
+    for m in model.modules():
+        if isinstance(m, Normalise) and hasattr(m, "cal_off"):
+            with torch.no_grad():
+                m.mean += m.cal_off * m.std
+                m.std *= torch.exp(m.cal_lg)
+            del m.cal_off, m.cal_lg
 
 
 def table_of(ds: D.Dataset) -> pa.Table:
@@ -236,7 +307,7 @@ def table_of(ds: D.Dataset) -> pa.Table:
 
 
 def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: float,
-                   subjects: list[str] | None = None) -> dict:
+                   subjects: list[str] | None = None, adapt: str = "all") -> dict:
     """`exo-train finetune`: the user's dataset folder(s) (only `subjects` of them when given) →
     out/ckpt/best.pt, metrics.json."""
     ck = load_checkpoint(init)
@@ -247,7 +318,7 @@ def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: fl
             raise D.DataError(f"no subject {', '.join(missing)} in {', '.join(map(str, data_dirs))} "
                               f"(it has {', '.join(ds.subjects)})")
         ds = ds.select(subjects)
-    r = fine_tune(ck, table_of(ds), ds.layout, ds.rate_hz, seconds, holdout)
+    r = fine_tune(ck, table_of(ds), ds.layout, ds.rate_hz, seconds, holdout, adapt=adapt)
     out = Path(out)
     (out / "ckpt").mkdir(parents=True, exist_ok=True)
     (out / "ckpt" / "best.pt").write_bytes(r.pop("checkpoint"))
@@ -281,11 +352,12 @@ def init_checkpoint(table: pa.Table, layout: str, rate_hz: float, preset_name: s
 
 def fine_tune_onnx(base_ckpt: bytes, table: pa.Table | pa.RecordBatch, layout: str, rate_hz: float,
                    seconds: float = 30.0, holdout: float = 0.25, threads: int = 1, model_id: str = "user",
-                   version: int = 2, parent_version: int | None = None, seed: int = 0) -> dict:
+                   version: int = 2, parent_version: int | None = None, seed: int = 0, adapt: str = "all") -> dict:
     """The cloud's fine-tuning entry point: a user's labelled samples (Arrow) in; the new
     model's ONNX bytes, its manifest (JSON text, unsigned), its checkpoint and the metrics
     before and after on the user's most recent held-out data out. The export is verified
-    (onnxruntime and tract against torch) as `exo-train export` does."""
+    (onnxruntime and tract against torch) as `exo-train export` does. `adapt`: what the
+    wearer's data may change (`fine_tune`)."""
     import tempfile
 
     from .export import export_checkpoint
@@ -294,14 +366,15 @@ def fine_tune_onnx(base_ckpt: bytes, table: pa.Table | pa.RecordBatch, layout: s
         raise ValueError(f"holdout {holdout} is not a fraction in (0, 1): the held-out figures go into the manifest")
     if isinstance(table, pa.RecordBatch):
         table = pa.Table.from_batches([table])
-    r = fine_tune(base_ckpt, table, layout, rate_hz, seconds, holdout, threads, seed=seed)
+    r = fine_tune(base_ckpt, table, layout, rate_hz, seconds, holdout, threads, seed=seed, adapt=adapt)
     ck = torch.load(io.BytesIO(r["checkpoint"]), map_location="cpu", weights_only=False)
     metrics = {f"after_{k}": float(v) for k, v in r["after"].items() if isinstance(v, (int, float))}
     metrics.update({f"before_{k}": float(v) for k, v in r["before"].items() if isinstance(v, (int, float))})
     with tempfile.TemporaryDirectory() as d:
         man = export_checkpoint(ck, Path(d), None, model_id, version, parent_version, metrics,
                                 {"finetune": {"seconds": r["seconds"], "steps": r["steps"],
-                                              "windows_train": r["windows_train"], "holdout": holdout}})
+                                              "windows_train": r["windows_train"], "holdout": holdout,
+                                              "adapt": adapt}})
         onnx = (Path(d) / "model.onnx").read_bytes()
     return {"onnx": onnx, "manifest": json.dumps(man), "checkpoint": r["checkpoint"], "before": r["before"],
             "after": r["after"], "seconds": r["seconds"], "steps": r["steps"], "windows_train": r["windows_train"]}

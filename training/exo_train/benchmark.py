@@ -105,7 +105,17 @@ METHODS: dict[str, tuple[str, dict]] = {
     "tcn-warp-shift": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0}),
     "tcn-warp-shift-s1": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0, "seed_offset": 1}),
     "tcn-warp-shift-s2": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0, "seed_offset": 2}),
+    # The same with a dead channel in a quarter of the training windows (`RunConfig.dead_aug`).
+    "tcn-warp-shift-dead": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0, "dead_aug": 0.25}),
+    "tcn-warp-shift-dead-s1": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0, "dead_aug": 0.25,
+                                            "seed_offset": 1}),
+    "tctst-pre-vpos-avg-warp-shift-dead": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2,
+                                                        "shift_aug": 1.0, "dead_aug": 0.25}),
     "tcn-warp-s2": ("learned", {"arch": "tcn", "time_warp": 0.2, "seed_offset": 2}),
+    "tctst-pre-vpos-avg-warp-shift-s1": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2, "shift_aug": 1.0,
+                                                      "seed_offset": 1}),
+    "tctst-pre-vpos-avg-warp-shift-s2": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2, "shift_aug": 1.0,
+                                                      "seed_offset": 2}),
     # Nested selection (`_nested`): a method that is a set of candidates (recipes, look-backs,
     # ensembles, settings). In each outer fold the candidate with the lowest phase RMSE on that
     # fold's validation subject(s) is chosen — never on its test subjects — and the test subjects
@@ -114,6 +124,10 @@ METHODS: dict[str, tuple[str, dict]] = {
     # ensemble.
     "nested-v5": ("nested", {"candidates": [("tctst-pre-vpos-avg-warp", None), ("tctst-pre-vpos-avg-warp-peak", None),
                                             ("ens-warp-peak", None)]}),
+    # What v6 is chosen among: TCN and the shipped recipe trained with wearer-shift augmentation,
+    # and TCN with dead channels as well (all at the benchmark's look-back).
+    "nested-v6": ("nested", {"candidates": [("tcn-warp-shift", None), ("tcn-warp-shift-dead", None),
+                                            ("tctst-pre-vpos-avg-warp-shift", None)]}),
     # The small set the `ci` tests use (TCN and TCTST at the benchmark's look-back).
     "nested-ci": ("nested", {"candidates": [("tcn", None), ("tctst", None)]}),
     "tctst-rnn": ("learned", {"arch": "tctst", "embedding": "rnn"}),
@@ -134,7 +148,10 @@ SEED_FAMILIES = {"tctst-pre-vpos-avg-warp": ["tctst-pre-vpos-avg-warp", "tctst-p
                                              "tctst-pre-vpos-avg-warp-s2"],
                  "tcn": ["tcn", "tcn-s1", "tcn-s2"],
                  "tcn-warp": ["tcn-warp", "tcn-warp-s1", "tcn-warp-s2"],
-                 "tcn-warp-shift": ["tcn-warp-shift", "tcn-warp-shift-s1", "tcn-warp-shift-s2"]}
+                 "tcn-warp-shift": ["tcn-warp-shift", "tcn-warp-shift-s1", "tcn-warp-shift-s2"],
+                 "tcn-warp-shift-dead": ["tcn-warp-shift-dead", "tcn-warp-shift-dead-s1"],
+                 "tctst-pre-vpos-avg-warp-shift": ["tctst-pre-vpos-avg-warp-shift", "tctst-pre-vpos-avg-warp-shift-s1",
+                                                   "tctst-pre-vpos-avg-warp-shift-s2"]}
 """A recipe → its runs with other seeds (the report's spread over seeds)."""
 DEFAULT_METHODS = ["tctst-pre", "tctst", "bilstm", "tcn", "patchtst", "tbe", "tbe-oracle", "ao"]
 LABELS = {
@@ -187,8 +204,23 @@ LABELS = {
     "tcn-warp-shift-s1": "TCN, time-warped windows (resampled), wearer-shift augmentation, initialisation seed + 1",
     "tcn-warp-shift-s2": "TCN, time-warped windows (resampled), wearer-shift augmentation, initialisation seed + 2",
     "tcn-warp-s2": "TCN, time-warped windows (resampled), initialisation seed + 2",
+    "tcn-warp-shift-dead": "TCN, time-warped windows (resampled), wearer-shift augmentation, a dead channel in a "
+                           "quarter of the windows",
+    "tcn-warp-shift-dead-s1": "TCN, time-warped windows (resampled), wearer-shift augmentation, a dead channel in a "
+                              "quarter of the windows, initialisation seed + 1",
+    "tctst-pre-vpos-avg-warp-shift-dead": "TCTST + pre-training, a vector per channel token, best + last epoch "
+                                          "averaged, time-warped windows (resampled), wearer-shift augmentation, a "
+                                          "dead channel in a quarter of the windows",
+    "tctst-pre-vpos-avg-warp-shift-s1": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
+                                        "time-warped windows (resampled), wearer-shift augmentation, initialisation "
+                                        "seed + 1",
+    "tctst-pre-vpos-avg-warp-shift-s2": "TCTST + pre-training, a vector per channel token, best + last epoch averaged, "
+                                        "time-warped windows (resampled), wearer-shift augmentation, initialisation "
+                                        "seed + 2",
     "nested-v5": "nested: the time-warp recipe without or with peak channels, or both as an ensemble, chosen per "
                  "fold on its validation subject",
+    "nested-v6": "nested: TCN (with or without dead-channel augmentation) or the TCTST recipe, all with wearer-shift "
+                 "augmentation, chosen per fold on its validation subject",
     "nested-ci": "nested: TCN or TCTST, chosen per fold on its validation subject",
     "tctst-rnn": "TCTST, RNN embedding", "tctst-mlp": "TCTST, MLP embedding",
     "tctst-patch": "TCTST, Patch embedding", "bilstm": "biLSTM", "tcn": "TCN", "patchtst": "PatchTST",

@@ -69,7 +69,7 @@ def _run_config(a, mode: str):
         peak_features=a.peak_features, peak_window=a.peak_window, shift_aug=a.shift_aug,
         **({"arch": a.arch, "terrain_head": a.terrain_head, "terrain_weight": a.terrain_weight,
             "terrain_detach": a.terrain_detach, "augment": a.augment,
-            "balance": a.balance, "ema": a.ema, "average_last": a.average_last, "keep_epochs": a.keep_epochs,
+            "balance": a.balance, "dead_aug": a.dead_aug, "ema": a.ema, "average_last": a.average_last, "keep_epochs": a.keep_epochs,
             "pretrain": a.pretrain} if mode == "fit" else
            {"mask_ratio": a.mask_ratio, "decoder": not a.no_decoder, "recon_target": a.target,
             "masking": a.masking}),
@@ -134,6 +134,10 @@ def main(argv=None) -> int:
     f.add_argument("--augment", type=float, default=0.0, metavar="A",
                    help="random per-window channel gain 1 + A·N(0,1) and offset A·σ·N(0,1) (wearer-to-wearer "
                         "sensor differences); default 0 (off)")
+    f.add_argument("--dead-aug", type=float, default=0.0, metavar="P",
+                   help="in each training window, with probability P, one random channel dies (reads 0 or "
+                        "sticks at its last value, for the whole window or from a random sample on), so that a "
+                        "broken sensor degrades the estimate instead of breaking it; default 0 (off)")
     f.add_argument("--balance", type=float, default=0.0, metavar="BETA",
                    help="terrain-balanced training windows: each drawn with probability ∝ (its terrain's "
                         "share)^-BETA; 1 gives every terrain the same share of an epoch; default 0 (uniform)")
@@ -273,6 +277,10 @@ def main(argv=None) -> int:
                     help="most recent fraction of each session held out for the before/after figures "
                          "(0: train on all of it, no figures)")
     ft.add_argument("--subjects", nargs="+", help="fine-tune on these subjects of the folder(s) only (default: all)")
+    ft.add_argument("--adapt", choices=["all", "head", "norm-bias", "input", "input+head"], default="all",
+                    help="what the wearer's data may change: every weight (default), the output head, the "
+                         "normalisation layers and biases, a per-channel input calibration (offset and gain, "
+                         "folded into the model's input normalisation: same graph and cost), or the last two")
 
     a = p.parse_args(argv)
     try:
@@ -368,7 +376,7 @@ def main(argv=None) -> int:
         elif a.cmd == "finetune":
             from .api import fine_tune_dirs
 
-            r = fine_tune_dirs(Path(a.init), a.data, Path(a.out), a.seconds, a.holdout, a.subjects)
+            r = fine_tune_dirs(Path(a.init), a.data, Path(a.out), a.seconds, a.holdout, a.subjects, a.adapt)
             held = (f"held-out phase RMSE {r['before']['phase_rmse_pct']:.2f} % → {r['after']['phase_rmse_pct']:.2f} %"
                     if r["before"] is not None else "no held-out part (--holdout 0)")
             print(f"{held} ({r['windows_train']} training windows, {r['seconds']:.0f} s); model in {a.out}")

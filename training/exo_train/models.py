@@ -97,6 +97,10 @@ class Normalise(nn.Module):
         self.std.copy_(torch.as_tensor(std, dtype=torch.float32).clamp_min(1e-6))
 
     def forward(self, x):  # [B, C, L]
+        if hasattr(self, "cal_off"):  # a per-wearer input calibration being fitted (`api.calibrate_inputs`)
+            mean = self.mean + self.cal_off * self.std
+            std = self.std * torch.exp(self.cal_lg)
+            return (x - mean[None, :, None]) / std[None, :, None]
         return (x - self.mean[None, :, None]) / self.std[None, :, None]
 
 

@@ -224,6 +224,30 @@ def random_shifts(x, layout: str, a: float, gen):
     return x
 
 
+def random_dead(x, p: float, gen):
+    """Training augmentation against a dead sensor channel (`train.RunConfig.dead_aug`): in each
+    window of a batch `x` [B, C, L] (raw SI units), with probability `p`, one channel drawn
+    uniformly dies — for the whole window or from a random sample on (half each), reading 0 or
+    stuck at its last live value (half each): a broken wire, an encoder that stops counting, a
+    bus that keeps its last frame."""
+    import torch
+
+    B, C, L = x.shape
+    hit = torch.rand(B, generator=gen) < p
+    if not bool(hit.any()):
+        return x
+    x = x.clone()
+    chan = torch.randint(0, C, (B,), generator=gen)
+    whole = torch.rand(B, generator=gen) < 0.5
+    start = torch.where(whole, torch.zeros(B, dtype=torch.long), torch.randint(0, L, (B,), generator=gen))
+    stuck = torch.rand(B, generator=gen) < 0.5
+    for b in torch.nonzero(hit).flatten().tolist():
+        c, t0 = int(chan[b]), int(start[b])
+        held = x[b, c, t0 - 1] if (bool(stuck[b]) and t0 > 0) else 0.0
+        x[b, c, t0:] = held
+    return x
+
+
 # ---------------------------------------------------------------------------------------------
 # Scoring
 

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from . import data as D
 from .metrics import summarise
 from .models import TERRAINS, ModelConfig, Pretrainer, build, build_ensemble, n_params, preset
-from .robustness import random_shifts
+from .robustness import random_dead, random_shifts
 
 
 @dataclass
@@ -103,6 +103,11 @@ class RunConfig:
     # and gyroscope together) and biases (N(0, 0.05·A) rad/s, N(0, 0.3·A) m/s² per axis): the
     # ways real wearers differ that 8 subjects do not span. 0 disables it.
     shift_aug: float = 0.0
+    # Supervised training only: in each training window, with this probability, one channel
+    # drawn at random dies (reads 0 or sticks at its last value, over the whole window or from a
+    # random sample on: `robustness.random_dead`), so that a broken sensor degrades the estimate
+    # instead of breaking it. 0 disables it.
+    dead_aug: float = 0.0
     # Random time scaling of each training window by s ~ U(1 − a, 1 + a), the target rate scaled
     # with it (`batches`); in pre-training the phase-state channels are warped with the signals.
     # 0 disables it.
@@ -700,6 +705,8 @@ def run(cfg: RunConfig, ds: D.Dataset | None = None) -> dict:
         for x, g, terr, gw in batches(wt, ends, b.batch, with_g_window=pre, warp=warp, warp_order=warp_order):
             if cfg.shift_aug > 0:
                 x = random_shifts(x, ds.layout, cfg.shift_aug, shift_gen)
+            if cfg.dead_aug > 0 and not pre:
+                x = random_dead(x, cfg.dead_aug, shift_gen)
             if cfg.augment > 0 and not pre:
                 shape = (x.shape[0], x.shape[1], 1)
                 gain = 1.0 + cfg.augment * torch.randn(shape, generator=aug_gen)

@@ -153,6 +153,38 @@ def test_random_shifts_change_only_what_they_say():
     assert R.random_shifts(x, "hipexo10", 0.0, gen).allclose(x, atol=1e-6)
 
 
+def test_random_dead_kills_one_channel_per_hit_window_and_nothing_else():
+    import torch
+
+    gen = torch.Generator().manual_seed(1)
+    x = torch.randn(400, 10, 50) + 5.0  # no sample of a live channel reads 0 or repeats
+    y = R.random_dead(x, 0.5, gen)
+    changed = (y != x).any(dim=2)  # [B, C]
+    per_window = changed.sum(dim=1)
+    assert int(per_window.max()) == 1  # one channel at most
+    hit = per_window == 1
+    assert 140 < int(hit.sum()) < 260  # about half of the windows
+    for b in torch.nonzero(hit).flatten().tolist()[:60]:
+        c = int(torch.nonzero(changed[b]).flatten()[0])
+        d = torch.nonzero(y[b, c] != x[b, c]).flatten()
+        t0 = int(d[0])
+        tail = y[b, c, t0:]
+        # Dead from t0 to the window's end: all zero, or stuck at the last live value.
+        assert bool((tail == tail[0]).all())
+        assert float(tail[0]) == 0.0 or (t0 > 0 and float(tail[0]) == float(x[b, c, t0 - 1]))
+    assert torch.equal(R.random_dead(x, 0.0, gen), x)
+
+
+def test_a_fit_with_dead_channel_augmentation_records_it(sim_hipexo, tmp_path):
+    from exo_train.train import RunConfig, run
+
+    out = tmp_path / "fit"
+    run(RunConfig(data=[str(sim_hipexo)], out=str(out), budget="ci", window=50, epochs=1, progress=False,
+                  train_subjects=["SIM001", "SIM002", "SIM003"], val_subjects=["SIM004"],
+                  test_subjects=["SIM005"], dead_aug=0.5))
+    assert json.loads((out / "config.json").read_text())["run"]["dead_aug"] == 0.5
+
+
 def test_a_fit_with_wearer_shift_augmentation_runs_and_records_it(sim_hipexo, tmp_path):
     from exo_train.train import RunConfig, load_checkpoint, run
 

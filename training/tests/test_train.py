@@ -9,7 +9,7 @@ import torch
 
 from exo_train import data as D
 from exo_train.export import export_run
-from exo_train.train import RunConfig, load_checkpoint, run
+from exo_train.train import RunConfig, load_checkpoint, model_from_checkpoint, run
 
 
 @pytest.fixture(scope="module")
@@ -377,6 +377,55 @@ def test_finetune_selection_reports_its_scoring_time_within_the_budget(fitted, s
     assert 0.0 < r["eval_seconds"] <= r["seconds"]
     rec = torch.load(io.BytesIO(r["checkpoint"]), weights_only=False)["finetune"]
     assert rec["eval_seconds"] == r["eval_seconds"]
+
+
+@pytest.mark.parametrize("adapt", ["head", "norm-bias", "input", "input+head"])
+def test_finetune_adapts_only_what_it_is_told(fitted, sim005_table, adapt):
+    """`fine_tune(adapt=…)`: the parts outside the adapted set keep the base's weights; the input
+    calibration is folded into the normalisation (same state-dict keys, the base's graph)."""
+    import io
+
+    from exo_train.api import fine_tune
+    out, _ = fitted
+    ck = load_checkpoint(out / "ckpt" / "best.pt")
+    r = fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=1.5, holdout=0.0, select=False, adapt=adapt)
+    tuned = torch.load(io.BytesIO(r["checkpoint"]), weights_only=False)
+    assert set(tuned["model"]) == set(ck["model"]) and tuned["finetune"]["adapt"] == adapt
+    changed = {k for k, v in ck["model"].items() if not torch.equal(tuned["model"][k], v)}
+    assert changed and r["steps"] > 0
+    head = {k for k in changed if k.startswith("head.")}
+    norm = {k for k in changed if k.endswith(("norm.mean", "norm.std"))}
+    if adapt == "head":
+        assert changed == head
+    elif adapt == "input":
+        assert changed == norm
+    elif adapt == "input+head":
+        assert changed == head | norm and norm
+    else:  # norm-bias: biases and normalisation layers only
+        assert all(k.endswith(".bias") or "norm" in k for k in changed)
+    # The folded model is the calibrated one: it runs as a plain model of the base's kind.
+    y = model_from_checkpoint(tuned).eval()(torch.randn(2, 10, ck["window"]))
+    assert torch.isfinite(y[0] if isinstance(y, tuple) else y).all()
+
+
+def test_input_calibration_folds_exactly():
+    from exo_train.api import calibrate_inputs, fold_calibration
+    from exo_train.models import Normalise
+
+    n = Normalise(3)
+    n.set([1.0, -2.0, 0.5], [2.0, 0.5, 1.0])
+    off, lg = calibrate_inputs(n)
+    with torch.no_grad():
+        off.copy_(torch.tensor([0.3, -0.1, 0.0]))
+        lg.copy_(torch.tensor([0.2, 0.0, -0.4]))
+    x = torch.randn(4, 3, 7)
+    y = n(x)
+    fold_calibration(n)
+    assert not hasattr(n, "cal_off") and set(n.state_dict()) == {"mean", "std"}
+    assert torch.allclose(n(x), y, atol=1e-6)
+    with pytest.raises(ValueError, match="adapt"):
+        from exo_train.api import adapted_parameters
+        adapted_parameters(n, "everything")
 
 
 def test_train_seconds_sum_over_the_sessions_of_a_resumed_run():

@@ -1,0 +1,249 @@
+"""Per-wearer learning curve: phase error on a wearer's later walking after 0, 1, 2, 5 … minutes
+of their own walking, labelled by the cloud's labeller.
+
+For each fold of a benchmark and each of its test subjects (so every wearer is adapted from a
+model that never saw them):
+
+- the wearer's trials (whole trials: the clips of one trial stay together) are put in the order
+  a wearer would walk them — round-robin over the circuits they walked (assistance condition ×
+  direction), repetition 1 of each, then 2, … —; the **last repetition of every circuit** is held
+  out (so the held-out walking covers every condition, direction and terrain the wearer walked),
+  the rest is the adaptation pool;
+- for each budget of M minutes the first trials of the pool are taken until they hold M minutes
+  of samples (the last one whole), relabelled by the cloud's labeller (`exo-cloud labels write`,
+  calibrated on the fold's training subjects only: never a reference label of the wearer), and
+  the fold's model is adapted on them with `api.fine_tune` — the cloud's own code path, `--seconds`
+  of training (60 by default, the service's budget), `--threads` torch threads;
+- the base and every adapted model are scored on the held-out trials against the reference
+  labels, every sample from the first full window on.
+
+Methods (`--methods`) are `api.fine_tune`'s `adapt` kinds: `all` (today's L2-SP fine-tune of
+every weight), `head`, `norm-bias`, `input` (a per-channel input calibration folded into the
+model's normalisation), `input+head`.
+
+    .venv/bin/python training/bench/learning_curve.py --data /tmp/data/gt-hipexo-100 \\
+        --runs runs/bench-shift/runs/tcn-warp-shift-w100 --folds runs/bench-shift/folds.json \\
+        --out runs/curve/tcn-warp-shift
+
+Resumable: one JSON per (subject, method, minutes) in OUT/results; the relabelled folders and
+the calibrations in OUT/labels. Writes OUT/report.md, OUT/summary.json and OUT/curve.png.
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from exo_train import data as D  # noqa: E402
+from exo_train.api import ADAPT, fine_tune, table_of  # noqa: E402
+from exo_train.train import ensemble_checkpoint, evaluate_model, load_checkpoint, model_from_checkpoint  # noqa: E402
+from finetune_real import retrospective  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+_REP = re.compile(r"^(?P<circuit>.*?)_(?P<rep>\d+)(?:_clip\d+)?$")
+
+
+def trial_of(session: str) -> str:
+    """A recording's trial: its name without a `_clipN` suffix."""
+    return re.sub(r"_clip\d+$", "", session)
+
+
+def walking_order(sessions: list[D.Session]) -> tuple[list[str], list[str]]:
+    """(adaptation pool, held-out) trial names: round-robin over the circuits by repetition, the
+    last repetition of every circuit held out. A trial name without a repetition number is its
+    own circuit with repetition 1."""
+    reps: dict[str, dict[int, str]] = {}
+    for s in sessions:
+        t = trial_of(s.session)
+        m = _REP.match(t)
+        circuit, rep = (m["circuit"], int(m["rep"])) if m else (t, 1)
+        reps.setdefault(circuit, {})[rep] = t
+    held = [r[max(r)] for r in reps.values() if len(r) > 1]
+    order = []
+    for k in range(1, max(max(r) for r in reps.values()) + 1):
+        for c in sorted(reps):
+            t = reps[c].get(k)
+            if t is not None and t not in held:
+                order.append(t)
+    return order, held
+
+
+def first_minutes(sessions: list[D.Session], order: list[str], minutes: float, rate_hz: float) -> list[str]:
+    """The first trials of `order` holding at least `minutes` of samples (the last one whole);
+    every trial of the pool when it holds less."""
+    n = {}
+    for s in sessions:
+        n[trial_of(s.session)] = n.get(trial_of(s.session), 0) + len(s)
+    out, total = [], 0
+    for t in order:
+        if total >= minutes * 60 * rate_hz:
+            break
+        out.append(t)
+        total += n[t]
+    return out
+
+
+def score(ck: dict, held: D.Windows) -> dict:
+    m = evaluate_model(model_from_checkpoint(ck), held)[0]
+    return {k: float(m[k]) for k in ("phase_rmse_pct", "stable_phase_rmse_pct", "transition_phase_rmse_pct",
+                                     "rate_mae_pct") if k in m}
+
+
+def minutes_label(m: float) -> str:
+    return "all" if m == float("inf") else f"{m:g}"
+
+
+def report(rows: list[dict], methods: list[str], minutes: list[float], out: Path, seconds: float) -> dict:
+    """report.md, summary.json and curve.png from the result rows."""
+    subjects = sorted({r["subject"] for r in rows})
+    base = {r["subject"]: r["base"]["phase_rmse_pct"] for r in rows}
+    got: dict[tuple[str, str], dict[str, dict]] = {}
+    for r in rows:
+        for key, v in r.get("adapted", {}).items():
+            meth, mins = key.split("@")
+            got.setdefault((meth, mins), {})[r["subject"]] = v
+    summary = {"seconds": seconds, "subjects": subjects, "base": base, "curve": {}}
+    lines = [
+        "# Per-wearer learning curve",
+        "",
+        f"Each subject adapted from its own fold's model (trained on other subjects only), on its first "
+        f"minutes of walking relabelled by the cloud's labeller (calibrated on the fold's training subjects), "
+        f"{seconds:g} s of training; phase RMSE % on its held-out trials (the last repetition of every "
+        f"circuit it walked) against the reference labels. Relative change against the base per subject, "
+        f"then the mean over subjects. Made with `training/bench/learning_curve.py`.",
+        "",
+        "| method | minutes | phase RMSE % (mean ± std) | relative to base (mean) | worst subject | better / subjects | minutes used (mean) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    b = np.array([base[s] for s in subjects])
+    lines.append(f"| base | 0 | {b.mean():.2f} ± {b.std(ddof=1) if len(b) > 1 else 0:.2f} | — | — | — | 0 |")
+    for meth in methods:
+        for m in minutes:
+            v = got.get((meth, minutes_label(m)), {})
+            ss = [s for s in subjects if s in v]
+            if not ss:
+                continue
+            x = np.array([v[s]["phase_rmse_pct"] for s in ss])
+            rel = np.array([100 * (v[s]["phase_rmse_pct"] / base[s] - 1) for s in ss])
+            used = np.mean([v[s]["minutes_used"] for s in ss])
+            summary["curve"].setdefault(meth, {})[minutes_label(m)] = {
+                "mean_pct": float(x.mean()), "relative_pct": float(rel.mean()), "worst_relative_pct": float(rel.max()),
+                "by_subject": {s: v[s] for s in ss}}
+            lines.append(f"| {meth} | {minutes_label(m)} | {x.mean():.2f} ± {x.std(ddof=1) if len(x) > 1 else 0:.2f} | "
+                         f"{rel.mean():+.1f} % | {rel.max():+.1f} % | {int((rel < 0).sum())} / {len(ss)} | {used:.1f} |")
+    lines += ["", "## Per subject (phase RMSE %)", "",
+              "| subject | base | " + " | ".join(f"{meth}@{minutes_label(m)}" for meth in methods for m in minutes) + " |",
+              "|---|---|" + "---|" * (len(methods) * len(minutes))]
+    for s in subjects:
+        cells = []
+        for meth in methods:
+            for m in minutes:
+                v = got.get((meth, minutes_label(m)), {}).get(s)
+                cells.append(f"{v['phase_rmse_pct']:.2f}" if v else "—")
+        lines.append(f"| {s} | {base[s]:.2f} | " + " | ".join(cells) + " |")
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for meth in methods:
+            pts = [(np.mean([v["minutes_used"] for v in got[(meth, minutes_label(m))].values()]),
+                    summary["curve"][meth][minutes_label(m)]["relative_pct"])
+                   for m in minutes if (meth, minutes_label(m)) in got]
+            if pts:
+                ax.plot([0] + [p[0] for p in pts], [0] + [p[1] for p in pts], marker="o", label=meth)
+        ax.axhline(-30, color="grey", ls=":", lw=1)
+        ax.set_xlabel("minutes of the wearer's walking")
+        ax.set_ylabel("phase RMSE change vs base, % (mean over subjects)")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / "curve.png", dpi=120)
+        plt.close(fig)
+    except ImportError:
+        pass
+    return summary
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", type=Path, required=True, help="the reference dataset folder")
+    p.add_argument("--runs", type=Path, nargs="+", required=True,
+                   help="a benchmark method's run folder (fold0, fold1, …); several: each fold's models as one ensemble")
+    p.add_argument("--folds", type=Path, required=True, help="the benchmark's folds.json")
+    p.add_argument("--minutes", type=float, nargs="+", default=[1, 2, 5],
+                   help="adaptation budgets in minutes of the wearer's walking (default 1 2 5); 'inf' = the whole pool")
+    p.add_argument("--methods", nargs="+", default=["all"], choices=ADAPT, help="api.fine_tune adapt kinds")
+    p.add_argument("--seconds", type=float, default=60.0, help="training wall-clock budget per adaptation")
+    p.add_argument("--threads", type=int, default=2, help="torch threads per adaptation (default 2)")
+    p.add_argument("--subjects", nargs="+", help="only these test subjects")
+    p.add_argument("--exo-cloud", type=Path, default=ROOT / "target" / "debug" / "exo-cloud")
+    p.add_argument("--out", type=Path, required=True)
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    folds = json.loads(a.folds.read_text())
+    (a.out / "results").mkdir(parents=True, exist_ok=True)
+    info = json.loads((a.data / "dataset.json").read_text())
+    layout, rate = info["layout"], float(info["rate_hz"])
+    rows = []
+    for k, fold in enumerate(folds):
+        for s in fold["test"]:
+            if a.subjects and s not in a.subjects:
+                continue
+            res_p = a.out / "results" / f"{s}.json"
+            row = json.loads(res_p.read_text()) if res_p.exists() else None
+            todo = [(meth, m) for meth in a.methods for m in a.minutes
+                    if row is None or f"{meth}@{minutes_label(m)}" not in row["adapted"]]
+            if not todo:
+                rows.append(row)
+                continue
+            cks = [load_checkpoint(r / f"fold{k}" / "ckpt" / "best.pt") for r in a.runs]
+            ck = cks[0] if len(cks) == 1 else ensemble_checkpoint(cks, [str(r) for r in a.runs])
+            sessions = D.load(a.data, subjects=[s]).sessions
+            order, held_trials = walking_order(sessions)
+            held = D.windows(D.Dataset(layout, rate, [x for x in sessions if trial_of(x.session) in held_trials]),
+                             ck["window"], 1)
+            if row is None:
+                row = {"subject": s, "fold": k, "held_out_trials": held_trials, "pool_trials": order,
+                       "held_out_minutes": sum(len(x) for x in sessions if trial_of(x.session) in held_trials)
+                       / rate / 60, "base": score(ck, held), "adapted": {}}
+            lab = retrospective(a.data, fold, k, a.out / "labels", a.exo_cloud)
+            retro = D.load(lab, subjects=[s]).sessions
+            for meth, m in todo:
+                t0 = time.time()
+                use = set(first_minutes(retro, order, m, rate))
+                part = [x for x in retro if trial_of(x.session) in use]
+                r = fine_tune(ck, table_of(D.Dataset(layout, rate, part)), layout, rate, seconds=a.seconds,
+                              holdout=0.0, threads=a.threads, adapt=meth)
+                tuned = torch.load(io.BytesIO(r["checkpoint"]), map_location="cpu", weights_only=False)
+                row["adapted"][f"{meth}@{minutes_label(m)}"] = {
+                    **score(tuned, held), "trials": sorted(use), "minutes_used": sum(len(x) for x in part) / rate / 60,
+                    "steps": r["steps"], "selected": r["selected"], "train_seconds": r["seconds"],
+                    "wall_s": time.time() - t0}
+                res_p.write_text(json.dumps(row, indent=1))
+                v = row["adapted"][f"{meth}@{minutes_label(m)}"]
+                print(f"[curve] {s} {meth}@{minutes_label(m)} min: {row['base']['phase_rmse_pct']:.2f} → "
+                      f"{v['phase_rmse_pct']:.2f} % ({v['minutes_used']:.1f} min of walking, {r['steps']} steps, "
+                      f"selected {r['selected']})", flush=True)
+            rows.append(row)
+    summary = report(rows, a.methods, a.minutes, a.out, a.seconds)
+    for meth, c in summary["curve"].items():
+        print(meth, " ".join(f"{mm} min {v['relative_pct']:+.1f} %" for mm, v in c.items()))
+    print(f"report: {a.out}/report.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

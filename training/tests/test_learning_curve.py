@@ -1,0 +1,46 @@
+"""`training/bench/learning_curve.py`: the wearer's trial order, the minute budgets and the report."""
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from exo_train import data as D
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+import learning_curve as LC  # noqa: E402
+
+
+def _s(name: str, n: int) -> D.Session:
+    z = np.zeros(n, dtype=np.float32)
+    return D.Session("AB", name, np.zeros((10, n), np.float32), z, z, np.zeros(n, np.int8), np.zeros(n, bool))
+
+
+def test_the_last_repetition_of_every_circuit_is_held_out_and_clips_stay_together():
+    ss = [_s(n, 100 * 60) for n in ("ZI_CW_1", "ZI_CW_2", "ZI_CW_3", "BT_CCW_1_clip1", "BT_CCW_1_clip2",
+                                    "BT_CCW_2", "BT_CCW_3_clip1", "BT_CCW_3_clip2", "warmup")]
+    order, held = LC.walking_order(ss)
+    assert sorted(held) == ["BT_CCW_3", "ZI_CW_3"]
+    # Round-robin by repetition; a trial without a number is its own circuit (nothing held out).
+    assert order == ["BT_CCW_1", "ZI_CW_1", "warmup", "BT_CCW_2", "ZI_CW_2"]
+    # BT_CCW_1 is two 1-minute clips: one trial of 2 minutes.
+    assert LC.first_minutes(ss, order, 1, 100.0) == ["BT_CCW_1"]
+    assert LC.first_minutes(ss, order, 2, 100.0) == ["BT_CCW_1"]
+    assert LC.first_minutes(ss, order, 2.5, 100.0) == ["BT_CCW_1", "ZI_CW_1"]
+    assert LC.first_minutes(ss, order, float("inf"), 100.0) == order
+
+
+def test_the_report_is_relative_to_each_subjects_base(tmp_path):
+    rows = [{"subject": s, "base": {"phase_rmse_pct": b},
+             "adapted": {"all@1": {"phase_rmse_pct": b * f1, "minutes_used": 1.2},
+                         "all@5": {"phase_rmse_pct": b * f5, "minutes_used": 5.1}}}
+            for s, b, f1, f5 in (("A", 4.0, 0.9, 0.6), ("B", 5.0, 1.1, 0.8))]
+    summary = LC.report(rows, ["all"], [1, 5], tmp_path, 60.0)
+    c = summary["curve"]["all"]
+    assert c["1"]["relative_pct"] == pytest.approx(0.0)  # −10 % and +10 %
+    assert c["1"]["worst_relative_pct"] == pytest.approx(10.0)
+    assert c["5"]["relative_pct"] == pytest.approx(-30.0)
+    text = (tmp_path / "report.md").read_text()
+    assert "| all | 5 | 3.20 ± 1.13 | -30.0 % | -20.0 % | 2 / 2 | 5.1 |" in text
+    assert json.loads((tmp_path / "summary.json").read_text())["base"] == {"A": 4.0, "B": 5.0}
