@@ -3,13 +3,13 @@
 # store on the shared volume and its own fine-tuning worker) and a site router for devices.
 #
 # Prerequisites (on the host, from the repository root):
-#   cargo build --release -p exo-cloud -p exo-edge -p exo-fleet && make venv
+#   cargo build --release -p exo-cloud -p exo-edge -p exo-router && make venv
 #   deploy/pki/issue.sh ca deploy/pki/out
 #   deploy/pki/issue.sh router deploy/pki/out cloud-router DNS:cloud-router
 #   deploy/pki/issue.sh router deploy/pki/out site-router DNS:site-router DNS:localhost
 #   deploy/pki/issue.sh cloud deploy/pki/out cloud
 #   target/release/exo-cloud keys gen --dir deploy/pki/out/keys
-#   target/release/exo-fleet acl --devices deploy/fleet/devices.example.json5 \
+#   target/release/exo-router acl --devices deploy/fleet/devices.example.json5 \
 #     --base deploy/zenoh/site-router.json5 --out deploy/pki/out/site-router.json5
 # then `docker compose -f deploy/compose.yaml up`. Devices connect to tls/<host>:7447.
 x-exo: &exo
@@ -31,12 +31,12 @@ x-exo: &exo
 services:
   cloud-router:
     <<: *exo
-    command: /opt/exo/bin/exo-fleet router --config /etc/exo/zenoh/cloud-router.json5
+    command: /opt/exo/bin/exo-router serve --config /etc/exo/zenoh/cloud-router.json5
   site-router:
     <<: *exo
     # The generated config (ACL for the inventory's devices); it connects to the cloud router.
     command: >
-      /opt/exo/bin/exo-fleet router --config /etc/exo/pki/site-router.json5
+      /opt/exo/bin/exo-router serve --config /etc/exo/pki/site-router.json5
       --connect tls/cloud-router:7448
     ports: ["7447:7447"]
     depends_on: [cloud-router]

@@ -145,7 +145,7 @@ enum BenchCmd {
         /// Folder for the trial stores (deleted and recreated).
         #[arg(long, default_value = "runs/bench-ingest")]
         store: PathBuf,
-        /// A Zenoh router to go through (e.g. `exo-fleet router` on tcp/127.0.0.1:7447):
+        /// A Zenoh router to go through (e.g. `exo-router serve` on tcp/127.0.0.1:7447):
         /// publisher and service are its clients, as deployed. Default: direct peers.
         #[arg(long)]
         router: Option<String>,

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Fleet PKI for Zenoh mTLS (openssl). Every identity is an ECDSA P-256 key and a certificate
 # signed by the fleet CA; the certificate's common name is the identity the routers' access
-# control matches (`exo-fleet acl`).
+# control matches (`exo-router acl`).
 #
 #   deploy/pki/issue.sh ca      DIR                 fleet CA: DIR/ca.pem, DIR/ca.key (keep offline)
 #   deploy/pki/issue.sh router  DIR NAME [SAN ...]  a router's server+client cert (SAN: DNS:host, IP:addr)

@@ -5,7 +5,7 @@
 //! verifies and hot-swaps them while it keeps walking its second walk. The report compares
 //! before and after from the stored data.
 
-use crate::procs::{free_port, sibling, wait_listening, Proc};
+use crate::procs::{free_port, sibling, spawn_router, Proc};
 use crate::report::{self, DemoSummary};
 use anyhow::{bail, Context, Result};
 use exo_cloud::finetune::{Policy, WorkerConfig};
@@ -318,7 +318,7 @@ pub fn run(o: &DemoOpts, say: &dyn Fn(&str)) -> Result<DemoSummary> {
     }
     let edge_bin = sibling("exo-edge")?;
     let cloud_bin = sibling("exo-cloud")?;
-    let me = std::env::current_exe()?;
+    let router_bin = sibling("exo-router")?;
 
     let key = signing::files::generate(&p.keys)?;
     let public = hex::encode(key.verifying_key().as_bytes());
@@ -331,14 +331,7 @@ pub fn run(o: &DemoOpts, say: &dyn Fn(&str)) -> Result<DemoSummary> {
 
     let port = free_port()?;
     let router = format!("tcp/127.0.0.1:{port}");
-    let mut router_proc = Proc::spawn(
-        "router",
-        &me,
-        &["router".into(), "--listen".into(), router.clone()],
-        &p.logs.join("router.log"),
-        &[],
-    )?;
-    wait_listening(port, Duration::from_secs(20), "the Zenoh router")?;
+    let mut router_proc = spawn_router(&router_bin, port, &p.logs.join("router.log"), &[])?;
     say(&format!("Zenoh router on {router}"));
 
     let cloud_cfg = p.config.join("cloud.json5");

@@ -1,11 +1,9 @@
-//! Fleet operations of exo: the Zenoh router of a site or the cloud ([`router`]), the
-//! one-command demo ([`demo`], [`report`]), the access-control rules of a fleet ([`acl`]) and
-//! the child-process helpers they share ([`procs`]).
+//! Fleet operations of exo: the one-command demo ([`demo`], [`report`]) and the child-process
+//! helpers it shares with the load benchmark and the fleet tests ([`procs`]). The router and
+//! the access-control rules are the `exo-router` crate.
 
 #![warn(missing_docs)]
 
-pub mod acl;
 pub mod demo;
 pub mod procs;
 pub mod report;
-pub mod router;

@@ -1,16 +1,16 @@
-//! `exo-fleet`: fleet operations — the Zenoh router of a site or the cloud, the one-command
-//! demo, the access-control rules of a fleet, and the load benchmark.
+//! `exo-fleet`: fleet operations — the one-command demo and the load benchmark. The router and
+//! a fleet's access-control rules are `exo-router`.
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use exo_fleet::{acl, demo, router};
+use exo_fleet::demo;
 use std::path::PathBuf;
 
 #[derive(Parser)]
 #[command(
     name = "exo-fleet",
     version,
-    about = "Fleet operations: Zenoh router, demo, access control, load benchmark"
+    about = "Fleet operations: the one-command demo and the load benchmark (the router is exo-router)"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -19,19 +19,6 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Run a Zenoh router (a site router devices connect to, or a cloud router) from a
-    /// zenohd-format config file (deploy/zenoh/*.json5); flags override it.
-    Router {
-        /// zenohd-format JSON5 config (TLS, mTLS, access control, …).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Endpoint to listen on (repeatable), e.g. tls/0.0.0.0:7447.
-        #[arg(long)]
-        listen: Vec<String>,
-        /// Router to connect to (repeatable): the mesh between site and cloud routers.
-        #[arg(long)]
-        connect: Vec<String>,
-    },
     /// The whole fleet on this machine: a router, the cloud and simulated wearers; writes
     /// out/demo/report.md, summary.json and plots.
     Demo {
@@ -84,20 +71,6 @@ enum Cmd {
         #[arg(long, default_value = "out/load")]
         store: PathBuf,
     },
-    /// Access-control rules of a fleet for the router devices connect to: each device may put
-    /// only on its own streams and subscribe only to its own model, template and ack keys;
-    /// only the cloud identity may put models, templates and acks.
-    Acl {
-        /// Fleet inventory (JSON5: fleet, cloud_cert_cn, devices: [{id, cert_cn}]).
-        #[arg(long)]
-        devices: PathBuf,
-        /// A zenohd config to insert the rules into (its `access_control` is replaced).
-        #[arg(long)]
-        base: Option<PathBuf>,
-        /// Output file (default: stdout).
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
 }
 
 fn main() -> Result<()> {
@@ -109,11 +82,6 @@ fn main() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().cmd {
-        Cmd::Router {
-            config,
-            listen,
-            connect,
-        } => router::run(router::config(config.as_deref(), &listen, &connect)?),
         Cmd::Demo {
             out,
             wearers,
@@ -169,19 +137,16 @@ fn main() -> Result<()> {
             let port = exo_fleet::procs::free_port()?;
             let ep = format!("tcp/127.0.0.1:{port}");
             std::fs::create_dir_all(&store)?;
-            let mut r = exo_fleet::procs::Proc::spawn(
-                "router",
-                &std::env::current_exe()?,
-                &["router".into(), "--listen".into(), ep.clone()],
+            let mut r = exo_fleet::procs::spawn_router(
+                &exo_fleet::procs::sibling("exo-router")?,
+                port,
                 &store.join("router.log"),
                 &[],
             )?;
-            exo_fleet::procs::wait_listening(port, std::time::Duration::from_secs(20), "router")?;
             let res = exo_cloud::bench::run(&devices, seconds, &store, Some(&ep));
             r.stop(std::time::Duration::from_secs(10))?;
             println!("{}", serde_json::to_string_pretty(&res?)?);
             Ok(())
         }
-        Cmd::Acl { devices, base, out } => acl::run(&devices, base.as_deref(), out.as_deref()),
     }
 }

@@ -7,6 +7,24 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
+/// Starts `exo-router serve --listen tcp/127.0.0.1:PORT` (`bin`: the `exo-router` binary) with
+/// its output in `log`, and waits until it listens.
+pub fn spawn_router(bin: &Path, port: u16, log: &Path, env: &[(&str, String)]) -> Result<Proc> {
+    let p = Proc::spawn(
+        "router",
+        bin,
+        &[
+            "serve".into(),
+            "--listen".into(),
+            format!("tcp/127.0.0.1:{port}"),
+        ],
+        log,
+        env,
+    )?;
+    wait_listening(port, Duration::from_secs(20), "the Zenoh router")?;
+    Ok(p)
+}
+
 /// A running child process.
 pub struct Proc {
     /// Short name for messages.

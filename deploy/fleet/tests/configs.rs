@@ -1,7 +1,7 @@
 //! Every committed deployment file parses with the program that reads it, and the ACL
 //! generated from the example inventory is a valid Zenoh config with one policy per identity.
 
-use exo_fleet::acl::{access_control, router_config, Inventory};
+use exo_router::acl::{access_control, router_config, Inventory};
 use std::path::{Path, PathBuf};
 
 fn deploy(p: &str) -> PathBuf {

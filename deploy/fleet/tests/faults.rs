@@ -1,4 +1,4 @@
-//! Faults end to end on loopback, with a real `exo-fleet router` process between the edge
+//! Faults end to end on loopback, with a real `exo-router` process between the edge
 //! agents and the cloud service: a 60 s partition (the router frozen with SIGSTOP, so packets go
 //! unanswered and Zenoh's leases expire, as when a site loses its uplink) and then a router crash
 //! (SIGKILL) and restart; and the `exo-cloud serve` process killed with SIGKILL mid-stream and
@@ -8,26 +8,15 @@ use exo_cloud::analytics::Tables;
 use exo_cloud::service::{CloudConfig, Service};
 use exo_edge::agent::{Agent, AgentConfig};
 use exo_edge::source::SourceConfig;
-use exo_fleet::procs::{free_port, wait_listening, Proc};
+use exo_fleet::procs::{free_port, spawn_router, Proc};
 use polars::prelude::*;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
 fn router(port: u16, log: &Path) -> Proc {
-    let p = Proc::spawn(
-        "router",
-        Path::new(env!("CARGO_BIN_EXE_exo-fleet")),
-        &[
-            "router".into(),
-            "--listen".into(),
-            format!("tcp/127.0.0.1:{port}"),
-        ],
-        log,
-        &[("RUST_LOG", "info".into())],
-    )
-    .unwrap();
-    wait_listening(port, Duration::from_secs(20), "the router").unwrap();
-    p
+    // `exo-router` is a binary of the same build, beside this package's own.
+    let bin = Path::new(env!("CARGO_BIN_EXE_exo-fleet")).with_file_name("exo-router");
+    spawn_router(&bin, port, log, &[("RUST_LOG", "info".into())]).unwrap()
 }
 
 fn signal(p: &Proc, sig: i32) {

@@ -1,4 +1,4 @@
-//! The fleet under mTLS and access control, end to end on loopback: a real `exo-fleet router`
+//! The fleet under mTLS and access control, end to end on loopback: a real `exo-router`
 //! process with the committed site-router config, certificates issued by the committed PKI
 //! script, the ACL generated from an inventory; the real cloud service and a real edge agent.
 //! A device may stream only as itself: its own data are stored, what it publishes on another
@@ -10,8 +10,8 @@ use exo_cloud::analytics::Tables;
 use exo_cloud::service::{CloudConfig, Service};
 use exo_edge::agent::{Agent, AgentConfig};
 use exo_edge::source::SourceConfig;
-use exo_fleet::acl::{router_config, Device, Inventory};
 use exo_fleet::procs::{free_port, wait_listening, Proc};
+use exo_router::acl::{router_config, Device, Inventory};
 use exo_schemas::keys::{device_key, Stream};
 use exo_schemas::ImuBatch;
 use serde_json::{json, Value};
@@ -130,9 +130,9 @@ fn under_mtls_and_acl_a_device_streams_only_as_itself() {
     .unwrap();
     let mut router = Proc::spawn(
         "router",
-        Path::new(env!("CARGO_BIN_EXE_exo-fleet")),
+        &Path::new(env!("CARGO_BIN_EXE_exo-fleet")).with_file_name("exo-router"),
         &[
-            "router".into(),
+            "serve".into(),
             "--config".into(),
             router_cfg.display().to_string(),
         ],

@@ -44,7 +44,7 @@ def _wait_port(port: int, timeout: float = 20.0) -> None:
 def test_python_client_decodes_a_live_imu_stream(tmp_path):
     port = _free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen([_bin("exo-fleet"), "router", "--listen", ep],
+    router = subprocess.Popen([_bin("exo-router"), "serve", "--listen", ep],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     agent = None
     try:

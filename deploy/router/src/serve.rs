@@ -1,4 +1,4 @@
-//! `exo-fleet router`: a Zenoh router (the same runtime and config format as `zenohd`) for a
+//! `exo-router serve`: a Zenoh router (the same runtime and config format as `zenohd`) for a
 //! site or the cloud, with the TLS, mTLS and access-control sections of its config file.
 
 use anyhow::{Context, Result};
@@ -46,7 +46,7 @@ pub fn run(c: zenoh::Config) -> Result<()> {
         .wait()
         .map_err(|e| anyhow::anyhow!("{e}"))
         .context("opening the Zenoh router")?;
-    eprintln!("exo-fleet router {} listening on {listen}", session.zid());
+    eprintln!("exo-router {} listening on {listen}", session.zid());
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
@@ -57,7 +57,7 @@ pub fn run(c: zenoh::Config) -> Result<()> {
             _ = term.recv() => Ok(()),
         }
     })?;
-    eprintln!("exo-fleet router stopping");
+    eprintln!("exo-router stopping");
     session.close().wait().map_err(|e| anyhow::anyhow!("{e}"))?;
     Ok(())
 }

@@ -1,0 +1,81 @@
+//! What each deployable links, from the workspace's own lock file (`cargo tree`): a router
+//! host runs Zenoh and the wire schemas only; a device never links Python, the analytics
+//! engine or the solver.
+
+use std::collections::BTreeSet;
+use std::process::Command;
+
+/// The crates in `package`'s normal (non-dev, non-build) dependency tree.
+fn tree(package: &str) -> BTreeSet<String> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let manifest = concat!(env!("CARGO_MANIFEST_DIR"), "/../Cargo.toml");
+    let out = Command::new(cargo)
+        .args([
+            "tree",
+            "--locked",
+            "--offline",
+            "--manifest-path",
+            manifest,
+            "-p",
+            package,
+            "-e",
+            "normal",
+            "--prefix",
+            "none",
+            "--format",
+            "{p}",
+        ])
+        .output()
+        .expect("running cargo tree");
+    assert!(
+        out.status.success(),
+        "cargo tree -p {package}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| l.split_whitespace().next().map(str::to_string))
+        .collect()
+}
+
+fn linked(deps: &BTreeSet<String>, banned: &[&str]) -> Vec<String> {
+    deps.iter()
+        .filter(|d| {
+            banned
+                .iter()
+                .any(|b| d == b || d.starts_with(&format!("{b}-")))
+        })
+        .cloned()
+        .collect()
+}
+
+#[test]
+fn the_router_links_zenoh_and_the_schemas_only() {
+    let deps = tree("exo-router");
+    assert!(
+        deps.contains("zenoh") && deps.contains("exo-schemas"),
+        "{deps:?}"
+    );
+    let bad = linked(
+        &deps,
+        &[
+            "pyo3",
+            "polars",
+            "clarabel",
+            "tract",
+            "parquet",
+            "exo-edge",
+            "exo-cloud",
+            "exo-sim",
+        ],
+    );
+    assert!(bad.is_empty(), "exo-router links {bad:?}");
+}
+
+#[test]
+fn the_edge_links_no_python_no_analytics_engine_and_no_solver() {
+    let deps = tree("exo-edge");
+    assert!(deps.contains("tract-onnx"), "{deps:?}");
+    let bad = linked(&deps, &["pyo3", "polars", "clarabel", "exo-cloud"]);
+    assert!(bad.is_empty(), "exo-edge links {bad:?}");
+}
