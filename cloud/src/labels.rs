@@ -34,6 +34,18 @@ use serde::{Deserialize, Serialize};
 
 /// Shortest and longest stride, s.
 pub const STRIDE_S: (f64, f64) = (0.4, 3.0);
+/// Walking strides on each side whose median duration a stride is checked against
+/// ([`Calibration::max_stride_change`]).
+pub const CONSISTENCY_NEIGHBOURS: usize = 3;
+/// The default of [`Calibration::max_stride_change`]: on the 8 real subjects (each fold's
+/// labeller calibrated on its training subjects), ±20 % leaves 86–97 % of the labelled strides
+/// and halves the labels' phase RMSE against the reference (e.g. 10.7 → 4.4 % for the worst
+/// subject); cadence changes at terrain transitions stay well inside it.
+pub const MAX_STRIDE_CHANGE: f64 = 0.2;
+
+fn default_max_stride_change() -> Option<f64> {
+    Some(MAX_STRIDE_CHANGE)
+}
 const LOWPASS_HZ: f64 = 6.0;
 const BAND_HZ: (f64, f64) = (3.0, 20.0);
 const MIN_PROMINENCE_RAD: f64 = 0.1;
@@ -168,6 +180,12 @@ pub struct Calibration {
     /// How walking bouts open and close in the data it was fitted on.
     #[serde(default)]
     pub bouts: BoutRules,
+    /// A stride whose duration differs from the median of its neighbours (up to
+    /// [`CONSISTENCY_NEIGHBOURS`] walking strides on each side) by more than this fraction is
+    /// left unlabelled: a missed or extra heel strike makes a stride about twice or half as long
+    /// as those around it, and its whole phase would be wrong. `null` keeps every stride.
+    #[serde(default = "default_max_stride_change")]
+    pub max_stride_change: Option<f64>,
     /// Feature standardisation: means.
     pub feature_mean: Vec<f64>,
     /// Feature standardisation: SDs.
@@ -674,6 +692,7 @@ impl Calibration {
             anchor_offset_frac_by_terrain: by_terrain.clone(),
             snap: None,
             bouts: BoutRules::default(),
+            max_stride_change: default_max_stride_change(),
             feature_mean: vec![],
             feature_sd: vec![],
             classes: vec![],
@@ -908,8 +927,12 @@ impl Calibration {
                 i
             })
             .collect();
-        let (phase, rate) = phase_from_strikes(s.t_s, &idx[0]);
-        let (phase_other, _) = phase_from_strikes(s.t_s, &idx[1]);
+        let (mut phase, mut rate) = phase_from_strikes(s.t_s, &idx[0]);
+        let (mut phase_other, mut rate_other) = phase_from_strikes(s.t_s, &idx[1]);
+        if let Some(tol) = self.max_stride_change {
+            unlabel_inconsistent(s.t_s, &idx[0], tol, &mut phase, &mut rate);
+            unlabel_inconsistent(s.t_s, &idx[1], tol, &mut phase_other, &mut rate_other);
+        }
         // Terrain per left stride, majority over the stride and its neighbours.
         let mut stride_terrain: Vec<(usize, usize, Terrain)> = Vec::new();
         for w in idx[0].windows(2) {
@@ -1067,6 +1090,42 @@ fn phase_from_strikes(t: &[f64], hs: &[usize]) -> (Vec<Option<f32>>, Vec<Option<
     (phase, rate)
 }
 
+/// Leaves unlabelled (φ and φ' `None`) every walking stride of `hs` whose duration differs from
+/// the median of its neighbours (up to [`CONSISTENCY_NEIGHBOURS`] walking strides on each side,
+/// itself excluded) by more than `tol` (a fraction).
+fn unlabel_inconsistent(
+    t: &[f64],
+    hs: &[usize],
+    tol: f64,
+    phase: &mut [Option<f32>],
+    rate: &mut [Option<f32>],
+) {
+    let strides: Vec<(usize, usize, f64)> = hs
+        .windows(2)
+        .map(|w| (w[0], w[1], t[w[1]] - t[w[0]]))
+        .filter(|x| (STRIDE_S.0..=STRIDE_S.1).contains(&x.2))
+        .collect();
+    let k = CONSISTENCY_NEIGHBOURS;
+    for (j, &(a, b, d)) in strides.iter().enumerate() {
+        let mut around: Vec<f64> = strides[j.saturating_sub(k)..(j + k + 1).min(strides.len())]
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| *i + j.saturating_sub(k) != j)
+            .map(|(_, x)| x.2)
+            .collect();
+        if around.len() < 2 {
+            continue;
+        }
+        let med = median(&mut around);
+        if (d / med - 1.0).abs() > tol {
+            for i in a..b {
+                phase[i] = None;
+                rate[i] = None;
+            }
+        }
+    }
+}
+
 /// The classifier's features of the stride from sample `a` to `b`.
 fn stride_features(s: &Session, a: usize, b: usize) -> Result<Vec<f64>, CloudError> {
     let (l, r) = joint_channels(s.layout)?;
@@ -1160,6 +1219,8 @@ pub struct LabelQuality {
     pub missed_plus_extra_pct: f64,
     /// Phase RMSE of the labels against the reference over reference walking, % of the cycle.
     pub phase_rmse_pct: f64,
+    /// Share of the reference walking samples the labels give a phase for, %.
+    pub labelled_walking_pct: f64,
     /// Agreement of the terrain labels over reference walking, %.
     pub terrain_accuracy_pct: f64,
     /// Per reference terrain: (true heel strikes, missed, extra detections).
@@ -1172,7 +1233,7 @@ pub fn evaluate(
     recs: &[Recording],
     what: &str,
 ) -> Result<LabelQuality, CloudError> {
-    let (mut se, mut np, mut tok, mut tn) = (0.0, 0usize, 0usize, 0usize);
+    let (mut se, mut np, mut tok, mut tn, mut nw) = (0.0, 0usize, 0usize, 0usize, 0usize);
     let mut dets = Vec::with_capacity(recs.len());
     for r in recs {
         let s = Session::of(r)?;
@@ -1182,6 +1243,7 @@ pub fn evaluate(
             if !p.is_finite() || t == Terrain::ST || r.labels.phase_rate[i] <= 0.0 {
                 continue;
             }
+            nw += 1;
             if let Some(e) = lab.phase[i] {
                 let d = circ_err(e as f64, p as f64);
                 se += d * d;
@@ -1222,6 +1284,7 @@ pub fn evaluate(
             / m.truth.max(1) as f64,
         heel_strikes: m,
         phase_rmse_pct: 100.0 * (se / np.max(1) as f64).sqrt(),
+        labelled_walking_pct: 100.0 * np as f64 / nw.max(1) as f64,
         terrain_accuracy_pct: 100.0 * tok as f64 / tn.max(1) as f64,
         by_terrain,
     })
@@ -1304,6 +1367,32 @@ mod tests {
         let mut want = l.clone();
         want.retain(|t| *t != 9.8 && *t != 20.2);
         assert_eq!(hs, [want, r], "only the two phantoms go");
+    }
+
+    #[test]
+    fn a_stride_twice_as_long_as_its_neighbours_is_left_unlabelled() {
+        // 1 s strides at 100 Hz, one heel strike missed: the 6th "stride" lasts 2 s.
+        let t: Vec<f64> = (0..1400).map(|i| i as f64 * 0.01).collect();
+        let hs: Vec<usize> = vec![0, 100, 200, 300, 400, 500, 700, 800, 900, 1000, 1100];
+        let (mut p, mut r) = phase_from_strikes(&t, &hs);
+        let before = p.clone();
+        unlabel_inconsistent(&t, &hs, 0.2, &mut p, &mut r);
+        assert!(p[500..700].iter().all(|x| x.is_none()) && r[500..700].iter().all(|x| x.is_none()));
+        // Every other stride keeps its labels, those next to the long one included.
+        for i in (0..500).chain(700..1100) {
+            assert_eq!(p[i], before[i], "sample {i}");
+        }
+        // A slow cadence change (5 % per stride) is not a missed heel strike.
+        let mut hs = vec![0usize];
+        for k in 0..10 {
+            let last = *hs.last().unwrap();
+            hs.push(last + (100.0 * 1.05f64.powi(k)).round() as usize);
+        }
+        let t: Vec<f64> = (0..=*hs.last().unwrap()).map(|i| i as f64 * 0.01).collect();
+        let (mut p, mut r) = phase_from_strikes(&t, &hs);
+        let before = p.clone();
+        unlabel_inconsistent(&t, &hs, 0.2, &mut p, &mut r);
+        assert_eq!(p, before);
     }
 
     #[test]
