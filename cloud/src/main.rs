@@ -557,9 +557,18 @@ fn bench_trajectory(data: &std::path::Path) -> Result<()> {
         let refit = exo_cloud::refit::template(&p, &sol, subj, 2, &RefitConfig::default());
         let (fr, fp) = score(&prior, test);
         let (rr, rp) = score(&refit, test);
+        // What the service pushes: the refit chosen on the newest quarter of the fitting
+        // strides, or the fleet template when no refit beats it there (never the test part).
+        let (chosen, choice) = exo_cloud::refit::guarded_refit(&p, &RefitConfig::default())?;
+        let guarded = match &chosen {
+            Some((s_, c_)) => exo_cloud::refit::template(&p, s_, subj, 2, c_),
+            None => prior.clone(),
+        };
+        let (gr, gp) = score(&guarded, test);
         rows.push(
             serde_json::json!({"subject": subj, "fit_strides": wraps, "test_samples": test.len(),
-            "fleet_rmse_deg": fr, "fleet_r": fp, "refit_rmse_deg": rr, "refit_r": rp}),
+            "fleet_rmse_deg": fr, "fleet_r": fp, "refit_rmse_deg": rr, "refit_r": rp,
+            "guarded_rmse_deg": gr, "guarded_r": gp, "guard": choice}),
         );
     }
     let mean =
@@ -569,7 +578,9 @@ fn bench_trajectory(data: &std::path::Path) -> Result<()> {
         serde_json::to_string_pretty(&serde_json::json!({
             "data": data.display().to_string(), "joint": joint, "terrain": "LW",
             "mean_fleet_rmse_deg": mean("fleet_rmse_deg"), "mean_refit_rmse_deg": mean("refit_rmse_deg"),
-            "mean_fleet_r": mean("fleet_r"), "mean_refit_r": mean("refit_r"), "subjects": rows,
+            "mean_fleet_r": mean("fleet_r"), "mean_refit_r": mean("refit_r"),
+            "mean_guarded_rmse_deg": mean("guarded_rmse_deg"), "mean_guarded_r": mean("guarded_r"),
+            "subjects": rows,
         }))?
     );
     Ok(())

@@ -287,16 +287,41 @@ pub fn solve(p: &RefitProblem, cfg: &RefitConfig) -> Result<RefitSolution, Cloud
 /// template it starts from.
 pub const HOLDOUT: f64 = 0.25;
 
-/// RMS, degrees, of the fleet template and of a refit on the first 75 % of `p`'s samples
-/// (in time order), both against the last 25 % ([`HOLDOUT`]): how much closer to this
-/// wearer's walking the refit brings the planned angle. `None` when too few strides remain
-/// on either side.
-pub fn holdout_rms(p: &RefitProblem, cfg: &RefitConfig) -> Result<Option<(f64, f64)>, CloudError> {
+/// The N₀ candidates (strides at which prior and data weigh the same) a guarded refit chooses
+/// among on the wearer's newest walking ([`guarded_refit`]). Fitting only the most recent
+/// strides was tried as well and dropped: on the 8 real subjects the newest quarter of a
+/// wearer's strides is often another assistance condition than the strides scored after it,
+/// and a recent-only refit followed it (AB01: 3.15 → 8.42°).
+pub const GUARD_PRIOR_STRIDES: [f64; 4] = [3.0, 10.0, 30.0, 100.0];
+
+/// What a guarded refit chose on the wearer's newest walking.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct GuardChoice {
+    /// N₀ of the chosen refit (`None`: keep the prior, no refit beat it).
+    pub prior_strides: Option<f64>,
+    /// RMS on the validation part (the newest [`HOLDOUT`] of the samples), degrees: the prior's
+    /// and the best candidate's.
+    pub validation_prior_rms_deg: f64,
+    /// See `validation_prior_rms_deg`.
+    pub validation_rms_deg: f64,
+}
+
+/// A refit chosen over the prior it replaces only when it beats it on the wearer's newest
+/// walking: the first 75 % of `p`'s samples fit one refit per N₀ ([`GUARD_PRIOR_STRIDES`]), the
+/// newest 25 % ([`HOLDOUT`]) score them and the prior; the best, when it beats the prior, is
+/// refitted on all of `p` with its N₀. Returns that solution and its config (`None`: keep the
+/// prior) and the choice. Too few strides for the split: the refit with `cfg` on all of `p`,
+/// unguarded, and no choice.
+#[allow(clippy::type_complexity)]
+pub fn guarded_refit(
+    p: &RefitProblem,
+    cfg: &RefitConfig,
+) -> Result<(Option<(RefitSolution, RefitConfig)>, Option<GuardChoice>), CloudError> {
     let n = p.phase.len();
     let cut = ((1.0 - HOLDOUT) * n as f64) as usize;
     let fit_strides = (p.strides as f64 * (1.0 - HOLDOUT)).floor() as usize;
     if fit_strides < MIN_REFIT_STRIDES || n - cut < 100 {
-        return Ok(None);
+        return Ok((Some((solve(p, cfg)?, cfg.clone())), None));
     }
     let fit = RefitProblem {
         phase: p.phase[..cut].to_vec(),
@@ -305,8 +330,6 @@ pub fn holdout_rms(p: &RefitProblem, cfg: &RefitConfig) -> Result<Option<(f64, f
         prior: p.prior.clone(),
         bounds: p.bounds,
     };
-    let sol = solve(&fit, cfg)?;
-    let refit = template(&fit, &sol, &p.prior.user, 0, cfg);
     let rms = |t: &TrajectoryTemplate| {
         let se: f64 = p.phase[cut..]
             .iter()
@@ -315,7 +338,33 @@ pub fn holdout_rms(p: &RefitProblem, cfg: &RefitConfig) -> Result<Option<(f64, f
             .sum();
         (se / (n - cut) as f64).sqrt()
     };
-    Ok(Some((rms(&p.prior), rms(&refit))))
+    let prior_rms = rms(&p.prior);
+    let mut best: Option<(f64, f64)> = None; // (rms, N0)
+    for n0 in GUARD_PRIOR_STRIDES {
+        let c = RefitConfig {
+            prior_strides: n0,
+            ..cfg.clone()
+        };
+        let sol = solve(&fit, &c)?;
+        let r = rms(&template(&fit, &sol, &p.prior.user, 0, &c));
+        if best.is_none_or(|b| r < b.0) {
+            best = Some((r, n0));
+        }
+    }
+    let (r, n0) = best.expect("candidates");
+    let choice = GuardChoice {
+        prior_strides: (r < prior_rms).then_some(n0),
+        validation_prior_rms_deg: prior_rms,
+        validation_rms_deg: r,
+    };
+    if r >= prior_rms {
+        return Ok((None, Some(choice)));
+    }
+    let c = RefitConfig {
+        prior_strides: n0,
+        ..cfg.clone()
+    };
+    Ok((Some((solve(p, &c)?, c)), Some(choice)))
 }
 
 /// The refit as an unsigned template for `user` (the caller signs it).
@@ -499,13 +548,28 @@ pub fn refit_wearer(
                 prior: prior.clone(),
                 bounds,
             };
-            let sol = solve(&p, cfg)?;
-            let mut t = template(&p, &sol, device, last_version(&id) + 1, cfg);
-            if let Some((fleet_rms, refit_rms)) = holdout_rms(&p, cfg)? {
+            // Pushed only when a refit beats the fleet template on the wearer's newest walking.
+            let (chosen, choice) = guarded_refit(&p, cfg)?;
+            let Some((sol, used)) = chosen else {
+                if let Some(c) = &choice {
+                    tracing::info!(
+                        device,
+                        id,
+                        prior_rms_deg = c.validation_prior_rms_deg,
+                        best_refit_rms_deg = c.validation_rms_deg,
+                        "no refit beats the fleet template on the newest walking: not pushed"
+                    );
+                }
+                continue;
+            };
+            let mut t = template(&p, &sol, device, last_version(&id) + 1, &used);
+            if let Some(c) = choice {
+                t.provenance.insert(
+                    "holdout_fleet_rms_deg".into(),
+                    c.validation_prior_rms_deg.into(),
+                );
                 t.provenance
-                    .insert("holdout_fleet_rms_deg".into(), fleet_rms.into());
-                t.provenance
-                    .insert("holdout_refit_rms_deg".into(), refit_rms.into());
+                    .insert("holdout_refit_rms_deg".into(), c.validation_rms_deg.into());
             }
             out.push(t);
         }

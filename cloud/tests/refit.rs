@@ -3,6 +3,7 @@
 //! refit predicts their joint angle better than the fleet template on a session it never saw.
 
 use exo_cloud::refit::{build_qp, solve, template, RefitConfig, RefitProblem};
+
 use exo_schemas::messages::{JsonMessage, TemplateBounds};
 use exo_schemas::Terrain;
 use exo_sim::sim::Recording;
@@ -208,4 +209,53 @@ fn a_wearers_refit_beats_the_fleet_template_on_a_session_it_never_saw() {
         wins += usize::from(refit_rmse < fleet_rmse);
     }
     assert_eq!(wins, 3);
+}
+
+#[test]
+fn a_guarded_refit_keeps_a_prior_no_refit_beats_and_replaces_one_that_is_off() {
+    use exo_cloud::refit::guarded_refit;
+    let cfg = RefitConfig::default();
+    let (p, _) = problem(44, 3, 3.0);
+    // The wearer's own refit (on all of the walking) as the prior: a candidate fitted on 75 % of
+    // it rarely beats it on the newest 25 %, and when one does it is the prior's near-copy.
+    // Either way the choice is recorded with both validation figures.
+    let own = template(&p, &solve(&p, &cfg).unwrap(), "exo-7", 1, &cfg);
+    let q = RefitProblem {
+        prior: own.clone(),
+        ..p.clone()
+    };
+    let (chosen, choice) = guarded_refit(&q, &cfg).unwrap();
+    let c = choice.expect("enough strides for the split");
+    assert!(c.validation_prior_rms_deg.is_finite() && c.validation_rms_deg.is_finite());
+    assert_eq!(chosen.is_none(), c.prior_strides.is_none());
+    if let Some((sol, used)) = chosen {
+        assert!(c.validation_rms_deg < c.validation_prior_rms_deg);
+        let diff = sol
+            .angles_deg
+            .iter()
+            .zip(&own.angles_deg)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            diff < 2.0,
+            "{diff}° from the prior with N0 {}",
+            used.prior_strides
+        );
+    }
+    // A prior 15° off: a refit beats it on the newest walking and replaces it.
+    let mut off = p.prior.clone();
+    for a in off.angles_deg.iter_mut() {
+        *a += 15.0;
+    }
+    let q = RefitProblem {
+        prior: off,
+        ..p.clone()
+    };
+    let (chosen, choice) = guarded_refit(&q, &cfg).unwrap();
+    let c = choice.unwrap();
+    assert!(chosen.is_some() && c.prior_strides.is_some(), "{c:?}");
+    assert!(
+        c.validation_rms_deg < c.validation_prior_rms_deg - 5.0,
+        "{c:?}"
+    );
 }
