@@ -109,6 +109,18 @@ METHODS: dict[str, tuple[str, dict]] = {
     "tcn-warp-shift-dead": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0, "dead_aug": 0.25}),
     "tcn-warp-shift-dead-s1": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0, "dead_aug": 0.25,
                                             "seed_offset": 1}),
+    "tcn-warp-shift-dead-s2": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0, "dead_aug": 0.25,
+                                            "seed_offset": 2}),
+    # And with peak channels of the leg angle over half a second (offset-free by construction:
+    # how far below its recent maximum the angle is, and how long ago that maximum was).
+    "tcn-warp-peak50-shift-dead": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0, "dead_aug": 0.25,
+                                               "peak_features": ["angle"], "peak_window": 50}),
+    "tcn-warp-peak50-shift-dead-s1": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0,
+                                                  "dead_aug": 0.25, "peak_features": ["angle"], "peak_window": 50,
+                                                  "seed_offset": 1}),
+    "tcn-warp-peak50-shift-dead-s2": ("learned", {"arch": "tcn", "time_warp": 0.2, "shift_aug": 1.0,
+                                                  "dead_aug": 0.25, "peak_features": ["angle"], "peak_window": 50,
+                                                  "seed_offset": 2}),
     "tctst-pre-vpos-avg-warp-shift-dead": ("learned", {**_RECIPE, "average_last": True, "time_warp": 0.2,
                                                         "shift_aug": 1.0, "dead_aug": 0.25}),
     "tcn-warp-s2": ("learned", {"arch": "tcn", "time_warp": 0.2, "seed_offset": 2}),
@@ -127,6 +139,7 @@ METHODS: dict[str, tuple[str, dict]] = {
     # What v6 is chosen among: TCN and the shipped recipe trained with wearer-shift augmentation,
     # and TCN with dead channels as well (all at the benchmark's look-back).
     "nested-v6": ("nested", {"candidates": [("tcn-warp-shift", None), ("tcn-warp-shift-dead", None),
+                                            ("tcn-warp-peak50-shift-dead", None),
                                             ("tctst-pre-vpos-avg-warp-shift", None)]}),
     # The small set the `ci` tests use (TCN and TCTST at the benchmark's look-back).
     "nested-ci": ("nested", {"candidates": [("tcn", None), ("tctst", None)]}),
@@ -149,7 +162,9 @@ SEED_FAMILIES = {"tctst-pre-vpos-avg-warp": ["tctst-pre-vpos-avg-warp", "tctst-p
                  "tcn": ["tcn", "tcn-s1", "tcn-s2"],
                  "tcn-warp": ["tcn-warp", "tcn-warp-s1", "tcn-warp-s2"],
                  "tcn-warp-shift": ["tcn-warp-shift", "tcn-warp-shift-s1", "tcn-warp-shift-s2"],
-                 "tcn-warp-shift-dead": ["tcn-warp-shift-dead", "tcn-warp-shift-dead-s1"],
+                 "tcn-warp-shift-dead": ["tcn-warp-shift-dead", "tcn-warp-shift-dead-s1", "tcn-warp-shift-dead-s2"],
+                 "tcn-warp-peak50-shift-dead": ["tcn-warp-peak50-shift-dead", "tcn-warp-peak50-shift-dead-s1",
+                                                "tcn-warp-peak50-shift-dead-s2"],
                  "tctst-pre-vpos-avg-warp-shift": ["tctst-pre-vpos-avg-warp-shift", "tctst-pre-vpos-avg-warp-shift-s1",
                                                    "tctst-pre-vpos-avg-warp-shift-s2"]}
 """A recipe → its runs with other seeds (the report's spread over seeds)."""
@@ -208,6 +223,16 @@ LABELS = {
                            "quarter of the windows",
     "tcn-warp-shift-dead-s1": "TCN, time-warped windows (resampled), wearer-shift augmentation, a dead channel in a "
                               "quarter of the windows, initialisation seed + 1",
+    "tcn-warp-shift-dead-s2": "TCN, time-warped windows (resampled), wearer-shift augmentation, a dead channel in a "
+                              "quarter of the windows, initialisation seed + 2",
+    "tcn-warp-peak50-shift-dead": "TCN, time-warped windows (resampled), peak channels of the leg angle (0.5 s), "
+                                  "wearer-shift augmentation, a dead channel in a quarter of the windows",
+    "tcn-warp-peak50-shift-dead-s1": "TCN, time-warped windows (resampled), peak channels of the leg angle (0.5 s), "
+                                     "wearer-shift augmentation, a dead channel in a quarter of the windows, "
+                                     "initialisation seed + 1",
+    "tcn-warp-peak50-shift-dead-s2": "TCN, time-warped windows (resampled), peak channels of the leg angle (0.5 s), "
+                                     "wearer-shift augmentation, a dead channel in a quarter of the windows, "
+                                     "initialisation seed + 2",
     "tctst-pre-vpos-avg-warp-shift-dead": "TCTST + pre-training, a vector per channel token, best + last epoch "
                                           "averaged, time-warped windows (resampled), wearer-shift augmentation, a "
                                           "dead channel in a quarter of the windows",
@@ -219,8 +244,8 @@ LABELS = {
                                         "seed + 2",
     "nested-v5": "nested: the time-warp recipe without or with peak channels, or both as an ensemble, chosen per "
                  "fold on its validation subject",
-    "nested-v6": "nested: TCN (with or without dead-channel augmentation) or the TCTST recipe, all with wearer-shift "
-                 "augmentation, chosen per fold on its validation subject",
+    "nested-v6": "nested: TCN (with or without dead-channel augmentation, with or without peak channels) or the TCTST "
+                 "recipe, all with wearer-shift augmentation, chosen per fold on its validation subject",
     "nested-ci": "nested: TCN or TCTST, chosen per fold on its validation subject",
     "tctst-rnn": "TCTST, RNN embedding", "tctst-mlp": "TCTST, MLP embedding",
     "tctst-patch": "TCTST, Patch embedding", "bilstm": "biLSTM", "tcn": "TCN", "patchtst": "PatchTST",
