@@ -318,6 +318,50 @@ fn golden_bytes() {
     let mut t = template();
     signing::sign_template(&key(), &mut t).unwrap();
     check_golden("trajectory_template.json", &t.encode().unwrap());
+    let jt = JointTarget {
+        fleet: "clinic-a".into(),
+        device: "exo-001".into(),
+        session: "s1".into(),
+        t_s: 4.26,
+        phase_next: 0.385,
+        joints: ["hip_l".into(), "hip_r".into()],
+        target_deg: [Some(21.5), None],
+        terrain: Some(Terrain::LW),
+        template_versions: [2, 0],
+        flags: PhaseFlags(0),
+    };
+    check_golden("joint_target.json", &jt.encode().unwrap());
+    let ds = DeviceStatus {
+        fleet: "clinic-a".into(),
+        device: "exo-001".into(),
+        session: "s1".into(),
+        t_s: 600.5,
+        model_version: 5,
+        template_versions: BTreeMap::from([
+            ("LW/hip_l".to_string(), 2),
+            ("LW/hip_r".to_string(), 1),
+        ]),
+        tick_p50_us: 412.5,
+        tick_p99_us: 655.0,
+        tick_max_us: 1210.25,
+        deadline_misses: 0,
+        ticks: 60_050,
+        spool_depth: 3,
+        spool_bytes: 12_288,
+        fallback: false,
+        fallback_s: 2.0,
+        counters: BTreeMap::from([
+            ("invalid_samples".to_string(), 4),
+            ("updates_rejected".to_string(), 1),
+        ]),
+        last_update: Some(UpdateOutcome {
+            what: "model".into(),
+            version: 5,
+            accepted: true,
+            reason: "ok".into(),
+        }),
+    };
+    check_golden("device_status.json", &ds.encode().unwrap());
 }
 
 fn roundtrip_json<T: JsonMessage + PartialEq + std::fmt::Debug>(m: &T) {
