@@ -20,6 +20,7 @@
 
 pub mod analytics;
 pub mod bench;
+pub mod console;
 pub mod doctor;
 mod error;
 pub mod finetune;

@@ -40,6 +40,10 @@ enum Cmd {
         /// Stop after this many seconds.
         #[arg(long)]
         seconds: Option<f64>,
+        /// Serve the fleet console (overview page, JSON API, Prometheus `/metrics`) on this
+        /// loopback address, e.g. 127.0.0.1:8470 (overrides the config's `console`).
+        #[arg(long)]
+        http: Option<std::net::SocketAddr>,
     },
     /// Load a recorded dataset folder (docs/datasets.md) into the store as sessions.
     Import {
@@ -241,6 +245,7 @@ fn main() -> Result<()> {
             listen,
             subscribe,
             seconds,
+            http,
         } => {
             let mut cfg = match &config {
                 Some(p) => CloudConfig::from_file(p)?,
@@ -257,6 +262,10 @@ fn main() -> Result<()> {
             }
             if !subscribe.is_empty() {
                 cfg.subscribe = subscribe;
+            }
+            if let Some(a) = http {
+                cfg.console.enabled = true;
+                cfg.console.listen = a;
             }
             serve(cfg, seconds)
         }
@@ -759,6 +768,9 @@ fn serve(cfg: CloudConfig, seconds: Option<f64>) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     watch_signals(stop.clone())?;
     eprintln!("exo-cloud serving store {}", store.display());
+    if let Some(a) = svc.console_addr() {
+        eprintln!("exo-cloud console on http://{a}/ (Prometheus metrics at http://{a}/metrics)");
+    }
     let start = std::time::Instant::now();
     while !stop.load(Ordering::SeqCst) && svc.is_running() {
         std::thread::sleep(Duration::from_millis(100));

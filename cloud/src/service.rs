@@ -100,6 +100,8 @@ pub struct CloudConfig {
     pub repush_interval_s: f64,
     /// The per-wearer fine-tuning worker (needs `signing_key`).
     pub finetune: crate::finetune::WorkerConfig,
+    /// The fleet console (HTTP, loopback).
+    pub console: crate::console::ConsoleConfig,
 }
 
 impl Default for CloudConfig {
@@ -114,6 +116,7 @@ impl Default for CloudConfig {
             signing_key: None,
             repush_interval_s: 60.0,
             finetune: Default::default(),
+            console: Default::default(),
         }
     }
 }
@@ -185,6 +188,7 @@ impl CloudConfig {
                 ),
             });
         }
+        self.console.validate()?;
         if self.stats_period_s.is_nan() || self.stats_period_s <= 0.0 {
             return Err(CloudError::Config {
                 field: "stats_period_s".into(),
@@ -206,6 +210,7 @@ pub struct Service {
     counters: Arc<Counters>,
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     queryable: Option<zenoh::query::Queryable<()>>,
+    console: Option<crate::console::Console>,
 }
 
 fn zerr(e: impl std::fmt::Display) -> CloudError {
@@ -307,19 +312,25 @@ impl Service {
             None => None,
         };
         let status_tx = reconciler.as_ref().map(|_| status_tx);
+        let beats = Arc::new(crate::console::Heartbeats::default());
+        let online_s = cfg.console.online_s;
         for prefix in &cfg.subscribe {
             for s in &streams {
                 let key = format!("{prefix}/{}", s.suffix());
                 let tx: SyncSender<Incoming> = tx.clone();
                 let c = counters.clone();
                 let stx = status_tx.clone();
+                let hb = beats.clone();
                 let sub = session
                     .declare_subscriber(key.clone())
                     .callback(move |sample| {
                         let bytes = sample.payload().to_bytes();
                         if let Some(m) = decode_message(sample.key_expr().as_str(), &bytes, &c) {
-                            if let (Incoming::Status(st, _), Some(stx)) = (&m, &stx) {
-                                let _ = stx.try_send(st.clone());
+                            if let Incoming::Status(st, _) = &m {
+                                hb.record(st, online_s);
+                                if let Some(stx) = &stx {
+                                    let _ = stx.try_send(st.clone());
+                                }
                             }
                             if let Err(TrySendError::Full(_)) = tx.try_send(m) {
                                 c.queue_full.fetch_add(1, Ordering::Relaxed);
@@ -369,6 +380,16 @@ impl Service {
         } else {
             (None, None)
         };
+        let console = if cfg.console.enabled {
+            Some(crate::console::Console::start(
+                &cfg.console,
+                cfg.store.clone(),
+                counters.clone(),
+                beats,
+            )?)
+        } else {
+            None
+        };
         #[cfg(feature = "trainer")]
         let worker = if cfg.finetune.enabled {
             let (st, s, stop, c) = (store.clone(), session.clone(), stop.clone(), cfg.clone());
@@ -395,7 +416,13 @@ impl Service {
             counters,
             subscribers,
             queryable,
+            console,
         })
+    }
+
+    /// The console's address, when it serves.
+    pub fn console_addr(&self) -> Option<std::net::SocketAddr> {
+        self.console.as_ref().map(|c| c.addr)
     }
 
     /// The ingest counters.
@@ -410,6 +437,9 @@ impl Service {
 
     /// Stops: unsubscribes, commits and compacts what is in the WAL, closes Zenoh.
     pub fn stop(mut self) -> Result<(), CloudError> {
+        if let Some(c) = self.console.take() {
+            c.stop();
+        }
         self.subscribers.clear();
         self.queryable = None;
         self.stop.store(true, Ordering::SeqCst);

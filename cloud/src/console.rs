@@ -1,0 +1,521 @@
+//! The fleet console: an HTTP server started with the service (`exo-cloud serve --http ADDR`,
+//! the `console` section of the config) for the people who run the fleet and for their
+//! monitoring.
+//!
+//! - `/`: the fleet overview page (every asset embedded in the binary; it polls the JSON below);
+//! - `/api/devices`: every device heard from — online or since when offline, model and template
+//!   versions, tick p50/p99, deadline misses, spool depth, updates rejected, last update;
+//! - `/api/ingest`: the ingest counters;
+//! - `/api/query/{name}`: a built-in analytics query (`fleet`, `device`, `session` parameters),
+//!   the same code and JSON as `exo-cloud query` and the Zenoh queryable;
+//! - `/metrics`: the Prometheus text format — ingest counters, devices online, per-device gauges
+//!   from the heartbeats.
+//!
+//! Read-only; it serves loopback only (a bind elsewhere is a configuration error until the
+//! console speaks TLS with the fleet's PKI). Heartbeats reach it from the service's own
+//! subscriber (no second Zenoh subscription); queries run on a blocking thread, never on the
+//! ingest path. Nothing secret (keys, tokens) is in any page or metric.
+
+use crate::analytics::{self, Format, QueryParams, Tables};
+use crate::ingest::Counters;
+use crate::CloudError;
+use exo_schemas::messages::DeviceStatus;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, RwLock};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+/// The `console` section of the cloud config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConsoleConfig {
+    /// Serve the console.
+    pub enabled: bool,
+    /// Address to listen on (loopback only).
+    pub listen: SocketAddr,
+    /// A device is online while its last heartbeat is at most this old, s.
+    pub online_s: f64,
+}
+
+impl Default for ConsoleConfig {
+    fn default() -> Self {
+        ConsoleConfig {
+            enabled: false,
+            listen: SocketAddr::from(([127, 0, 0, 1], 8470)),
+            online_s: 10.0,
+        }
+    }
+}
+
+impl ConsoleConfig {
+    /// Loopback only, a positive online window.
+    pub fn validate(&self) -> Result<(), CloudError> {
+        if self.enabled && !self.listen.ip().is_loopback() {
+            return Err(CloudError::Config {
+                field: "console.listen".into(),
+                reason: format!(
+                    "{} is not a loopback address: the console is unauthenticated and serves \
+                     loopback only (reach it through an SSH tunnel or a reverse proxy with TLS)",
+                    self.listen
+                ),
+            });
+        }
+        if self.online_s.is_nan() || self.online_s <= 0.0 {
+            return Err(CloudError::Config {
+                field: "console.online_s".into(),
+                reason: format!("{} is not a positive number of seconds", self.online_s),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// The last heartbeat of every device, with when it arrived (ms since the Unix epoch) and
+/// since when the device has been online.
+#[derive(Debug, Default)]
+pub struct Heartbeats {
+    inner: RwLock<BTreeMap<(String, String), Beat>>,
+}
+
+#[derive(Debug, Clone)]
+struct Beat {
+    status: DeviceStatus,
+    seen_ms: u64,
+    online_since_ms: u64,
+}
+
+fn now_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64)
+}
+
+impl Heartbeats {
+    /// Records a heartbeat (a validated `DeviceStatus` from the service's subscriber).
+    pub fn record(&self, status: &DeviceStatus, online_s: f64) {
+        let now = now_ms();
+        let key = (status.fleet.clone(), status.device.clone());
+        let Ok(mut m) = self.inner.write() else {
+            return;
+        };
+        let since = match m.get(&key) {
+            Some(b) if (now.saturating_sub(b.seen_ms) as f64) <= online_s * 1e3 => {
+                b.online_since_ms
+            }
+            _ => now,
+        };
+        m.insert(
+            key,
+            Beat {
+                status: status.clone(),
+                seen_ms: now,
+                online_since_ms: since,
+            },
+        );
+    }
+
+    /// One row per device, as `/api/devices` serves them.
+    pub fn devices(&self, online_s: f64) -> Vec<DeviceRow> {
+        let now = now_ms();
+        let Ok(m) = self.inner.read() else {
+            return Vec::new();
+        };
+        m.values()
+            .map(|b| {
+                let s = &b.status;
+                let age_s = now.saturating_sub(b.seen_ms) as f64 / 1e3;
+                let online = age_s <= online_s;
+                let rejected = s
+                    .counters
+                    .iter()
+                    .filter(|(k, _)| k.contains("rejected"))
+                    .map(|(_, v)| *v)
+                    .sum();
+                let mut problems = Vec::new();
+                if !online {
+                    problems.push("offline".to_string());
+                }
+                if s.deadline_misses > 0 {
+                    problems.push(format!("{} deadline misses", s.deadline_misses));
+                }
+                if s.fallback {
+                    problems.push("fallback estimator".into());
+                }
+                if rejected > 0 {
+                    problems.push(format!("{rejected} updates rejected"));
+                }
+                if s.spool_depth > 100 {
+                    problems.push(format!("{} batches spooled", s.spool_depth));
+                }
+                DeviceRow {
+                    fleet: s.fleet.clone(),
+                    device: s.device.clone(),
+                    session: s.session.clone(),
+                    online,
+                    last_seen_s_ago: age_s,
+                    online_since_ms: online.then_some(b.online_since_ms),
+                    offline_since_ms: (!online).then_some(b.seen_ms),
+                    model_version: s.model_version,
+                    template_versions: s.template_versions.clone(),
+                    tick_p50_us: s.tick_p50_us,
+                    tick_p99_us: s.tick_p99_us,
+                    deadline_misses: s.deadline_misses,
+                    spool_depth: s.spool_depth,
+                    updates_rejected: rejected,
+                    fallback: s.fallback,
+                    last_update: s
+                        .last_update
+                        .as_ref()
+                        .map(|u| format!("{} v{}: {}", u.what, u.version, u.reason)),
+                    problems,
+                }
+            })
+            .collect()
+    }
+}
+
+/// A device of the fleet overview.
+#[derive(Debug, Clone, Serialize)]
+pub struct DeviceRow {
+    /// Fleet id.
+    pub fleet: String,
+    /// Device id.
+    pub device: String,
+    /// Its current (or last) session.
+    pub session: String,
+    /// Heartbeat within `online_s`.
+    pub online: bool,
+    /// Seconds since its last heartbeat.
+    pub last_seen_s_ago: f64,
+    /// Online since (ms since the Unix epoch), when online.
+    pub online_since_ms: Option<u64>,
+    /// Offline since its last heartbeat (ms since the Unix epoch), when offline.
+    pub offline_since_ms: Option<u64>,
+    /// The model it runs.
+    pub model_version: u64,
+    /// Its templates' versions.
+    pub template_versions: BTreeMap<String, u64>,
+    /// Tick p50, µs.
+    pub tick_p50_us: f32,
+    /// Tick p99, µs.
+    pub tick_p99_us: f32,
+    /// Ticks that overran the sample period.
+    pub deadline_misses: u64,
+    /// Batches spooled, not yet acknowledged.
+    pub spool_depth: u64,
+    /// Updates the device refused (its `*rejected*` counters).
+    pub updates_rejected: u64,
+    /// The fallback estimator is active.
+    pub fallback: bool,
+    /// The last update it processed.
+    pub last_update: Option<String>,
+    /// What needs a look (offline, misses, fallback, rejected updates, a deep spool).
+    pub problems: Vec<String>,
+}
+
+/// Requests served and failed, for `/metrics`.
+#[derive(Debug, Default)]
+pub struct ConsoleCounters {
+    /// Requests answered.
+    pub requests: AtomicU64,
+    /// Queries that failed.
+    pub query_errors: AtomicU64,
+}
+
+#[derive(Clone)]
+struct AppState {
+    store: PathBuf,
+    counters: Arc<Counters>,
+    beats: Arc<Heartbeats>,
+    online_s: f64,
+    own: Arc<ConsoleCounters>,
+}
+
+/// A per-device gauge: (name, help, value of a row).
+type Gauge = (&'static str, &'static str, fn(&DeviceRow) -> f64);
+
+/// The Prometheus text exposition of the ingest counters, the console's own and the heartbeats.
+pub fn metrics_text(counters: &Counters, rows: &[DeviceRow], own: &ConsoleCounters) -> String {
+    let mut out = String::new();
+    for (name, v) in counters.snapshot() {
+        let _ = writeln!(
+            out,
+            "# HELP exo_ingest_{name}_total Ingest counter `{name}` (exo-cloud query ingest).\n\
+             # TYPE exo_ingest_{name}_total counter\nexo_ingest_{name}_total {v}"
+        );
+    }
+    let online = rows.iter().filter(|r| r.online).count();
+    let _ = writeln!(
+        out,
+        "# HELP exo_devices_online Devices whose last heartbeat is recent.\n\
+         # TYPE exo_devices_online gauge\nexo_devices_online {online}\n\
+         # HELP exo_devices_known Devices heard from since the service started.\n\
+         # TYPE exo_devices_known gauge\nexo_devices_known {}",
+        rows.len()
+    );
+    let gauges: [Gauge; 6] = [
+        (
+            "tick_p99_us",
+            "Tick p99 of the device's 100 Hz loop, µs.",
+            |r| r.tick_p99_us as f64,
+        ),
+        (
+            "tick_p50_us",
+            "Tick p50 of the device's 100 Hz loop, µs.",
+            |r| r.tick_p50_us as f64,
+        ),
+        (
+            "deadline_misses",
+            "Ticks that overran the sample period.",
+            |r| r.deadline_misses as f64,
+        ),
+        (
+            "spool_depth",
+            "Batches spooled on the device, not yet acknowledged.",
+            |r| r.spool_depth as f64,
+        ),
+        (
+            "model_version",
+            "Version of the model the device runs.",
+            |r| r.model_version as f64,
+        ),
+        ("online", "1 while the device's heartbeats arrive.", |r| {
+            f64::from(u8::from(r.online))
+        }),
+    ];
+    for (name, help, f) in gauges {
+        let _ = writeln!(
+            out,
+            "# HELP exo_device_{name} {help}\n# TYPE exo_device_{name} gauge"
+        );
+        for r in rows {
+            let _ = writeln!(
+                out,
+                "exo_device_{name}{{fleet=\"{}\",device=\"{}\"}} {}",
+                label(&r.fleet),
+                label(&r.device),
+                f(r)
+            );
+        }
+    }
+    let _ = writeln!(
+        out,
+        "# HELP exo_console_requests_total HTTP requests the console answered.\n\
+         # TYPE exo_console_requests_total counter\nexo_console_requests_total {}\n\
+         # HELP exo_console_query_errors_total Console queries that failed.\n\
+         # TYPE exo_console_query_errors_total counter\nexo_console_query_errors_total {}",
+        own.requests.load(Ordering::Relaxed),
+        own.query_errors.load(Ordering::Relaxed)
+    );
+    out
+}
+
+/// A Prometheus label value, escaped (ids are validated key segments, but never trust).
+fn label(s: &str) -> String {
+    s.replace('\\', "\\\\")
+        .replace('"', "\\\"")
+        .replace('\n', "\\n")
+}
+
+const PAGE: &str = include_str!("console.html");
+
+/// A running console.
+pub struct Console {
+    stop: Arc<AtomicBool>,
+    handle: Option<std::thread::JoinHandle<()>>,
+    /// The address it listens on (the configured one, or the port the OS chose for port 0).
+    pub addr: SocketAddr,
+}
+
+impl Console {
+    /// Binds `cfg.listen` and serves on a thread of its own (a current-thread tokio runtime).
+    pub fn start(
+        cfg: &ConsoleConfig,
+        store: PathBuf,
+        counters: Arc<Counters>,
+        beats: Arc<Heartbeats>,
+    ) -> Result<Console, CloudError> {
+        use axum::extract::{Path, Query, State};
+        use axum::http::{header, StatusCode};
+        use axum::response::IntoResponse;
+        use axum::routing::get;
+
+        cfg.validate()?;
+        let std_listener =
+            std::net::TcpListener::bind(cfg.listen).map_err(|e| CloudError::Config {
+                field: "console.listen".into(),
+                reason: format!("{}: {e}", cfg.listen),
+            })?;
+        std_listener
+            .set_nonblocking(true)
+            .map_err(|e| CloudError::Thread(e.to_string()))?;
+        let addr = std_listener
+            .local_addr()
+            .map_err(|e| CloudError::Thread(e.to_string()))?;
+        let state = AppState {
+            store,
+            counters,
+            beats,
+            online_s: cfg.online_s,
+            own: Arc::new(ConsoleCounters::default()),
+        };
+        let app = axum::Router::new()
+            .route(
+                "/",
+                get(|State(s): State<AppState>| async move {
+                    count(&s);
+                    ([(header::CONTENT_TYPE, "text/html; charset=utf-8")], PAGE)
+                }),
+            )
+            .route(
+                "/api/devices",
+                get(|State(s): State<AppState>| async move {
+                    count(&s);
+                    json(&s.beats.devices(s.online_s))
+                }),
+            )
+            .route(
+                "/api/ingest",
+                get(|State(s): State<AppState>| async move {
+                    count(&s);
+                    json(&s.counters.snapshot())
+                }),
+            )
+            .route(
+                "/metrics",
+                get(|State(s): State<AppState>| async move {
+                    count(&s);
+                    let rows = s.beats.devices(s.online_s);
+                    (
+                        [(
+                            header::CONTENT_TYPE,
+                            "text/plain; version=0.0.4; charset=utf-8",
+                        )],
+                        metrics_text(&s.counters, &rows, &s.own),
+                    )
+                }),
+            )
+            .route(
+                "/api/query/{name}",
+                get(
+                    |State(s): State<AppState>,
+                     Path(name): Path<String>,
+                     Query(q): Query<BTreeMap<String, String>>| async move {
+                        count(&s);
+                        let p = QueryParams {
+                            fleet: q.get("fleet").cloned(),
+                            device: q.get("device").cloned(),
+                            session: q.get("session").cloned(),
+                        };
+                        let root = s.store.clone();
+                        let r = tokio::task::spawn_blocking(move || {
+                            Tables::open(&root)
+                                .and_then(|t| t.builtin(&name, &p))
+                                .map(|df| analytics::render(&df, Format::Json))
+                        })
+                        .await;
+                        match r {
+                            Ok(Ok(text)) => (
+                                StatusCode::OK,
+                                [(header::CONTENT_TYPE, "application/json")],
+                                text,
+                            )
+                                .into_response(),
+                            Ok(Err(e)) => {
+                                s.own.query_errors.fetch_add(1, Ordering::Relaxed);
+                                (StatusCode::BAD_REQUEST, e.to_string()).into_response()
+                            }
+                            Err(e) => {
+                                s.own.query_errors.fetch_add(1, Ordering::Relaxed);
+                                (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response()
+                            }
+                        }
+                    },
+                ),
+            )
+            .with_state(state);
+        let stop = Arc::new(AtomicBool::new(false));
+        let stop2 = stop.clone();
+        let handle = std::thread::Builder::new()
+            .name("console".into())
+            .spawn(move || {
+                let rt = match tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                {
+                    Ok(rt) => rt,
+                    Err(e) => {
+                        tracing::error!(error = %e, "console runtime");
+                        return;
+                    }
+                };
+                rt.block_on(async move {
+                    let listener = match tokio::net::TcpListener::from_std(std_listener) {
+                        Ok(l) => l,
+                        Err(e) => {
+                            tracing::error!(error = %e, "console listener");
+                            return;
+                        }
+                    };
+                    let shutdown = async move {
+                        while !stop2.load(Ordering::Relaxed) {
+                            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+                        }
+                    };
+                    if let Err(e) = axum::serve(listener, app)
+                        .with_graceful_shutdown(shutdown)
+                        .await
+                    {
+                        tracing::error!(error = %e, "console stopped");
+                    }
+                });
+            })
+            .map_err(|e| CloudError::Thread(e.to_string()))?;
+        tracing::info!(%addr, "console serving");
+        Ok(Console {
+            stop,
+            handle: Some(handle),
+            addr,
+        })
+    }
+
+    /// Stops serving and joins the thread.
+    pub fn stop(mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+impl Drop for Console {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// Counts a request.
+fn count(s: &AppState) {
+    s.own.requests.fetch_add(1, Ordering::Relaxed);
+}
+
+fn json<T: Serialize>(v: &T) -> axum::response::Response {
+    use axum::http::{header, StatusCode};
+    use axum::response::IntoResponse;
+    match serde_json::to_string(v) {
+        Ok(s) => (
+            StatusCode::OK,
+            [(header::CONTENT_TYPE, "application/json")],
+            s,
+        )
+            .into_response(),
+        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
+    }
+}

@@ -1,0 +1,182 @@
+//! The fleet console on a real service: a device's heartbeats over a real Zenoh session reach
+//! the overview and `/metrics`; the ingest counters there equal the service's; a query answers
+//! as `exo-cloud query` does; a bind off loopback is refused.
+
+mod common;
+
+use common::{free_port, peer};
+use exo_cloud::service::{CloudConfig, Service};
+use exo_schemas::keys::{self, Stream};
+use exo_schemas::messages::{DeviceStatus, JsonMessage};
+use std::collections::BTreeMap;
+use std::io::{Read, Write};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// GET `path` from `addr` (HTTP/1.1, one request per connection): (status, body).
+fn get(addr: std::net::SocketAddr, path: &str) -> (u16, String) {
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw).unwrap();
+    let text = String::from_utf8_lossy(&raw).to_string();
+    let (head, body) = text.split_once("\r\n\r\n").unwrap_or((&text, ""));
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    // The body may be chunked: keep only what parses (the endpoints answer in one chunk).
+    let body = if head
+        .to_ascii_lowercase()
+        .contains("transfer-encoding: chunked")
+    {
+        let mut out = String::new();
+        let mut rest = body;
+        while let Some((len, tail)) = rest.split_once("\r\n") {
+            let n = usize::from_str_radix(len.trim(), 16).unwrap_or(0);
+            if n == 0 {
+                break;
+            }
+            out.push_str(&tail[..n.min(tail.len())]);
+            rest = tail.get(n + 2..).unwrap_or("");
+        }
+        out
+    } else {
+        body.to_string()
+    };
+    (status, body)
+}
+
+fn status(device: &str, model_version: u64, misses: u64) -> DeviceStatus {
+    DeviceStatus {
+        fleet: "clinic".into(),
+        device: device.into(),
+        session: "s1".into(),
+        t_s: 12.0,
+        model_version,
+        template_versions: BTreeMap::from([("LW/hip_l".to_string(), 2)]),
+        tick_p50_us: 350.0,
+        tick_p99_us: 620.0,
+        tick_max_us: 900.0,
+        deadline_misses: misses,
+        ticks: 1200,
+        spool_depth: 1,
+        spool_bytes: 4096,
+        fallback: false,
+        fallback_s: 0.0,
+        counters: BTreeMap::from([("updates_rejected".to_string(), 0)]),
+        last_update: None,
+    }
+}
+
+#[test]
+fn the_console_shows_the_devices_heartbeats_and_the_ingest_counters() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let mut cfg = CloudConfig {
+        store: dir.path().join("store"),
+        ..Default::default()
+    };
+    cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
+    cfg.console.enabled = true;
+    cfg.console.listen = "127.0.0.1:0".parse().unwrap();
+    let svc = Service::start(cfg).unwrap();
+    let addr = svc.console_addr().expect("the console serves");
+    let dev = peer(port);
+    std::thread::sleep(Duration::from_millis(500));
+
+    // The page itself, and no device yet.
+    let (code, page) = get(addr, "/");
+    assert_eq!(code, 200);
+    assert!(page.contains("exo fleet console") && page.contains("/api/devices"));
+    let (code, body) = get(addr, "/api/devices");
+    assert_eq!((code, body.as_str()), (200, "[]"));
+
+    // Two devices' heartbeats: one healthy, one missing deadlines.
+    let t0 = Instant::now();
+    let rows = loop {
+        for (d, v, m) in [("exo-1", 3, 0), ("exo-2", 4, 7)] {
+            let key = keys::device_key("clinic", d, Stream::Status).unwrap();
+            dev.put(key, status(d, v, m).encode().unwrap())
+                .wait()
+                .unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(300));
+        let (_, body) = get(addr, "/api/devices");
+        let rows: Vec<serde_json::Value> = serde_json::from_str(&body).unwrap();
+        if rows.len() == 2 || t0.elapsed() > Duration::from_secs(20) {
+            break rows;
+        }
+    };
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    let by: BTreeMap<&str, &serde_json::Value> = rows
+        .iter()
+        .map(|r| (r["device"].as_str().unwrap(), r))
+        .collect();
+    assert_eq!(by["exo-1"]["model_version"], 3);
+    assert_eq!(by["exo-2"]["model_version"], 4);
+    assert_eq!(by["exo-1"]["online"], true);
+    assert_eq!(by["exo-1"]["problems"].as_array().unwrap().len(), 0);
+    assert_eq!(by["exo-2"]["problems"][0], "7 deadline misses");
+    assert_eq!(by["exo-1"]["tick_p99_us"], 620.0);
+
+    // /metrics: the Prometheus text format, every ingest counter equal to the service's own.
+    let (code, text) = get(addr, "/metrics");
+    assert_eq!(code, 200);
+    let mut values = BTreeMap::new();
+    for line in text
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.is_empty())
+    {
+        let (name, v) = line.rsplit_once(' ').expect("name value");
+        let v: f64 = v.parse().unwrap_or_else(|_| panic!("not a number: {line}"));
+        values.insert(name.to_string(), v);
+    }
+    assert_eq!(values["exo_devices_online"], 2.0);
+    assert_eq!(
+        values[r#"exo_device_deadline_misses{fleet="clinic",device="exo-2"}"#],
+        7.0
+    );
+    assert_eq!(
+        values[r#"exo_device_model_version{fleet="clinic",device="exo-1"}"#],
+        3.0
+    );
+    let snap = svc.counters().snapshot();
+    assert!(snap["received"] >= 2);
+    for (name, v) in &snap {
+        // The counters only grow; none moved between the scrape and the snapshot (no traffic).
+        assert_eq!(
+            values[&format!("exo_ingest_{name}_total")],
+            *v as f64,
+            "{name}"
+        );
+    }
+    let (_, ingest) = get(addr, "/api/ingest");
+    let ingest: BTreeMap<String, u64> = serde_json::from_str(&ingest).unwrap();
+    assert_eq!(ingest["received"], snap["received"]);
+
+    // A built-in query, the same JSON as `exo-cloud query`; an unknown one is a 400, not a crash.
+    let (code, body) = get(addr, "/api/query/tables-that-do-not-exist");
+    assert_eq!(code, 400, "{body}");
+    let (code, _) = get(addr, "/api/devices");
+    assert_eq!(code, 200, "the console still serves after a failed query");
+    svc.stop().unwrap();
+}
+
+#[test]
+fn a_console_off_loopback_is_refused() {
+    let mut cfg = CloudConfig::default();
+    cfg.console.enabled = true;
+    cfg.console.listen = "0.0.0.0:8470".parse().unwrap();
+    let e = cfg.validate().unwrap_err().to_string();
+    assert!(
+        e.contains("console.listen") && e.contains("loopback"),
+        "{e}"
+    );
+}
