@@ -188,6 +188,9 @@ def main(argv=None) -> int:
     p.add_argument("--methods", nargs="+", default=["all"], choices=ADAPT, help="api.fine_tune adapt kinds")
     p.add_argument("--seconds", type=float, default=60.0, help="training wall-clock budget per adaptation")
     p.add_argument("--threads", type=int, default=2, help="torch threads per adaptation (default 2)")
+    p.add_argument("--label-gate", type=float, default=0.0,
+                   help="api.fine_tune's label_gate: drop windows whose label the base contradicts by more "
+                        "than this many cycles (default 0: off)")
     p.add_argument("--subjects", nargs="+", help="only these test subjects")
     p.add_argument("--exo-cloud", type=Path, default=ROOT / "target" / "debug" / "exo-cloud")
     p.add_argument("--out", type=Path, required=True)
@@ -226,11 +229,12 @@ def main(argv=None) -> int:
                 use = set(first_minutes(retro, order, m, rate))
                 part = [x for x in retro if trial_of(x.session) in use]
                 r = fine_tune(ck, table_of(D.Dataset(layout, rate, part)), layout, rate, seconds=a.seconds,
-                              holdout=0.0, threads=a.threads, adapt=meth)
+                              holdout=0.0, threads=a.threads, adapt=meth, label_gate=a.label_gate)
                 tuned = torch.load(io.BytesIO(r["checkpoint"]), map_location="cpu", weights_only=False)
                 row["adapted"][f"{meth}@{minutes_label(m)}"] = {
                     **score(tuned, held), "trials": sorted(use), "minutes_used": sum(len(x) for x in part) / rate / 60,
                     "steps": r["steps"], "selected": r["selected"], "train_seconds": r["seconds"],
+                    "gated_windows": r.get("gated_windows", 0), "label_gate": a.label_gate,
                     "wall_s": time.time() - t0}
                 res_p.write_text(json.dumps(row, indent=1))
                 v = row["adapted"][f"{meth}@{minutes_label(m)}"]

@@ -126,7 +126,8 @@ def _split_recent(sessions: list[D.Session], holdout: float):
 def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: float, seconds: float = 60.0,
               holdout: float = 0.25, threads: int = 1, lr: float = 5e-5, seed: int = 0,
               progress=None, l2sp: float = 1e-3, select: bool = True, inner_val: float = 0.15,
-              eval_every_s: float = 5.0, eval_stride: int = 2, adapt: str = "all") -> dict:
+              eval_every_s: float = 5.0, eval_stride: int = 2, adapt: str = "all",
+              label_gate: float = 0.0) -> dict:
     """Fine-tunes a base model on one user's labelled samples within `seconds`.
 
     `adapt` is what the wearer's data may change (`ADAPT`): "all" the weights; "head" the output
@@ -134,6 +135,12 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     calibration only — an offset and a gain per sensor channel (encoder zeros, ranges of motion,
     IMU biases), folded into the model's input normalisation when done, so the model's graph,
     size and cost are the base's; "input+head" both of the last two.
+
+    `label_gate` (cycles, 0: off) drops the training and inner-validation windows whose label
+    the base model contradicts by more than that much phase: a retrospective label that is
+    wrong by a whole stride (a missed or extra heel strike) is far from any plausible estimate,
+    while the base's ordinary errors (a few % of the cycle) stay to be learned. The base's
+    pass over the windows counts in the budget.
 
     Guards against forgetting what the base model knows (a wearer's few minutes of walking
     cover some terrains thinly): an L2-SP penalty `l2sp · Σ‖θ − θ_base‖²` keeps the weights near
@@ -172,6 +179,19 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
         wv = None
     model = model_from_checkpoint(ck)
     before = evaluate_model(model, we)[0] if we is not None else None
+    t_gate = time.time()
+    gated = 0
+    if label_gate > 0:
+        wt, dropped = gate_labels(model, wt, label_gate)
+        gated += dropped
+        if wv is not None:
+            wv, dropped = gate_labels(model, wv, label_gate)
+            gated += dropped
+            if len(wv.ends) < 32:
+                wv = None
+        if len(wt.ends) < 64:
+            raise D.DataError(f"too little labelled data to fine-tune after the label gate ({len(wt.ends)} windows)")
+    seconds = max(0.0, seconds - (time.time() - t_gate))
     params, calib = adapted_parameters(model, adapt)
     base_params = [p.detach().clone() for p in params]
     tw = float(ck.get("model_config", {}).get("terrain_weight", 0.05) or 0.05)
@@ -235,7 +255,20 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     torch.save(state, buf)
     return {"checkpoint": buf.getvalue(), "before": before, "after": after, "windows_train": int(len(wt.ends)),
             "steps": steps, "seconds": time.time() - t0, "selected": selected, "eval_seconds": eval_s,
-            "adapt": adapt}
+            "adapt": adapt, "gated_windows": gated}
+
+
+def gate_labels(model: nn.Module, w: D.Windows, gate: float) -> tuple[D.Windows, int]:
+    """`w` without the windows whose labelled phase the model contradicts by more than `gate`
+    cycles (`fine_tune`'s `label_gate`), and how many were dropped."""
+    from dataclasses import replace
+
+    _, g, _ = evaluate_model(model, w)
+    phi = np.arctan2(g[:, 1], g[:, 0]) / (2 * np.pi)
+    lab = np.arctan2(w.g[1, w.ends], w.g[0, w.ends]) / (2 * np.pi)
+    err = np.abs((phi - lab + 0.5) % 1.0 - 0.5)
+    keep = err <= gate
+    return replace(w, ends=w.ends[keep]), int((~keep).sum())
 
 
 ADAPT = ("all", "head", "norm-bias", "input", "input+head")

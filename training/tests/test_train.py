@@ -408,6 +408,35 @@ def test_finetune_adapts_only_what_it_is_told(fitted, sim005_table, adapt):
     assert torch.isfinite(y[0] if isinstance(y, tuple) else y).all()
 
 
+def test_the_label_gate_drops_windows_the_base_contradicts(fitted, sim005_table):
+    """A stride labelled half a cycle off (a missed heel strike) is gated out; the rest trains."""
+    from dataclasses import replace
+
+    from exo_train.api import fine_tune, gate_labels, sessions_from_table
+
+    out, _ = fitted
+    ck = load_checkpoint(out / "ckpt" / "best.pt")
+    model = model_from_checkpoint(ck)
+    ds = D.Dataset("hipexo10", 100.0, sessions_from_table(sim005_table, "hipexo10"))
+    w = D.windows(ds, ck["window"], 4)
+    kept, dropped = gate_labels(model, w, 0.5)  # nothing is more than half a cycle off
+    assert dropped == 0 and len(kept.ends) == len(w.ends)
+    # Shift the labels of the last third by half a cycle: the model contradicts them.
+    g = w.g.copy()
+    bad = w.ends[2 * len(w.ends) // 3:]
+    g[0, bad], g[1, bad] = -g[0, bad], -g[1, bad]
+    kept, dropped = gate_labels(model, replace(w, g=g), 0.25)
+    # (The fixture model is a one-epoch tiny one, often off itself: compare rates.)
+    k = set(kept.ends.tolist())
+    good = w.ends[: 2 * len(w.ends) // 3]
+    bad_rate = 1 - sum(e in k for e in bad.tolist()) / len(bad)
+    good_rate = 1 - sum(e in k for e in good.tolist()) / len(good)
+    assert dropped == len(w.ends) - len(kept.ends)
+    assert bad_rate > good_rate + 0.2, (bad_rate, good_rate)
+    r = fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=1.5, holdout=0.0, select=False, label_gate=0.25)
+    assert r["gated_windows"] > 0 and r["windows_train"] > 0  # the budget includes the base's pass
+
+
 def test_input_calibration_folds_exactly():
     from exo_train.api import calibrate_inputs, fold_calibration
     from exo_train.models import Normalise
