@@ -167,7 +167,7 @@ def report(rows: list[dict], methods: list[str], minutes: list[float], out: Path
                 ax.plot([0] + [p[0] for p in pts], [0] + [p[1] for p in pts], marker="o", label=meth)
         ax.axhline(-30, color="grey", ls=":", lw=1)
         ax.set_xlabel("minutes of the wearer's walking")
-        ax.set_ylabel("phase RMSE change vs base, % (mean over subjects)")
+        ax.set_ylabel("phase RMSE vs base, % (mean of subjects)")
         ax.legend()
         fig.tight_layout()
         fig.savefig(out / "curve.png", dpi=120)
