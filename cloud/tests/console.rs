@@ -180,3 +180,17 @@ fn a_console_off_loopback_is_refused() {
         "{e}"
     );
 }
+
+#[test]
+fn a_config_with_the_console_round_trips_through_its_file() {
+    // What `exo-fleet demo` writes for its cloud: the console on a loopback port.
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = CloudConfig::default();
+    cfg.console.enabled = true;
+    cfg.console.listen = "127.0.0.1:48123".parse().unwrap();
+    let p = dir.path().join("cloud.json5");
+    std::fs::write(&p, serde_json::to_string_pretty(&cfg).unwrap()).unwrap();
+    let back = CloudConfig::from_file(&p).unwrap();
+    assert_eq!(back, cfg);
+    back.validate().unwrap();
+}

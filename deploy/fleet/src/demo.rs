@@ -335,7 +335,12 @@ pub fn run(o: &DemoOpts, say: &dyn Fn(&str)) -> Result<DemoSummary> {
     say(&format!("Zenoh router on {router}"));
 
     let cloud_cfg = p.config.join("cloud.json5");
-    write_json(&cloud_cfg, &cloud_config(o, &p, &router))?;
+    let mut cc = cloud_config(o, &p, &router);
+    // The fleet console on a free loopback port, for the length of the demo.
+    cc.console.enabled = true;
+    cc.console.listen = std::net::SocketAddr::from(([127, 0, 0, 1], free_port()?));
+    let console = cc.console.listen;
+    write_json(&cloud_cfg, &cc)?;
     let env = [
         ("RUST_LOG", "info".to_string()),
         ("EXO_VENV", o.venv.display().to_string()),
@@ -353,7 +358,7 @@ pub fn run(o: &DemoOpts, say: &dyn Fn(&str)) -> Result<DemoSummary> {
     )?;
     let (zs, beats) = subscribe_status(&router)?;
     say(&format!(
-        "cloud service started (store {}, log {})",
+        "cloud service started (store {}, log {}); fleet console at http://{console}/ while the demo runs",
         p.store.display(),
         cloud.log.display()
     ));
