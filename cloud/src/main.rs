@@ -134,6 +134,34 @@ enum KeysCmd {
         #[arg(long)]
         dir: PathBuf,
     },
+    /// Sign a model folder's manifest with the fleet key; writes manifest.json, model.onnx and
+    /// the update frame update.bin (what the cloud pushes) into --out.
+    SignModel {
+        /// The fleet's secret key file (fleet.key).
+        #[arg(long)]
+        key: PathBuf,
+        /// Model folder (manifest.json + model.onnx).
+        #[arg(long)]
+        model: PathBuf,
+        /// New version number.
+        #[arg(long)]
+        version: Option<u64>,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Sign a trajectory template (JSON) with the fleet key.
+    SignTemplate {
+        /// The fleet's secret key file (fleet.key).
+        #[arg(long)]
+        key: PathBuf,
+        /// Template file.
+        #[arg(long)]
+        template: PathBuf,
+        /// Output file.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -426,7 +454,88 @@ fn keys(cmd: KeysCmd) -> Result<()> {
                 .with_context(|| format!("keys in {}", dir.display()))?;
             show(&k, &dir);
         }
+        KeysCmd::SignModel {
+            key,
+            model,
+            version,
+            out,
+        } => sign_model(&key, &model, version, &out)?,
+        KeysCmd::SignTemplate { key, template, out } => sign_template(&key, &template, &out)?,
     }
+    Ok(())
+}
+
+fn read_signing_key(path: &std::path::Path) -> Result<ed25519_dalek::SigningKey> {
+    exo_schemas::signing::files::read(path).with_context(|| format!("fleet key {}", path.display()))
+}
+
+/// Signs a model folder's manifest (optionally with a new version) into `out`, and writes the
+/// `ModelUpdate` frame `out/update.bin` the cloud would push.
+fn sign_model(
+    key: &std::path::Path,
+    model: &std::path::Path,
+    version: Option<u64>,
+    out: &std::path::Path,
+) -> Result<()> {
+    use exo_schemas::messages::JsonMessage;
+    use exo_schemas::{signing, ModelManifest, ModelUpdate};
+    let key = read_signing_key(key)?;
+    let man = std::fs::read(model.join("manifest.json"))
+        .with_context(|| format!("reading {}/manifest.json", model.display()))?;
+    let mut man = ModelManifest::decode(&man).context("manifest.json")?;
+    let onnx = std::fs::read(model.join("model.onnx"))
+        .with_context(|| format!("reading {}/model.onnx", model.display()))?;
+    if signing::sha256_hex(&onnx) != man.onnx_sha256 {
+        anyhow::bail!("model.onnx does not match the manifest's sha256");
+    }
+    if let Some(v) = version {
+        if v != man.version {
+            man.parent_version = Some(man.version);
+            man.version = v;
+        }
+    }
+    signing::sign_manifest(&key, &mut man)?;
+    std::fs::create_dir_all(out)?;
+    std::fs::write(out.join("manifest.json"), man.encode()?)?;
+    if out.canonicalize()? != model.canonicalize()? {
+        std::fs::write(out.join("model.onnx"), &onnx)?;
+    }
+    let frame = ModelUpdate {
+        manifest: man.clone(),
+        onnx,
+    }
+    .encode()?;
+    std::fs::write(out.join("update.bin"), frame)?;
+    println!(
+        "signed {} v{} with key {} into {}",
+        man.id,
+        man.version,
+        man.key_id,
+        out.display()
+    );
+    Ok(())
+}
+
+/// Signs a template JSON file.
+fn sign_template(
+    key: &std::path::Path,
+    template: &std::path::Path,
+    out: &std::path::Path,
+) -> Result<()> {
+    use exo_schemas::messages::JsonMessage;
+    use exo_schemas::{signing, TrajectoryTemplate};
+    let key = read_signing_key(key)?;
+    let bytes =
+        std::fs::read(template).with_context(|| format!("reading {}", template.display()))?;
+    let mut t = TrajectoryTemplate::decode(&bytes).context("template")?;
+    signing::sign_template(&key, &mut t)?;
+    std::fs::write(out, t.encode()?)?;
+    println!(
+        "signed template {} v{} into {}",
+        t.id,
+        t.version,
+        out.display()
+    );
     Ok(())
 }
 

@@ -163,9 +163,6 @@ enum Cmd {
         #[arg(long)]
         seconds: Option<f64>,
     },
-    /// Fleet key tools: key pair, signing of models and templates.
-    #[command(subcommand)]
-    Keys(KeysCmd),
     /// The demo on the embedded default: simulated wearers through the real-time loop.
     Demo {
         /// Output folder (summary.json, report.md).
@@ -200,44 +197,6 @@ enum LinearKernels {
     Auto,
     Avx2,
     Tract,
-}
-
-#[derive(Subcommand)]
-enum KeysCmd {
-    /// Write a new fleet key pair (DIR/fleet.key, DIR/fleet.pub).
-    Gen {
-        /// Output folder.
-        #[arg(long)]
-        out: PathBuf,
-    },
-    /// Sign a model folder's manifest; writes manifest.json, model.onnx and the update frame
-    /// update.bin into --out.
-    SignModel {
-        /// The fleet's secret key file.
-        #[arg(long)]
-        key: PathBuf,
-        /// Model folder (manifest.json + model.onnx).
-        #[arg(long)]
-        model: PathBuf,
-        /// New version number.
-        #[arg(long)]
-        version: Option<u64>,
-        /// Output folder.
-        #[arg(long)]
-        out: PathBuf,
-    },
-    /// Sign a trajectory template (JSON).
-    SignTemplate {
-        /// The fleet's secret key file.
-        #[arg(long)]
-        key: PathBuf,
-        /// Template file.
-        #[arg(long)]
-        template: PathBuf,
-        /// Output file.
-        #[arg(long)]
-        out: PathBuf,
-    },
 }
 
 /// `--decimation` of `import gt-hipexo`.
@@ -604,16 +563,6 @@ fn main() -> Result<()> {
             ack,
             seconds,
         ),
-        Cmd::Keys(KeysCmd::Gen { out }) => cli::run::keygen(&out),
-        Cmd::Keys(KeysCmd::SignModel {
-            key,
-            model,
-            version,
-            out,
-        }) => cli::run::sign_model(&key, &model, version, &out),
-        Cmd::Keys(KeysCmd::SignTemplate { key, template, out }) => {
-            cli::run::sign_template(&key, &template, &out)
-        }
         Cmd::Demo {
             out,
             wearers,

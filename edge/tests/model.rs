@@ -496,3 +496,21 @@ fn a_model_of_another_look_back_runs_from_the_next_tick() {
     assert_eq!(back.window(), 100);
     assert_eq!(short.window().len(), 50);
 }
+
+/// The device never signs: `exo-edge` has no key commands (the fleet's secret key and the
+/// signing commands are `exo-cloud keys`).
+#[test]
+fn the_edge_binary_has_no_signing_commands() {
+    let help = std::process::Command::new(env!("CARGO_BIN_EXE_exo-edge"))
+        .arg("--help")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&help.stdout);
+    assert!(help.status.success() && text.contains("run"), "{text}");
+    assert!(!text.contains("keys"), "{text}");
+    let sign = std::process::Command::new(env!("CARGO_BIN_EXE_exo-edge"))
+        .args(["keys", "sign-model"])
+        .output()
+        .unwrap();
+    assert!(!sign.status.success());
+}

@@ -1,11 +1,7 @@
-//! `exo-edge run`: the agent from a config file, and `exo-edge keys`: the fleet key tools
-//! (key pair, signing of models and templates).
+//! `exo-edge run`: the agent from a config file.
 
-use anyhow::{bail, Context, Result};
-use ed25519_dalek::SigningKey;
+use anyhow::{Context, Result};
 use exo_edge::agent::{Agent, AgentConfig};
-use exo_schemas::messages::JsonMessage;
-use exo_schemas::{signing, ModelManifest, ModelUpdate, TrajectoryTemplate};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -106,78 +102,5 @@ pub fn run(config: Option<&Path>, o: RunOverrides, report: Option<&Path>) -> Res
         }
         None => println!("{json}"),
     }
-    Ok(())
-}
-
-fn read_signing_key(path: &Path) -> Result<SigningKey> {
-    signing::files::read(path).with_context(|| format!("fleet key {}", path.display()))
-}
-
-/// Writes a new fleet key pair: `DIR/fleet.key` (secret, mode 0600) and `DIR/fleet.pub`.
-pub fn keygen(dir: &Path) -> Result<()> {
-    let key = signing::files::generate(dir)?;
-    println!(
-        "fleet key {} written to {} (public key {})",
-        signing::key_id(&key.verifying_key()),
-        dir.display(),
-        hex::encode(key.verifying_key().as_bytes())
-    );
-    Ok(())
-}
-
-/// Signs a model folder's manifest (optionally with a new version) into `out`, and writes the
-/// `ModelUpdate` frame `out/update.bin` the cloud would push.
-pub fn sign_model(key: &Path, model: &Path, version: Option<u64>, out: &Path) -> Result<()> {
-    let key = read_signing_key(key)?;
-    let man = std::fs::read(model.join("manifest.json"))
-        .with_context(|| format!("reading {}/manifest.json", model.display()))?;
-    let mut man = ModelManifest::decode(&man).context("manifest.json")?;
-    let onnx = std::fs::read(model.join("model.onnx"))
-        .with_context(|| format!("reading {}/model.onnx", model.display()))?;
-    if signing::sha256_hex(&onnx) != man.onnx_sha256 {
-        bail!("model.onnx does not match the manifest's sha256");
-    }
-    if let Some(v) = version {
-        if v != man.version {
-            man.parent_version = Some(man.version);
-            man.version = v;
-        }
-    }
-    signing::sign_manifest(&key, &mut man)?;
-    std::fs::create_dir_all(out)?;
-    std::fs::write(out.join("manifest.json"), man.encode()?)?;
-    if out.canonicalize()? != model.canonicalize()? {
-        std::fs::write(out.join("model.onnx"), &onnx)?;
-    }
-    let frame = ModelUpdate {
-        manifest: man.clone(),
-        onnx,
-    }
-    .encode()?;
-    std::fs::write(out.join("update.bin"), frame)?;
-    println!(
-        "signed {} v{} with key {} into {}",
-        man.id,
-        man.version,
-        man.key_id,
-        out.display()
-    );
-    Ok(())
-}
-
-/// Signs a template JSON file.
-pub fn sign_template(key: &Path, template: &Path, out: &Path) -> Result<()> {
-    let key = read_signing_key(key)?;
-    let bytes =
-        std::fs::read(template).with_context(|| format!("reading {}", template.display()))?;
-    let mut t = TrajectoryTemplate::decode(&bytes).context("template")?;
-    signing::sign_template(&key, &mut t)?;
-    std::fs::write(out, t.encode()?)?;
-    println!(
-        "signed template {} v{} into {}",
-        t.id,
-        t.version,
-        out.display()
-    );
     Ok(())
 }
