@@ -3,43 +3,17 @@ it through a router: `/metrics` parses with the Prometheus client library's own 
 parser, lists the device, and its ingest counters equal the service's final counters once the
 agent has stopped. Needs the workspace binaries (make edge-bin)."""
 import json
-import os
 import signal
-import socket
 import subprocess
-import time
+import sys
 import urllib.request
 from pathlib import Path
 
 import pytest
 
 prom = pytest.importorskip("prometheus_client.parser")
-REPO = Path(__file__).resolve().parents[3]
-TARGET = Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target")) / "debug"
-
-
-def _bin(name: str) -> Path:
-    p = TARGET / name
-    if not p.exists():
-        pytest.skip(f"{p} is not built (make edge-bin)")
-    return p
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_port(port: int, timeout: float = 30.0) -> None:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-            return
-        except OSError:
-            time.sleep(0.1)
-    raise TimeoutError(f"nothing listening on {port}")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from helpers import exo_bin, free_port, wait_port  # noqa: E402
 
 
 def _metrics(port: int) -> dict:
@@ -52,20 +26,20 @@ def _metrics(port: int) -> dict:
 
 
 def test_metrics_parse_and_match_the_store(tmp_path):
-    zport, hport = _free_port(), _free_port()
+    zport, hport = free_port(), free_port()
     ep = f"tcp/127.0.0.1:{zport}"
     procs = []
     try:
-        procs.append(subprocess.Popen([_bin("exo-router"), "serve", "--listen", ep],
+        procs.append(subprocess.Popen([exo_bin("exo-router"), "serve", "--listen", ep],
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        _wait_port(zport)
-        cloud = subprocess.Popen([_bin("exo-cloud"), "serve", "--store", str(tmp_path / "store"), "--connect", ep,
+        wait_port(zport)
+        cloud = subprocess.Popen([exo_bin("exo-cloud"), "serve", "--store", str(tmp_path / "store"), "--connect", ep,
                                   "--http", f"127.0.0.1:{hport}"],
                                  stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         procs.append(cloud)
-        _wait_port(hport)
+        wait_port(hport)
         agent = subprocess.run(
-            [_bin("exo-edge"), "run", "--device", "py-02", "--connect", ep, "--spool", str(tmp_path / "spool"),
+            [exo_bin("exo-edge"), "run", "--device", "py-02", "--connect", ep, "--spool", str(tmp_path / "spool"),
              "--duration", "20", "--speed", "2", "--report", str(tmp_path / "report.json")],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=180)
         assert agent.returncode == 0

@@ -1,10 +1,7 @@
 """A Python client (eclipse-zenoh + pyarrow) subscribes to a live device stream through a real
 router process and decodes its ImuBatches. Needs the workspace binaries (make edge-bin)."""
-import os
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -14,43 +11,20 @@ sys.path.insert(0, str(REPO / "deploy/clients/python"))
 zenoh = pytest.importorskip("zenoh")
 import exo_client  # noqa: E402
 
-TARGET = Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target")) / "debug"
-
-
-def _bin(name: str) -> Path:
-    p = TARGET / name
-    if not p.exists():
-        pytest.skip(f"{p} is not built (make edge-bin)")
-    return p
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_port(port: int, timeout: float = 20.0) -> None:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-            return
-        except OSError:
-            time.sleep(0.1)
-    raise TimeoutError(f"nothing listening on {port}")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from helpers import exo_bin, free_port, wait_port  # noqa: E402
 
 
 def test_python_client_decodes_a_live_imu_stream(tmp_path):
-    port = _free_port()
+    port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen([_bin("exo-router"), "serve", "--listen", ep],
+    router = subprocess.Popen([exo_bin("exo-router"), "serve", "--listen", ep],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     agent = None
     try:
-        _wait_port(port)
+        wait_port(port)
         agent = subprocess.Popen(
-            [_bin("exo-edge"), "run", "--device", "py-01", "--connect", ep, "--spool", str(tmp_path / "spool"),
+            [exo_bin("exo-edge"), "run", "--device", "py-01", "--connect", ep, "--spool", str(tmp_path / "spool"),
              "--duration", "60", "--speed", "2", "--report", str(tmp_path / "report.json")],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         with exo_client.open_session([ep]) as s:
