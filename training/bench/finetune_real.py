@@ -53,6 +53,12 @@ def retrospective(data: Path, fold: dict, k: int, out: Path, exo_cloud: Path) ->
     return lab
 
 
+def fold_model(runs: list[Path], k: int) -> dict:
+    """Fold `k`'s model of a benchmark method's run folder, or of several as one ensemble."""
+    cks = [load_checkpoint(r / f"fold{k}" / "ckpt" / "best.pt") for r in runs]
+    return cks[0] if len(cks) == 1 else ensemble_checkpoint(cks, [str(r) for r in runs])
+
+
 def score(ck: dict, held_out: D.Windows) -> dict:
     m = evaluate_model(model_from_checkpoint(ck), held_out)[0]
     return {k: m[k] for k in ("phase_rmse_pct", "stable_phase_rmse_pct", "transition_phase_rmse_pct",
@@ -88,8 +94,7 @@ def main() -> None:
                 rows.append(json.loads(res_p.read_text()))
                 continue
             t0 = time.time()
-            cks = [load_checkpoint(r / f"fold{k}" / "ckpt" / "best.pt") for r in a.runs]
-            ck = cks[0] if len(cks) == 1 else ensemble_checkpoint(cks, [str(r) for r in a.runs])
+            ck = fold_model(a.runs, k)
             sessions = D.load(a.data, subjects=[s]).sessions
             if a.split == "tail":
                 _, te = _split_recent(sessions, 0.25)

@@ -45,8 +45,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from exo_train import data as D  # noqa: E402
 from exo_train.api import ADAPT, fine_tune, table_of  # noqa: E402
-from exo_train.train import ensemble_checkpoint, evaluate_model, load_checkpoint, model_from_checkpoint  # noqa: E402
-from finetune_real import retrospective  # noqa: E402
+from exo_train.train import evaluate_model, model_from_checkpoint  # noqa: E402
+from finetune_real import fold_model, retrospective  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 _REP = re.compile(r"^(?P<circuit>.*?)_(?P<rep>\d+)(?:_clip\d+)?$")
@@ -212,8 +212,7 @@ def main(argv=None) -> int:
             if not todo:
                 rows.append(row)
                 continue
-            cks = [load_checkpoint(r / f"fold{k}" / "ckpt" / "best.pt") for r in a.runs]
-            ck = cks[0] if len(cks) == 1 else ensemble_checkpoint(cks, [str(r) for r in a.runs])
+            ck = fold_model(a.runs, k)
             sessions = D.load(a.data, subjects=[s]).sessions
             order, held_trials = walking_order(sessions)
             held = D.windows(D.Dataset(layout, rate, [x for x in sessions if trial_of(x.session) in held_trials]),
