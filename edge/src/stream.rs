@@ -18,6 +18,10 @@
 //! which see the padding, are computed afresh each tick. The rest of the graph (the linear map,
 //! the Transformer, the heads) stays in tract, cut at the embedding's pooled features.
 //!
+//! The TCN baseline has the same two stages over all channels at once (its first convolution
+//! reads every channel, `Conv1d C→O1`): one stream whose columns hold all C normalised values,
+//! the same recurrences with a C-wide first tap, the linear map and the head in tract.
+//!
 //! [`split`] recognises the embedding in the exported ONNX graph (the export's own form and the
 //! form its edge rewrite produces, `onnx_rewrite.py`) and returns the front's weights and the
 //! graph's remainder. [`crate::model::PhaseModel`] checks the streamed outputs against the full
@@ -40,9 +44,12 @@ struct Weights {
     extra: Vec<f32>,
     mean: Vec<f32>,
     std: Vec<f32>,
+    /// Input channels of the first convolution: 1 for the TCTST embedding (each channel a token
+    /// of its own), every channel for the TCN baseline (one token).
+    cin: usize,
     o1: usize,
     o2: usize,
-    /// `[3][O1]`.
+    /// `[3][cin][O1]`.
     w1: Vec<f32>,
     b1: Vec<f32>,
     /// `[3][O1][O2]`.
@@ -57,7 +64,8 @@ struct Weights {
 #[derive(Debug, Clone)]
 pub(crate) struct Front {
     w: Weights,
-    /// Tokens (channels through the embedding) = sensors + extra.
+    /// Tokens (streams through the embedding): sensors + extra for the TCTST embedding, 1 for the
+    /// TCN baseline (whose first convolution reads every channel).
     tokens: usize,
     /// Window length L, p1 length H = L/2, p2 length Q = H/2 (floor).
     l: usize,
@@ -69,7 +77,7 @@ pub(crate) struct Front {
     /// Ring length (a power of two ≥ L + 8) and its mask.
     ring: usize,
     mask: usize,
-    /// `[tokens][ring]`.
+    /// `[tokens][ring][cin]`.
     z: Vec<f32>,
     /// `[tokens][ring][O1]`.
     y1: Vec<f32>,
@@ -264,13 +272,21 @@ impl<'a> Graph<'a> {
 }
 
 impl Graph<'_> {
-    /// When the pooled features `x` (`[tokens, O2, Q]`) go only through `Reshape` to
-    /// `[tokens, O2·Q]` and a `Gemm` with a constant `[E, O2·Q]` weight (`transB = 1`), the
+    /// When the pooled features `x` (`[tokens, O2, Q]`) go only through `Reshape` (or a
+    /// `Flatten` from axis 1) to `[tokens, O2·Q]` and a `Gemm` with a constant `[E, O2·Q]` weight (`transB = 1`), the
     /// weight's name and its columns permuted to the time-major order `i·O2 + o`, so that the
     /// front can hand the features over as `[tokens, Q, O2]` (whole columns copied, the same
     /// products summed in another order).
     fn time_major_linear(&self, x: &str, o2: usize, q: usize) -> Option<(String, Vec<u8>)> {
-        let rs = self.only_consumer(x, "Reshape").ok()?;
+        let rs = self.only_consumer(x, "Reshape").ok().or_else(|| {
+            let f = self.only_consumer(x, "Flatten").ok()?;
+            let axis = self.g.node[f]
+                .attribute
+                .iter()
+                .find(|a| a.name == "axis")
+                .map_or(1, |a| a.i);
+            (axis == 1).then_some(f)
+        })?;
         let gm = self
             .only_consumer(&self.g.node[rs].output[0], "Gemm")
             .ok()?;
@@ -309,7 +325,8 @@ impl Graph<'_> {
 }
 
 /// Recognises `imu → Sub(mean) → Div(std) → [Concat(constant channels)] → Reshape → Unsqueeze →
-/// stage → stage` at the start of the graph, for a `[1, C, L]` input, and splits it off. Other
+/// stage → stage` (the TCTST embedding) or `… → Div(std) → stage → stage` (the TCN baseline) at
+/// the start of the graph, for a `[1, C, L]` input, and splits it off. Other
 /// readers of the input or of the normalisation (the other members of an ensemble) stay in the
 /// remainder, which then reads the window as its second input.
 pub(crate) fn split(
@@ -405,12 +422,24 @@ pub(crate) fn split(
         front_nodes.push(c);
         cur = n.output[0].clone();
     }
-    let rs = *consumers_of(&cur, "Reshape")
-        .first()
-        .ok_or_else(|| format!("`{cur}` feeds no Reshape"))?;
-    let un = gr.only_consumer(&g.node[rs].output[0], "Unsqueeze")?;
-    front_nodes.extend([rs, un]);
-    let (n1, out1, w1n, b1n) = gr.stage(&g.node[un].output[0])?;
+    // The TCTST embedding reshapes the channels into tokens of one channel each
+    // (`Reshape → Unsqueeze`); the TCN baseline convolves the normalised window directly.
+    let per_token = !consumers_of(&cur, "Reshape").is_empty();
+    let first = if per_token {
+        let rs = consumers_of(&cur, "Reshape")[0];
+        let un = gr.only_consumer(&g.node[rs].output[0], "Unsqueeze")?;
+        front_nodes.extend([rs, un]);
+        g.node[un].output[0].clone()
+    } else if gr
+        .consumers
+        .get(cur.as_str())
+        .is_some_and(|c| c.iter().all(|i| g.node[*i].op_type == "Conv"))
+    {
+        cur.clone()
+    } else {
+        return Err(format!("`{cur}` feeds neither a Reshape nor convolutions"));
+    };
+    let (n1, out1, w1n, b1n) = gr.stage(&first)?;
     let (n2, out2, w2n, b2n) = gr.stage(&out1)?;
     front_nodes.extend(n1);
     front_nodes.extend(n2);
@@ -418,15 +447,22 @@ pub(crate) fn split(
     let (_, b1) = gr.consts_f32(&b1n)?;
     let (w2s, w2v) = gr.consts_f32(&w2n)?;
     let (_, b2) = gr.consts_f32(&b2n)?;
-    let (o1, o2) = match (w1s.as_slice(), w2s.as_slice()) {
-        ([o1, 1, 3], [o2, i2, 3]) if i2 == o1 && b1.len() == *o1 && b2.len() == *o2 => (*o1, *o2),
+    let inputs_per_token = if per_token { 1 } else { channels + extra.len() };
+    let (cin, o1, o2) = match (w1s.as_slice(), w2s.as_slice()) {
+        ([o1, c, 3], [o2, i2, 3])
+            if *c == inputs_per_token && i2 == o1 && b1.len() == *o1 && b2.len() == *o2 =>
+        {
+            (*c, *o1, *o2)
+        }
         _ => return Err(format!("convolution weights {w1s:?} and {w2s:?}")),
     };
-    // Transposed for the per-column products: w1 [k][o], w2 [k][i][o].
-    let mut w1 = vec![0f32; 3 * o1];
+    // Transposed for the per-column products: w1 [k][c][o], w2 [k][i][o].
+    let mut w1 = vec![0f32; 3 * cin * o1];
     for o in 0..o1 {
-        for k in 0..3 {
-            w1[k * o1 + o] = w1v[o * 3 + k];
+        for c in 0..cin {
+            for k in 0..3 {
+                w1[(k * cin + c) * o1 + o] = w1v[(o * cin + c) * 3 + k];
+            }
         }
     }
     let mut w2 = vec![0f32; 3 * o1 * o2];
@@ -503,12 +539,13 @@ pub(crate) fn split(
     // The features' shape is set when the remainder is loaded (it may be time-major now).
     tg.value_info.retain(|v| v.name != cut.name);
     tg.input.insert(0, cut);
-    let tokens = channels + extra.len();
+    let tokens = (channels + extra.len()) / cin;
     let w = Weights {
         sensors: channels,
         extra,
         mean,
         std,
+        cin,
         o1,
         o2,
         w1,
@@ -570,7 +607,7 @@ fn relu_max(out: &mut [f32], a: &[f32], b: &[f32]) {
 
 impl Front {
     fn new(w: Weights, l: usize, time_major: bool) -> Front {
-        let tokens = w.sensors + w.extra.len();
+        let tokens = (w.sensors + w.extra.len()) / w.cin;
         let ring = (l + 8).next_power_of_two();
         let (o1, o2) = (w.o1, w.o2);
         Front {
@@ -581,7 +618,7 @@ impl Front {
             q: l / 4,
             ring,
             mask: ring - 1,
-            z: vec![0.0; tokens * ring],
+            z: vec![0.0; tokens * ring * w.cin],
             y1: vec![0.0; tokens * ring * o1],
             p1: vec![0.0; tokens * ring * o1],
             y2: vec![0.0; tokens * ring * o2],
@@ -622,30 +659,26 @@ impl Front {
     /// One new sample at absolute index `a`: one new column of every stream.
     fn ingest(&mut self, a: u64, x: &[f32]) {
         let (ring, mask, o1, o2, st) = (self.ring, self.mask, self.w.o1, self.w.o2, self.start);
+        let cin = self.w.cin;
         let w = &self.w;
         let values = x[..w.sensors]
             .iter()
             .zip(w.mean.iter().zip(&w.std))
             .map(|(v, (m, s))| (v - m) / s)
             .chain(w.extra.iter().copied());
-        for (t, v) in values.enumerate() {
-            self.z[t * ring + (a as usize & mask)] = v;
+        for (i, v) in values.enumerate() {
+            let (t, c) = (i / cin, i % cin);
+            self.z[(t * ring + (a as usize & mask)) * cin + c] = v;
         }
         for t in 0..self.tokens {
             if a >= st + 2 {
-                // Y1[a-1] from z[a-2..=a].
-                let zr = &self.z[t * ring..(t + 1) * ring];
-                let zz = [
-                    zr[(a - 2) as usize & mask],
-                    zr[(a - 1) as usize & mask],
-                    zr[a as usize & mask],
-                ];
+                // Y1[a-1] from z[a-2..=a] (each z column the token's `cin` input values).
                 let y = Self::col1(&mut self.y1, t, a - 1, ring, o1);
                 y.copy_from_slice(&self.w.b1);
-                for (k, zk) in zz.iter().enumerate() {
-                    for (yo, wv) in y.iter_mut().zip(&self.w.w1[k * o1..(k + 1) * o1]) {
-                        *yo += wv * zk;
-                    }
+                for k in 0..3u64 {
+                    let zi = (t * ring + ((a - 2 + k) as usize & mask)) * cin;
+                    let wk = &self.w.w1[k as usize * cin * o1..(k as usize + 1) * cin * o1];
+                    acc(y, wk, &self.z[zi..zi + cin]);
                 }
             }
             if a >= st + 3 {
@@ -695,9 +728,14 @@ impl Front {
         let (l, h, q) = (self.l, self.h, self.q);
         let s = self.next - l as u64;
         let w = &self.w;
+        let cin = w.cin;
+        let w1k = |k: usize| &w.w1[k * cin * o1..(k + 1) * cin * o1];
         for t in 0..self.tokens {
-            let zr = &self.z[t * ring..(t + 1) * ring];
-            let z = |a: u64| zr[a as usize & mask];
+            let zr = &self.z[t * ring * cin..(t + 1) * ring * cin];
+            let z = |a: u64| {
+                let i = (a as usize & mask) * cin;
+                &zr[i..i + cin]
+            };
             let y1 = &self.y1;
             let y1at = |a: u64| {
                 let i = (t * ring + (a as usize & mask)) * o1;
@@ -706,17 +744,19 @@ impl Front {
             // The two pooled conv1 columns that see the window's padding.
             {
                 let (sp0, spl) = self.s1.split_at_mut(o1);
-                let (za, zb) = (z(s), z(s + 1));
-                let next = y1at(s + 1);
-                for o in 0..o1 {
-                    let y = w.b1[o] + w.w1[o1 + o] * za + w.w1[2 * o1 + o] * zb;
-                    sp0[o] = y.max(next[o]).max(0.0);
+                // Y1[s] without its left tap (the padding), max Y1[s+1].
+                sp0.copy_from_slice(&w.b1);
+                acc(sp0, w1k(1), z(s));
+                acc(sp0, w1k(2), z(s + 1));
+                for (y, n) in sp0.iter_mut().zip(y1at(s + 1)) {
+                    *y = y.max(*n).max(0.0);
                 }
-                let (za, zb) = (z(s + l as u64 - 2), z(s + l as u64 - 1));
-                let prev = y1at(s + l as u64 - 2);
-                for o in 0..o1 {
-                    let y = w.b1[o] + w.w1[o] * za + w.w1[o1 + o] * zb;
-                    spl[o] = prev[o].max(y).max(0.0);
+                // Y1[s+L-2] max Y1[s+L-1] without its right tap.
+                spl.copy_from_slice(&w.b1);
+                acc(spl, w1k(0), z(s + l as u64 - 2));
+                acc(spl, w1k(1), z(s + l as u64 - 1));
+                for (y, p) in spl.iter_mut().zip(y1at(s + l as u64 - 2)) {
+                    *y = p.max(*y).max(0.0);
                 }
             }
             let (sp0, spl) = self.s1.split_at(o1);
@@ -833,6 +873,25 @@ mod tests {
         let left = n_conv(g);
         assert!(left > 0 && left < all, "{left} of {all} convolutions left");
         assert_eq!(all - left, 4);
+    }
+
+    /// The TCN baseline's graph: one stream over all ten channels (the first convolution reads
+    /// them all), handed over time-major to the linear map; no convolution is left in tract.
+    #[test]
+    fn the_tcn_baselines_convolutions_split_off_as_one_stream() {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/tiny-tcn-hipexo10/model.onnx");
+        let bytes = std::fs::read(p).unwrap();
+        let proto = tract_onnx::onnx()
+            .proto_model_for_read(&mut bytes.as_slice())
+            .unwrap();
+        let sp = split(&proto, 10, 48).unwrap();
+        assert_eq!((sp.front.tokens, sp.front.w.cin), (1, 10));
+        assert!(sp.front.time_major);
+        assert_eq!(sp.tail_shape, [1, 12, 64]);
+        assert!(!sp.reads_window);
+        let g = sp.tail.graph.as_ref().unwrap();
+        assert!(g.node.iter().all(|n| n.op_type != "Conv"));
     }
 
     #[test]

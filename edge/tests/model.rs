@@ -98,6 +98,12 @@ fn check_parity(dir: &std::path::Path) {
 #[test]
 fn tract_reproduces_torch_outputs() {
     check_parity(&fixture());
+    check_parity(&tcn_fixture());
+}
+
+/// The TCN baseline (`make-tcn-model.sh`): the shipped model's architecture, tiny.
+fn tcn_fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-tcn-hipexo10")
 }
 
 fn ensemble_fixture() -> PathBuf {
@@ -288,23 +294,39 @@ fn signal(man: &ModelManifest, n: usize, j: usize, v: f64) -> f32 {
     (m + s * u) as f32
 }
 
-/// The streaming embedding (the TCN embedding's convolutions one new column per sample, the
-/// rest of the graph in tract) is used for the shipped models and the test fixture, and gives
-/// the full graph's outputs tick by tick: through warm-up, stretches where the model is not told
-/// of new samples (it catches up), a cleared window, and two windows read in turn.
+/// The streaming embedding (the TCN embedding's or the TCN baseline's convolutions one new
+/// column per sample, the rest of the graph in tract) is used for every shipped model and test
+/// fixture, and gives the full graph's outputs tick by tick: through warm-up, stretches where
+/// the model is not told of new samples (it catches up), a cleared window, and two windows read
+/// in turn. Only a single model that reads channels derived from its own window (peak
+/// channels, which depend on where the window starts) runs its whole graph, and says why.
 #[test]
 fn streamed_embedding_follows_the_full_graph_tick_by_tick() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let mut streamed = 0;
     for dir in [
         root.join("models/base-hipexo10"),
         root.join("../models/hipexo10"),
         fixture(),
         ensemble_fixture(),
+        tcn_fixture(),
     ] {
         let man =
             ModelManifest::decode(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
         let onnx = std::fs::read(dir.join("model.onnx")).unwrap();
         let mut s = PhaseModel::load(&man, &onnx).unwrap();
+        let a = &man.architecture;
+        if !a.starts_with("ensemble") && a.contains("peak") {
+            assert!(!s.streaming(), "{}: {}", dir.display(), s.streaming_note());
+            assert!(!s.streaming_note().is_empty(), "{}", dir.display());
+            eprintln!(
+                "{} ({a}): whole graph per tick: {}",
+                dir.display(),
+                s.streaming_note()
+            );
+            continue;
+        }
+        streamed += 1;
         assert!(s.streaming(), "{}: {}", dir.display(), s.streaming_note());
         assert!(s.streaming_note().contains("largest difference"));
         let mut f = PhaseModel::load(&man, &onnx).unwrap();
@@ -356,6 +378,10 @@ fn streamed_embedding_follows_the_full_graph_tick_by_tick() {
             dir.display()
         );
     }
+    assert!(
+        streamed >= 4,
+        "the edge default and the three fixtures stream"
+    );
 }
 
 /// As the agent's loop thread runs them (loop mode of [`rtalloc`]), ticks with a model make no

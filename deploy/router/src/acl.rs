@@ -113,14 +113,13 @@ pub fn access_control(inv: &Inventory) -> Result<Value> {
             .iter()
             .map(|s| k(*s))
             .collect::<Result<_, _>>()?;
-        let _ = &data;
         let inbox: Vec<String> = DEVICE_INBOX
             .iter()
             .map(|s| k(*s))
             .collect::<Result<_, _>>()?;
         let id = &d.id;
         let r = [
-            rule(&format!("{id}-put"), &["put"], "ingress", data.clone()),
+            rule(&format!("{id}-put"), &["put"], "ingress", data),
             rule(
                 &format!("{id}-alive"),
                 &["liveliness_token"],

@@ -46,17 +46,25 @@ pub fn run(c: zenoh::Config) -> Result<()> {
         .wait()
         .map_err(|e| anyhow::anyhow!("{e}"))
         .context("opening the Zenoh router")?;
-    eprintln!("exo-router {} listening on {listen}", session.zid());
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    rt.block_on(async {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
-        tokio::select! {
-            r = tokio::signal::ctrl_c() => r,
-            _ = term.recv() => Ok(()),
-        }
+    // The handlers are installed before the router says it listens, so that a SIGINT or
+    // SIGTERM sent once that line is out always stops it cleanly.
+    use tokio::signal::unix::{signal, SignalKind};
+    let (mut int, mut term) = rt.block_on(async {
+        anyhow::Ok((
+            signal(SignalKind::interrupt())?,
+            signal(SignalKind::terminate())?,
+        ))
     })?;
+    eprintln!("exo-router {} listening on {listen}", session.zid());
+    rt.block_on(async {
+        tokio::select! {
+            _ = int.recv() => {}
+            _ = term.recv() => {}
+        }
+    });
     eprintln!("exo-router stopping");
     session.close().wait().map_err(|e| anyhow::anyhow!("{e}"))?;
     Ok(())
