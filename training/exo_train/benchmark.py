@@ -141,6 +141,14 @@ METHODS: dict[str, tuple[str, dict]] = {
     "nested-v6": ("nested", {"candidates": [("tcn-warp-shift", None), ("tcn-warp-shift-dead", None),
                                             ("tcn-warp-peak50-shift-dead", None),
                                             ("tctst-pre-vpos-avg-warp-shift", None)]}),
+    # What ships as v6: the candidates of `nested-v6` whose tick fits the edge's budget (p50 no
+    # slower than onnxruntime on the same file). Peak channels depend on where the window
+    # starts, so their convolutions cannot stream and the whole graph runs every tick (1.6× onnxruntime's
+    # time); the TCTST recipe was last on validation in every fold of `nested-v6`. Three
+    # seeds: each seed's candidates chosen among on their own validation figures.
+    "nested-v6-tick": ("nested", {"candidates": [("tcn-warp-shift", None), ("tcn-warp-shift-dead", None)]}),
+    "nested-v6-tick-s1": ("nested", {"candidates": [("tcn-warp-shift-s1", None), ("tcn-warp-shift-dead-s1", None)]}),
+    "nested-v6-tick-s2": ("nested", {"candidates": [("tcn-warp-shift-s2", None), ("tcn-warp-shift-dead-s2", None)]}),
     # The small set the `ci` tests use (TCN and TCTST at the benchmark's look-back).
     "nested-ci": ("nested", {"candidates": [("tcn", None), ("tctst", None)]}),
     "tctst-rnn": ("learned", {"arch": "tctst", "embedding": "rnn"}),
@@ -166,7 +174,8 @@ SEED_FAMILIES = {"tctst-pre-vpos-avg-warp": ["tctst-pre-vpos-avg-warp", "tctst-p
                  "tcn-warp-peak50-shift-dead": ["tcn-warp-peak50-shift-dead", "tcn-warp-peak50-shift-dead-s1",
                                                 "tcn-warp-peak50-shift-dead-s2"],
                  "tctst-pre-vpos-avg-warp-shift": ["tctst-pre-vpos-avg-warp-shift", "tctst-pre-vpos-avg-warp-shift-s1",
-                                                   "tctst-pre-vpos-avg-warp-shift-s2"]}
+                                                   "tctst-pre-vpos-avg-warp-shift-s2"],
+                 "nested-v6-tick": ["nested-v6-tick", "nested-v6-tick-s1", "nested-v6-tick-s2"]}
 """A recipe → its runs with other seeds (the report's spread over seeds)."""
 DEFAULT_METHODS = ["tctst-pre", "tctst", "bilstm", "tcn", "patchtst", "tbe", "tbe-oracle", "ao"]
 LABELS = {
@@ -246,6 +255,10 @@ LABELS = {
                  "fold on its validation subject",
     "nested-v6": "nested: TCN (with or without dead-channel augmentation, with or without peak channels) or the TCTST "
                  "recipe, all with wearer-shift augmentation, chosen per fold on its validation subject",
+    "nested-v6-tick": "nested, the shipped recipe: TCN with wearer-shift augmentation, with or without dead-channel "
+                      "augmentation, chosen per fold on its validation subject",
+    "nested-v6-tick-s1": "nested, the shipped recipe, initialisation seed + 1",
+    "nested-v6-tick-s2": "nested, the shipped recipe, initialisation seed + 2",
     "nested-ci": "nested: TCN or TCTST, chosen per fold on its validation subject",
     "tctst-rnn": "TCTST, RNN embedding", "tctst-mlp": "TCTST, MLP embedding",
     "tctst-patch": "TCTST, Patch embedding", "bilstm": "biLSTM", "tcn": "TCN", "patchtst": "PatchTST",
@@ -419,10 +432,16 @@ def _nested(over: dict, data: list[str], ds: D.Dataset, fold: tuple, k: int, win
     for m, mw in over["candidates"]:
         mw = mw or window
         rec = method_result(m, mw, k, fold, data, ds, budget, root, threads, seed, epochs, log)
-        ck = _fold_checkpoint(m, mw, k, root)
-        v = [evaluate_checkpoint(ck, ds.select([s]))["phase_rmse_pct"] for s in val]
         name = f"{m}@{mw}"
-        val_pct[name] = float(np.mean(v))
+        recorded = rec.get("validation_phase_rmse_pct", {})
+        if set(recorded) == set(val):
+            # The candidate's own record holds its fold model's validation figures (the same
+            # evaluation as below, made when the record was written).
+            val_pct[name] = float(np.mean([recorded[s] for s in val]))
+        else:
+            ck = _fold_checkpoint(m, mw, k, root)
+            v = [evaluate_checkpoint(ck, ds.select([s]))["phase_rmse_pct"] for s in val]
+            val_pct[name] = float(np.mean(v))
         tests[name] = rec["subjects"]
     choice = min(val_pct, key=val_pct.get)
     log(f"[benchmark]   nested choice on validation {', '.join(val)}: {choice} "
@@ -451,6 +470,15 @@ def method_result(m: str, w: int, k: int, fold: tuple, data: list[str], ds: D.Da
     else:
         res = _non_learned(kind, ds, fold[0], fold[2], w)
     rec = {"method": m, "window": w, "fold": k, "seconds": time.time() - t1, "subjects": res, **extra}
+    if kind in ("learned", "ensemble") and fold[1]:
+        # Its fold model on every window of the fold's validation subject(s), one figure each:
+        # what a nested selection chooses on, kept so that the choice can be made again
+        # without the fold's run folders.
+        from .api import evaluate_checkpoint
+
+        ck = _fold_checkpoint(m, w, k, out)
+        rec["validation_phase_rmse_pct"] = {
+            s: float(evaluate_checkpoint(ck, ds.select([s]))["phase_rmse_pct"]) for s in fold[1]}
     if kind == "learned":
         rec["cost"] = run_cost(out, m, w, k)
         if epochs is not None and rec["cost"] is not None:
