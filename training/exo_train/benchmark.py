@@ -143,8 +143,8 @@ METHODS: dict[str, tuple[str, dict]] = {
                                             ("tctst-pre-vpos-avg-warp-shift", None)]}),
     # What ships as v6: the candidates of `nested-v6` whose tick fits the edge's budget (p50 no
     # slower than onnxruntime on the same file). Peak channels depend on where the window
-    # starts, so their convolutions cannot stream and the whole graph runs every tick (1.6× onnxruntime's
-    # time); the TCTST recipe was last on validation in every fold of `nested-v6`. Three
+    # starts, so their convolutions cannot stream and the whole graph runs every tick (1.17× onnxruntime's
+    # time in release); the TCTST recipe was last on validation in every fold of `nested-v6`. Three
     # seeds: each seed's candidates chosen among on their own validation figures.
     "nested-v6-tick": ("nested", {"candidates": [("tcn-warp-shift", None), ("tcn-warp-shift-dead", None)]}),
     "nested-v6-tick-s1": ("nested", {"candidates": [("tcn-warp-shift-s1", None), ("tcn-warp-shift-dead-s1", None)]}),
