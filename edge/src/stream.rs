@@ -424,9 +424,10 @@ pub(crate) fn split(
     }
     // The TCTST embedding reshapes the channels into tokens of one channel each
     // (`Reshape → Unsqueeze`); the TCN baseline convolves the normalised window directly.
-    let per_token = !consumers_of(&cur, "Reshape").is_empty();
+    let reshapes = consumers_of(&cur, "Reshape");
+    let per_token = !reshapes.is_empty();
     let first = if per_token {
-        let rs = consumers_of(&cur, "Reshape")[0];
+        let rs = reshapes[0];
         let un = gr.only_consumer(&g.node[rs].output[0], "Unsqueeze")?;
         front_nodes.extend([rs, un]);
         g.node[un].output[0].clone()
@@ -539,7 +540,6 @@ pub(crate) fn split(
     // The features' shape is set when the remainder is loaded (it may be time-major now).
     tg.value_info.retain(|v| v.name != cut.name);
     tg.input.insert(0, cut);
-    let tokens = (channels + extra.len()) / cin;
     let w = Weights {
         sensors: channels,
         extra,
@@ -556,9 +556,9 @@ pub(crate) fn split(
     };
     let front = Front::new(w, window, time_major.is_some());
     let tail_shape = if front.time_major {
-        [tokens, front.q, o2]
+        [front.tokens, front.q, o2]
     } else {
-        [tokens, o2, front.q]
+        [front.tokens, o2, front.q]
     };
     Ok(Split {
         front,
