@@ -59,7 +59,7 @@ impl Default for Policy {
             min_interval_s: 3600.0,
             seconds: 60.0,
             holdout: 0.25,
-            threads: 1,
+            threads: 2,
             adapt: "all".into(),
         }
     }

@@ -40,15 +40,16 @@ from exo_train.train import ensemble_checkpoint, evaluate_model, load_checkpoint
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def retrospective(data: Path, fold: dict, k: int, out: Path, exo_cloud: Path) -> Path:
-    """The fold's test subjects relabelled by the labeller calibrated on its training subjects."""
-    cal, lab = out / f"cal-fold{k}.json", out / f"fold{k}"
+def retrospective(data: Path, fold: dict, k: int, out: Path, exo_cloud: Path, role: str = "test") -> Path:
+    """The fold's `role` subjects ("test" or "val") relabelled by the labeller calibrated on its
+    training subjects."""
+    cal, lab = out / f"cal-fold{k}.json", out / (f"fold{k}" if role == "test" else f"fold{k}-{role}")
     out.mkdir(parents=True, exist_ok=True)
     if not cal.exists():
         subprocess.run([str(exo_cloud), "labels", "calibrate", "--data", str(data), "--subjects", *fold["train"],
                         "--out", str(cal)], check=True)
     if not (lab / "dataset.json").exists():
-        subprocess.run([str(exo_cloud), "labels", "write", "--data", str(data), "--subjects", *fold["test"],
+        subprocess.run([str(exo_cloud), "labels", "write", "--data", str(data), "--subjects", *fold[role],
                         "--calibration", str(cal), "--out", str(lab)], check=True)
     return lab
 

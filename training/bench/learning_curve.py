@@ -19,7 +19,18 @@ model that never saw them):
 
 Methods (`--methods`) are `api.fine_tune`'s `adapt` kinds: `all` (today's L2-SP fine-tune of
 every weight), `head`, `norm-bias`, `input` (a per-channel input calibration folded into the
-model's normalisation), `input+head`.
+model's normalisation), `input+head`; each optionally with `fine_tune` settings after a colon,
+`KIND:key=value,…` with keys `lr`, `l2sp`, `warp` (time warp), `shift` (wearer-shift
+augmentation), `balance` (terrain-balanced windows), `gate` (label gate) and `select` (0: keep
+the last step instead of the best on the inner validation), e.g.
+`all:lr=5e-4,l2sp=0,warp=0.2,shift=1`.
+
+**Nested choice of the method.** `--on val` runs the methods on each fold's *validation*
+subject(s) (never a test subject; the fold's model was trained without them), adapted from that
+fold's model with labels calibrated on its training subjects, results in OUT/results-val.
+`--nested` then chooses, per fold and per budget, the method with the lowest phase RMSE on that
+fold's validation subjects and runs only that one on the fold's test subjects: the report's
+`nested` rows are the honest figure of the choice, and list each fold's pick.
 
     .venv/bin/python training/bench/learning_curve.py --data /tmp/data/gt-hipexo-100 \\
         --runs runs/bench-shift/runs/tcn-warp-shift-w100 --folds runs/bench-shift/folds.json \\
@@ -45,6 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from exo_train import data as D  # noqa: E402
 from exo_train.api import ADAPT, fine_tune, table_of  # noqa: E402
+from exo_train.models import TERRAINS  # noqa: E402
 from exo_train.train import evaluate_model, model_from_checkpoint  # noqa: E402
 from finetune_real import fold_model, retrospective  # noqa: E402
 
@@ -92,18 +104,62 @@ def first_minutes(sessions: list[D.Session], order: list[str], minutes: float, r
     return out
 
 
+SPEC_KEYS = {"lr": "lr", "l2sp": "l2sp", "warp": "time_warp", "shift": "shift_aug", "balance": "balance",
+             "gate": "label_gate", "select": "select"}
+"""A method spec's keys (`KIND:key=value,…`) and the `api.fine_tune` argument each sets."""
+
+
+def parse_method(spec: str) -> tuple[str, dict]:
+    """(adapt kind, fine_tune keyword arguments) of a method spec `KIND[:key=value,…]`."""
+    kind, _, rest = spec.partition(":")
+    if kind not in ADAPT:
+        raise ValueError(f"method {spec!r}: kind {kind!r} is not one of {', '.join(ADAPT)}")
+    kw = {}
+    for item in filter(None, rest.split(",")):
+        key, eq, val = item.partition("=")
+        if not eq or key not in SPEC_KEYS:
+            raise ValueError(f"method {spec!r}: {item!r} is not key=value with a key of {', '.join(SPEC_KEYS)}")
+        try:
+            kw[SPEC_KEYS[key]] = float(val) if key != "select" else bool(float(val))
+        except ValueError:
+            raise ValueError(f"method {spec!r}: {key}={val!r} is not a number") from None
+    return kind, kw
+
+
+def nested_choice(val_rows: list[dict], fold: int, methods: list[str], minutes: str) -> tuple[str, float] | None:
+    """The method of `methods` with the lowest mean phase RMSE relative to base over fold `fold`'s
+    validation subjects at budget `minutes`, and that figure (%); None when any is missing."""
+    rows = [r for r in val_rows if r["fold"] == fold]
+    if not rows:
+        return None
+    best = None
+    for meth in methods:
+        vals = [r["adapted"].get(f"{meth}@{minutes}") for r in rows]
+        if any(v is None for v in vals):
+            return None
+        rel = float(np.mean([100 * (v["phase_rmse_pct"] / r["base"]["phase_rmse_pct"] - 1)
+                             for v, r in zip(vals, rows)]))
+        if best is None or rel < best[1]:
+            best = (meth, rel)
+    return best
+
+
 def score(ck: dict, held: D.Windows) -> dict:
     m = evaluate_model(model_from_checkpoint(ck), held)[0]
-    return {k: float(m[k]) for k in ("phase_rmse_pct", "stable_phase_rmse_pct", "transition_phase_rmse_pct",
-                                     "rate_mae_pct") if k in m}
+    keys = ("phase_rmse_pct", "stable_phase_rmse_pct", "transition_phase_rmse_pct", "rate_mae_pct",
+            *(f"{t}_phase_rmse_pct" for t in TERRAINS))
+    return {k: float(m[k]) for k in keys if k in m}
 
 
 def minutes_label(m: float) -> str:
     return "all" if m == float("inf") else f"{m:g}"
 
 
-def report(rows: list[dict], methods: list[str], minutes: list[float], out: Path, seconds: float) -> dict:
-    """report.md, summary.json and curve.png from the result rows."""
+def report(rows: list[dict], methods: list[str], minutes: list[float], out: Path, seconds: float,
+           choices: dict | None = None, role: str = "test") -> dict:
+    """report.md, summary.json and curve.png from the result rows (`choices`: the nested picks,
+    "fold K @ M min" → (method, its validation figure))."""
+    out.mkdir(parents=True, exist_ok=True)
     subjects = sorted({r["subject"] for r in rows})
     base = {r["subject"]: r["base"]["phase_rmse_pct"] for r in rows}
     got: dict[tuple[str, str], dict[str, dict]] = {}
@@ -111,11 +167,12 @@ def report(rows: list[dict], methods: list[str], minutes: list[float], out: Path
         for key, v in r.get("adapted", {}).items():
             meth, mins = key.split("@")
             got.setdefault((meth, mins), {})[r["subject"]] = v
-    summary = {"seconds": seconds, "subjects": subjects, "base": base, "curve": {}}
+    summary = {"seconds": seconds, "subjects": subjects, "role": role, "base": base, "curve": {},
+               "nested_choices": {k: {"method": m, "validation_relative_pct": v} for k, (m, v) in (choices or {}).items()}}
     lines = [
-        "# Per-wearer learning curve",
+        "# Per-wearer learning curve" + (" (validation subjects)" if role == "val" else ""),
         "",
-        f"Each subject adapted from its own fold's model (trained on other subjects only), on its first "
+        f"Each {'validation ' if role == 'val' else ''}subject adapted from its own fold's model (trained on other subjects only), on its first "
         f"minutes of walking relabelled by the cloud's labeller (calibrated on the fold's training subjects), "
         f"{seconds:g} s of training; phase RMSE % on its held-out trials (the last repetition of every "
         f"circuit it walked) against the reference labels. Relative change against the base per subject, "
@@ -130,7 +187,7 @@ def report(rows: list[dict], methods: list[str], minutes: list[float], out: Path
         for m in minutes:
             v = got.get((meth, minutes_label(m)), {})
             ss = [s for s in subjects if s in v]
-            if not ss:
+            if len(ss) < len(subjects):  # a mean over some subjects only would not compare
                 continue
             x = np.array([v[s]["phase_rmse_pct"] for s in ss])
             rel = np.array([100 * (v[s]["phase_rmse_pct"] / base[s] - 1) for s in ss])
@@ -140,6 +197,12 @@ def report(rows: list[dict], methods: list[str], minutes: list[float], out: Path
                 "by_subject": {s: v[s] for s in ss}}
             lines.append(f"| {meth} | {minutes_label(m)} | {x.mean():.2f} ± {x.std(ddof=1) if len(x) > 1 else 0:.2f} | "
                          f"{rel.mean():+.1f} % | {rel.max():+.1f} % | {int((rel < 0).sum())} / {len(ss)} | {used:.1f} |")
+    if choices:
+        lines += ["", "## Nested choice", "",
+                  "`nested`: per fold and budget, the method with the lowest phase RMSE relative to base on the "
+                  "fold's validation subjects (`--on val`), then run once on its test subjects.", "",
+                  "| fold, budget | chosen | its validation figure |", "|---|---|---|"]
+        lines += [f"| {k} | `{m}` | {v:+.1f} % |" for k, (m, v) in sorted(choices.items())]
     lines += ["", "## Per subject (phase RMSE %)", "",
               "| subject | base | " + " | ".join(f"{meth}@{minutes_label(m)}" for meth in methods for m in minutes) + " |",
               "|---|---|" + "---|" * (len(methods) * len(minutes))]
@@ -162,7 +225,7 @@ def report(rows: list[dict], methods: list[str], minutes: list[float], out: Path
         for meth in methods:
             pts = [(np.mean([v["minutes_used"] for v in got[(meth, minutes_label(m))].values()]),
                     summary["curve"][meth][minutes_label(m)]["relative_pct"])
-                   for m in minutes if (meth, minutes_label(m)) in got]
+                   for m in minutes if minutes_label(m) in summary["curve"].get(meth, {})]
             if pts:
                 ax.plot([0] + [p[0] for p in pts], [0] + [p[1] for p in pts], marker="o", label=meth)
         ax.axhline(-30, color="grey", ls=":", lw=1)
@@ -177,6 +240,47 @@ def report(rows: list[dict], methods: list[str], minutes: list[float], out: Path
     return summary
 
 
+def adapt_subject(a, k: int, fold: dict, s: str, todo_of, res_p: Path, role: str, layout: str,
+                  rate: float) -> dict:
+    """Subject `s` of fold `k` (`role`: "test" or "val"): its base score and every method@minutes
+    `todo_of(row)` yields, resumed from and saved to `res_p` after each."""
+    row = json.loads(res_p.read_text()) if res_p.exists() else None
+    todo = todo_of(row)
+    if not todo:
+        return row
+    ck = fold_model(a.runs, k)
+    sessions = D.load(a.data, subjects=[s]).sessions
+    order, held_trials = walking_order(sessions)
+    held = D.windows(D.Dataset(layout, rate, [x for x in sessions if trial_of(x.session) in held_trials]),
+                     ck["window"], 1)
+    if row is None:
+        row = {"subject": s, "fold": k, "role": role, "held_out_trials": held_trials, "pool_trials": order,
+               "held_out_minutes": sum(len(x) for x in sessions if trial_of(x.session) in held_trials)
+               / rate / 60, "base": score(ck, held), "adapted": {}}
+    lab = retrospective(a.data, fold, k, a.out / "labels", a.exo_cloud, role)
+    retro = D.load(lab, subjects=[s]).sessions
+    for meth, m in todo:
+        kind, kw = parse_method(meth)
+        kw.setdefault("label_gate", a.label_gate)
+        t0 = time.time()
+        use = set(first_minutes(retro, order, m, rate))
+        part = [x for x in retro if trial_of(x.session) in use]
+        r = fine_tune(ck, table_of(D.Dataset(layout, rate, part)), layout, rate, seconds=a.seconds,
+                      holdout=0.0, threads=a.threads, adapt=kind, **kw)
+        tuned = torch.load(io.BytesIO(r["checkpoint"]), map_location="cpu", weights_only=False)
+        row["adapted"][f"{meth}@{minutes_label(m)}"] = {
+            **score(tuned, held), "trials": sorted(use), "minutes_used": sum(len(x) for x in part) / rate / 60,
+            "steps": r["steps"], "selected": r["selected"], "train_seconds": r["seconds"],
+            "gated_windows": r.get("gated_windows", 0), "label_gate": kw["label_gate"],
+            "wall_s": time.time() - t0}
+        res_p.write_text(json.dumps(row, indent=1))
+        v = row["adapted"][f"{meth}@{minutes_label(m)}"]
+        print(f"[curve] {role} {s} {meth}@{minutes_label(m)} min: {row['base']['phase_rmse_pct']:.2f} → "
+              f"{v['phase_rmse_pct']:.2f} % ({v['minutes_used']:.1f} min of walking, {r['steps']} steps, "
+              f"selected {r['selected']})", flush=True)
+    return row
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--data", type=Path, required=True, help="the reference dataset folder")
@@ -185,66 +289,69 @@ def main(argv=None) -> int:
     p.add_argument("--folds", type=Path, required=True, help="the benchmark's folds.json")
     p.add_argument("--minutes", type=float, nargs="+", default=[1, 2, 5],
                    help="adaptation budgets in minutes of the wearer's walking (default 1 2 5); 'inf' = the whole pool")
-    p.add_argument("--methods", nargs="+", default=["all"], choices=ADAPT, help="api.fine_tune adapt kinds")
+    p.add_argument("--methods", nargs="+", default=["all"],
+                   help="api.fine_tune adapt kinds, each optionally KIND:key=value,… (see above)")
+    p.add_argument("--on", choices=["test", "val"], default="test",
+                   help="adapt and score each fold's test subjects (default) or its validation subjects")
+    p.add_argument("--nested", action="store_true",
+                   help="per fold and budget, run on the test subjects only the method of --methods that scored "
+                        "best on the fold's validation subjects (run --on val with the same methods first)")
     p.add_argument("--seconds", type=float, default=60.0, help="training wall-clock budget per adaptation")
     p.add_argument("--threads", type=int, default=2, help="torch threads per adaptation (default 2)")
     p.add_argument("--label-gate", type=float, default=0.0,
                    help="api.fine_tune's label_gate: drop windows whose label the base contradicts by more "
                         "than this many cycles (default 0: off)")
-    p.add_argument("--subjects", nargs="+", help="only these test subjects")
+    p.add_argument("--subjects", nargs="+", help="only these subjects")
     p.add_argument("--exo-cloud", type=Path, default=ROOT / "target" / "debug" / "exo-cloud")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
+    for meth in a.methods:
+        try:
+            parse_method(meth)
+        except ValueError as e:
+            p.error(str(e))
+    if a.nested and a.on != "test":
+        p.error("--nested scores the test subjects: leave out --on val")
     torch.set_num_threads(a.threads)
     folds = json.loads(a.folds.read_text())
-    (a.out / "results").mkdir(parents=True, exist_ok=True)
+    res_dir = a.out / ("results" if a.on == "test" else "results-val")
+    res_dir.mkdir(parents=True, exist_ok=True)
     info = json.loads((a.data / "dataset.json").read_text())
     layout, rate = info["layout"], float(info["rate_hz"])
-    rows = []
+    val_rows = [json.loads(f.read_text()) for f in sorted((a.out / "results-val").glob("*.json"))] \
+        if a.nested else []
+    rows, choices = [], {}
     for k, fold in enumerate(folds):
-        for s in fold["test"]:
+        if a.nested:
+            for m in a.minutes:
+                c = nested_choice(val_rows, k, a.methods, minutes_label(m))
+                if c is None:
+                    p.error(f"fold {k}: no validation results for every method at {minutes_label(m)} min in "
+                            f"{a.out / 'results-val'}: run with --on val first")
+                choices[(k, minutes_label(m))] = c
+        want = [(meth, m) for meth in a.methods for m in a.minutes] if not a.nested else \
+            [(choices[(k, minutes_label(m))][0], m) for m in a.minutes]
+        for s in fold[a.on]:
             if a.subjects and s not in a.subjects:
                 continue
-            res_p = a.out / "results" / f"{s}.json"
-            row = json.loads(res_p.read_text()) if res_p.exists() else None
-            todo = [(meth, m) for meth in a.methods for m in a.minutes
-                    if row is None or f"{meth}@{minutes_label(m)}" not in row["adapted"]]
-            if not todo:
-                rows.append(row)
-                continue
-            ck = fold_model(a.runs, k)
-            sessions = D.load(a.data, subjects=[s]).sessions
-            order, held_trials = walking_order(sessions)
-            held = D.windows(D.Dataset(layout, rate, [x for x in sessions if trial_of(x.session) in held_trials]),
-                             ck["window"], 1)
-            if row is None:
-                row = {"subject": s, "fold": k, "held_out_trials": held_trials, "pool_trials": order,
-                       "held_out_minutes": sum(len(x) for x in sessions if trial_of(x.session) in held_trials)
-                       / rate / 60, "base": score(ck, held), "adapted": {}}
-            lab = retrospective(a.data, fold, k, a.out / "labels", a.exo_cloud)
-            retro = D.load(lab, subjects=[s]).sessions
-            for meth, m in todo:
-                t0 = time.time()
-                use = set(first_minutes(retro, order, m, rate))
-                part = [x for x in retro if trial_of(x.session) in use]
-                r = fine_tune(ck, table_of(D.Dataset(layout, rate, part)), layout, rate, seconds=a.seconds,
-                              holdout=0.0, threads=a.threads, adapt=meth, label_gate=a.label_gate)
-                tuned = torch.load(io.BytesIO(r["checkpoint"]), map_location="cpu", weights_only=False)
-                row["adapted"][f"{meth}@{minutes_label(m)}"] = {
-                    **score(tuned, held), "trials": sorted(use), "minutes_used": sum(len(x) for x in part) / rate / 60,
-                    "steps": r["steps"], "selected": r["selected"], "train_seconds": r["seconds"],
-                    "gated_windows": r.get("gated_windows", 0), "label_gate": a.label_gate,
-                    "wall_s": time.time() - t0}
-                res_p.write_text(json.dumps(row, indent=1))
-                v = row["adapted"][f"{meth}@{minutes_label(m)}"]
-                print(f"[curve] {s} {meth}@{minutes_label(m)} min: {row['base']['phase_rmse_pct']:.2f} → "
-                      f"{v['phase_rmse_pct']:.2f} % ({v['minutes_used']:.1f} min of walking, {r['steps']} steps, "
-                      f"selected {r['selected']})", flush=True)
+            res_p = res_dir / f"{s}.json"
+            if a.on == "val" and res_p.exists() and json.loads(res_p.read_text())["fold"] != k:
+                res_p = res_dir / f"{s}-fold{k}.json"
+            todo_of = lambda row: [(meth, m) for meth, m in want  # noqa: E731
+                                   if row is None or f"{meth}@{minutes_label(m)}" not in row["adapted"]]
+            row = adapt_subject(a, k, fold, s, todo_of, res_p, a.on, layout, rate)
+            if a.nested:
+                for m in a.minutes:
+                    meth, rel = choices[(k, minutes_label(m))]
+                    row["adapted"][f"nested@{minutes_label(m)}"] = {
+                        **row["adapted"][f"{meth}@{minutes_label(m)}"], "chosen": meth, "validation_relative_pct": rel}
             rows.append(row)
-    summary = report(rows, a.methods, a.minutes, a.out, a.seconds)
+    shown = (["nested"] if a.nested else []) + a.methods
+    summary = report(rows, shown, a.minutes, a.out if a.on == "test" else a.out / "val", a.seconds,
+                     {f"fold {k} @ {mm} min": c for (k, mm), c in choices.items()}, a.on)
     for meth, c in summary["curve"].items():
         print(meth, " ".join(f"{mm} min {v['relative_pct']:+.1f} %" for mm, v in c.items()))
-    print(f"report: {a.out}/report.md")
+    print(f"report: {(a.out if a.on == 'test' else a.out / 'val')}/report.md")
     return 0
 
 

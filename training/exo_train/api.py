@@ -14,7 +14,8 @@ import torch
 from torch import nn
 
 from . import data as D
-from .train import batches, evaluate_model, load_checkpoint, model_from_checkpoint
+from .robustness import random_shifts
+from .train import batches, evaluate_model, load_checkpoint, model_from_checkpoint, terrain_weights
 
 
 def _run_predictions(run: Path, ds: D.Dataset) -> tuple[D.Windows, np.ndarray, np.ndarray | None]:
@@ -127,7 +128,8 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
               holdout: float = 0.25, threads: int = 1, lr: float = 5e-5, seed: int = 0,
               progress=None, l2sp: float = 1e-3, select: bool = True, inner_val: float = 0.15,
               eval_every_s: float = 5.0, eval_stride: int = 2, adapt: str = "all",
-              label_gate: float = 0.0) -> dict:
+              label_gate: float = 0.0, time_warp: float = 0.0, shift_aug: float = 0.0,
+              balance: float = 0.0) -> dict:
     """Fine-tunes a base model on one user's labelled samples within `seconds`.
 
     `adapt` is what the wearer's data may change (`ADAPT`): "all" the weights; "head" the output
@@ -141,6 +143,12 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     wrong by a whole stride (a missed or extra heel strike) is far from any plausible estimate,
     while the base's ordinary errors (a few % of the cycle) stay to be learned. The base's
     pass over the windows counts in the budget.
+
+    `time_warp`, `shift_aug` and `balance` are the training recipe's own augmentations
+    (`train.RunConfig`: each window resampled in time by U(1 ± time_warp), random wearer shifts
+    scaled by `shift_aug`, windows drawn ∝ terrain share^−balance by the labels' terrain), so
+    that a few minutes of one wearer's walking can be gone over many times without the model
+    learning those exact strides by heart.
 
     Guards against forgetting what the base model knows (a wearer's few minutes of walking
     cover some terrains thinly): an L2-SP penalty `l2sp · Σ‖θ − θ_base‖²` keeps the weights near
@@ -201,6 +209,8 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     opt = torch.optim.AdamW([g for g in groups if g["params"]], weight_decay=0.0)
     mse, ce = nn.MSELoss(), nn.CrossEntropyLoss()
     rng = np.random.default_rng(seed)
+    draw_p = terrain_weights(wt.terrain[wt.ends], balance)
+    aug_gen = torch.Generator().manual_seed(seed * 1000 + 7)
 
     def inner_score() -> float:
         return evaluate_model(model, wv)[0]["phase_rmse_pct"]
@@ -211,7 +221,11 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     steps, eval_s = 0, 0.0
     while time.time() - t0 < seconds:
         model.train()
-        for x, g, terr, _ in batches(wt, rng.permutation(wt.ends), 128):
+        ends = rng.permutation(wt.ends) if draw_p is None else rng.choice(wt.ends, len(wt.ends), p=draw_p)
+        warp = (time_warp, aug_gen) if time_warp > 0 else None
+        for x, g, terr, _ in batches(wt, ends, 128, warp=warp):
+            if shift_aug > 0:
+                x = random_shifts(x, layout, shift_aug, aug_gen)
             out = model(x)
             loss = mse(out[0], g) + tw * ce(out[1], terr) if isinstance(out, tuple) else mse(out, g)
             if l2sp > 0:
@@ -249,7 +263,8 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     state = {**{k: v for k, v in ck.items() if k not in ("optim", "sched", "history", "epoch")},
              "model": model.state_dict(), "mode": "fit",
              "finetune": {"steps": steps, "seconds": time.time() - t0, "holdout": holdout, "selected": selected,
-                          "adapt": adapt,
+                          "adapt": adapt, "lr": lr, "l2sp": l2sp, "time_warp": time_warp,
+                          "shift_aug": shift_aug, "balance": balance,
                           "windows_train": int(len(wt.ends)), "eval_seconds": eval_s}}
     buf = io.BytesIO()
     torch.save(state, buf)
@@ -340,7 +355,7 @@ def table_of(ds: D.Dataset) -> pa.Table:
 
 
 def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: float,
-                   subjects: list[str] | None = None, adapt: str = "all") -> dict:
+                   subjects: list[str] | None = None, adapt: str = "all", threads: int = 2) -> dict:
     """`exo-train finetune`: the user's dataset folder(s) (only `subjects` of them when given) →
     out/ckpt/best.pt, metrics.json."""
     ck = load_checkpoint(init)
@@ -351,7 +366,7 @@ def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: fl
             raise D.DataError(f"no subject {', '.join(missing)} in {', '.join(map(str, data_dirs))} "
                               f"(it has {', '.join(ds.subjects)})")
         ds = ds.select(subjects)
-    r = fine_tune(ck, table_of(ds), ds.layout, ds.rate_hz, seconds, holdout, adapt=adapt)
+    r = fine_tune(ck, table_of(ds), ds.layout, ds.rate_hz, seconds, holdout, threads, adapt=adapt)
     out = Path(out)
     (out / "ckpt").mkdir(parents=True, exist_ok=True)
     (out / "ckpt" / "best.pt").write_bytes(r.pop("checkpoint"))

@@ -281,6 +281,7 @@ def main(argv=None) -> int:
                     help="what the wearer's data may change: every weight (default), the output head, the "
                          "normalisation layers and biases, a per-channel input calibration (offset and gain, "
                          "folded into the model's input normalisation: same graph and cost), or the last two")
+    ft.add_argument("--threads", type=int, default=2, help="torch threads (default 2: the service's budget of 2 cores)")
 
     a = p.parse_args(argv)
     try:
@@ -376,7 +377,8 @@ def main(argv=None) -> int:
         elif a.cmd == "finetune":
             from .api import fine_tune_dirs
 
-            r = fine_tune_dirs(Path(a.init), a.data, Path(a.out), a.seconds, a.holdout, a.subjects, a.adapt)
+            r = fine_tune_dirs(Path(a.init), a.data, Path(a.out), a.seconds, a.holdout, a.subjects, a.adapt,
+                                 threads=a.threads)
             held = (f"held-out phase RMSE {r['before']['phase_rmse_pct']:.2f} % → {r['after']['phase_rmse_pct']:.2f} %"
                     if r["before"] is not None else "no held-out part (--holdout 0)")
             print(f"{held} ({r['windows_train']} training windows, {r['seconds']:.0f} s); model in {a.out}")

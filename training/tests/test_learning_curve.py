@@ -44,3 +44,37 @@ def test_the_report_is_relative_to_each_subjects_base(tmp_path):
     text = (tmp_path / "report.md").read_text()
     assert "| all | 5 | 3.20 ± 1.13 | -30.0 % | -20.0 % | 2 / 2 | 5.1 |" in text
     assert json.loads((tmp_path / "summary.json").read_text())["base"] == {"A": 4.0, "B": 5.0}
+
+
+def test_method_specs_set_fine_tune_arguments_and_bad_ones_are_refused():
+    assert LC.parse_method("all") == ("all", {})
+    assert LC.parse_method("input:select=0") == ("input", {"select": False})
+    assert LC.parse_method("all:lr=5e-4,l2sp=0,warp=0.2,shift=1,balance=0.5,gate=0.15") == (
+        "all", {"lr": 5e-4, "l2sp": 0.0, "time_warp": 0.2, "shift_aug": 1.0, "balance": 0.5, "label_gate": 0.15})
+    for bad, msg in (("every", "kind"), ("all:lr", "key=value"), ("all:speed=2", "key=value"),
+                     ("all:lr=fast", "not a number")):
+        with pytest.raises(ValueError, match=msg):
+            LC.parse_method(bad)
+
+
+def test_the_nested_choice_uses_only_the_folds_validation_rows():
+    def row(s, fold, base, a1, b1):
+        return {"subject": s, "fold": fold, "base": {"phase_rmse_pct": base},
+                "adapted": {"a@1": {"phase_rmse_pct": a1}, "b@1": {"phase_rmse_pct": b1}}}
+    val = [row("V0", 0, 4.0, 3.6, 3.8), row("V1", 1, 5.0, 5.5, 4.5)]
+    assert LC.nested_choice(val, 0, ["a", "b"], "1") == ("a", pytest.approx(-10.0))
+    assert LC.nested_choice(val, 1, ["a", "b"], "1") == ("b", pytest.approx(-10.0))
+    assert LC.nested_choice(val, 2, ["a", "b"], "1") is None  # no validation subject: no choice
+    assert LC.nested_choice(val, 0, ["a", "c"], "1") is None  # a method not run on validation
+
+
+def test_the_report_lists_the_nested_picks_and_skips_partial_methods(tmp_path):
+    rows = [{"subject": s, "base": {"phase_rmse_pct": 4.0},
+             "adapted": {"nested@1": {"phase_rmse_pct": 3.0, "minutes_used": 1.0, "chosen": "a"},
+                         **({"a@1": {"phase_rmse_pct": 3.0, "minutes_used": 1.0}} if s == "A" else {})}}
+            for s in ("A", "B")]
+    summary = LC.report(rows, ["nested", "a"], [1], tmp_path, 60.0, {"fold 0 @ 1 min": ("a", -12.5)})
+    assert summary["curve"]["nested"]["1"]["relative_pct"] == pytest.approx(-25.0)
+    assert "a" not in summary["curve"]  # run for one subject of two: no mean
+    text = (tmp_path / "report.md").read_text()
+    assert "| fold 0 @ 1 min | `a` | -12.5 % |" in text

@@ -437,6 +437,25 @@ def test_the_label_gate_drops_windows_the_base_contradicts(fitted, sim005_table)
     assert r["gated_windows"] > 0 and r["windows_train"] > 0  # the budget includes the base's pass
 
 
+def test_finetune_with_the_recipes_augmentations_records_them(fitted, sim005_table):
+    """`fine_tune(time_warp=…, shift_aug=…, balance=…)` trains with the training recipe's own
+    augmentations and records the settings in the checkpoint; a bad balance is refused."""
+    import io
+
+    from exo_train.api import fine_tune
+    out, _ = fitted
+    ck = load_checkpoint(out / "ckpt" / "best.pt")
+    r = fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=1.5, holdout=0.0, select=False, lr=5e-4,
+                  l2sp=0.0, time_warp=0.2, shift_aug=1.0, balance=0.5)
+    rec = torch.load(io.BytesIO(r["checkpoint"]), weights_only=False)["finetune"]
+    assert r["steps"] > 0
+    assert (rec["lr"], rec["l2sp"], rec["time_warp"], rec["shift_aug"], rec["balance"]) == (5e-4, 0.0, 0.2, 1.0, 0.5)
+    tuned = torch.load(io.BytesIO(r["checkpoint"]), weights_only=False)
+    assert any(not torch.equal(tuned["model"][k], v) for k, v in ck["model"].items())
+    with pytest.raises(ValueError, match="balance"):
+        fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=0.5, holdout=0.0, select=False, balance=2.0)
+
+
 def test_input_calibration_folds_exactly():
     from exo_train.api import calibrate_inputs, fold_calibration
     from exo_train.models import Normalise

@@ -9,7 +9,7 @@
 //! acceleration (`pelvis_acc_y`, each stride's mean removed) RMS and its dominant frequency.
 
 use crate::import::wraps;
-use crate::sim::Recording;
+use exo_gait::recording::Recording;
 use exo_schemas::{layout, Terrain};
 use std::collections::BTreeMap;
 

@@ -1,14 +1,14 @@
-//! Labelled walking data: a deterministic gait and IMU simulator, the project's Parquet
-//! dataset format, the importer of the `gt-hipexo` recordings, and the realism report that
-//! compares the two.
+//! Labelled walking data made or brought in: a deterministic gait and IMU simulator, the
+//! importer of the `gt-hipexo` recordings and of a user's own recordings, and the realism
+//! report that compares simulated and real walking. What they produce are `exo-gait`
+//! [`Recording`](exo_gait::recording::Recording)s, written in its dataset format.
 //!
 //! * [`curves`]: normative thigh and pelvis curves per [`Terrain`](exo_schemas::Terrain)
 //!   as Fourier series.
 //! * [`subject`]: [`Subject`](subject::Subject)s with their own cadence, asymmetry, curve
 //!   shape and sensor mounting.
-//! * [`sim`]: sessions ([`Recording`](sim::Recording)) mixing standing, level walking, stairs
-//!   and ramps with transitions; IMU physics; labels; injected [`Faults`](sim::Faults).
-//! * [`dataset`]: hive-partitioned Parquet writer/reader and `dataset.json`.
+//! * [`sim`]: sessions mixing standing, level walking, stairs and ramps with transitions; IMU
+//!   physics; labels; injected [`Faults`](sim::Faults).
 //! * [`import`]: `gt-hipexo` → dataset, with anti-aliased resampling.
 //! * [`generic`]: a user's own CSV or Parquet recordings → dataset, through a channel-mapping file.
 //! * [`realism`]: per-terrain gait statistics of a dataset, for the simulator-realism report.
@@ -18,14 +18,13 @@
 #![warn(missing_docs)]
 
 pub mod curves;
-pub mod dataset;
 pub mod generic;
 pub mod import;
-pub mod metrics;
 pub mod realism;
 pub mod sim;
 pub mod subject;
-pub mod templates;
+
+use exo_gait::recording::Recording;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -53,6 +52,9 @@ pub enum SimError {
     /// A layout or label is unknown.
     #[error(transparent)]
     Schema(#[from] exo_schemas::SchemaError),
+    /// The dataset reader or writer failed.
+    #[error(transparent)]
+    Gait(#[from] exo_gait::GaitError),
     /// An argument is out of range.
     #[error("{0}")]
     Invalid(String),
@@ -115,7 +117,7 @@ pub fn subject_for(seed: u64, k: usize) -> subject::Subject {
 pub fn simulate_subject(
     cfg: &SimConfig,
     k: usize,
-    mut each: impl FnMut(sim::Recording) -> Result<(), SimError>,
+    mut each: impl FnMut(Recording) -> Result<(), SimError>,
 ) -> Result<(), SimError> {
     let layout = exo_schemas::layout(&cfg.layout)?;
     let rate = cfg.rate_hz.unwrap_or(layout.sample_rate_hz as f64);
@@ -151,7 +153,7 @@ fn walk(
     layout: &'static exo_schemas::SensorLayout,
     rate: f64,
     dur: f64,
-) -> sim::Recording {
+) -> Recording {
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ ((k as u64) << 32) ^ (s as u64 + 1));
     sim::generate(
         subj,
@@ -174,7 +176,7 @@ pub fn simulate_walk(
     k: usize,
     minutes: f64,
     walk_index: usize,
-) -> Result<sim::Recording, SimError> {
+) -> Result<Recording, SimError> {
     let cfg = SimConfig {
         layout: layout.into(),
         subjects: k + 1,
@@ -209,7 +211,7 @@ pub fn simulate_sessions(
     seed: u64,
     subjects: std::ops::Range<usize>,
     minutes: f64,
-) -> Result<Vec<sim::Recording>, SimError> {
+) -> Result<Vec<Recording>, SimError> {
     let cfg = SimConfig {
         layout: layout.into(),
         subjects: subjects.end,

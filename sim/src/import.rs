@@ -1,9 +1,9 @@
 //! Importers: the `gt-hipexo` recordings into the dataset format, and resampling.
 
-use crate::dataset::{write_recording, DatasetInfo};
-use crate::sim::{transition_flags, Labels, Recording};
 use crate::SimError;
 use arrow_array::{Array, Float32Array, Float64Array, Int8Array, RecordBatch, StringArray};
+use exo_gait::dataset::{write_recording, DatasetInfo};
+use exo_gait::recording::{transition_flags, Labels, Recording};
 use exo_schemas::{layout, Terrain};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use std::path::{Path, PathBuf};

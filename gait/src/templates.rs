@@ -2,7 +2,7 @@
 //! by a truncated Fourier series (the basis the cloud's QP refit uses too). Shared by the edge
 //! (fleet prior) and the cloud (the prior of each wearer's refit).
 
-use crate::sim::Recording;
+use crate::recording::Recording;
 use exo_schemas::messages::TemplateBounds;
 use exo_schemas::{Terrain, TrajectoryTemplate};
 use std::collections::BTreeMap;
@@ -28,6 +28,23 @@ pub fn fourier_coefficients(y: &[f64], harmonics: usize) -> Vec<f64> {
         c.push(2.0 * b / n);
     }
     c
+}
+
+/// The basis `[1, cos 2πφ, sin 2πφ, cos 4πφ, sin 4πφ, …]` at phase `phi` into `r` (as many
+/// harmonics as `r` holds pairs after the constant; by the angle-addition recurrence): the
+/// order of [`fourier_coefficients`], and the design matrix of the cloud's QP refit.
+pub fn fourier_basis(phi: f64, r: &mut [f64]) {
+    let Some(first) = r.first_mut() else {
+        return;
+    };
+    *first = 1.0;
+    let (s1, c1) = (TAU * phi).sin_cos();
+    let (mut c, mut s) = (1.0, 0.0);
+    for h in 0..(r.len() - 1) / 2 {
+        (c, s) = (c * c1 - s * s1, s * c1 + c * s1);
+        r[2 * h + 1] = c;
+        r[2 * h + 2] = s;
+    }
 }
 
 /// Evaluates `[a0, a1, b1, …]` at phase `phi`.

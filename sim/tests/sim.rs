@@ -1,8 +1,9 @@
 //! Simulator and dataset tests: determinism, label consistency, physics sanity, importer.
 
+use exo_gait::dataset::{list_sessions, read_recording, write_recording};
+use exo_gait::recording::Recording;
 use exo_schemas::{layout, Terrain};
-use exo_sim::dataset::{list_sessions, read_recording, write_recording};
-use exo_sim::sim::{Faults, Recording};
+use exo_sim::sim::Faults;
 use exo_sim::{import, simulate_subject, SimConfig};
 use std::path::Path;
 
@@ -312,8 +313,8 @@ fn mapped_csv_import_converts_units_and_keeps_labels() {
     let out = tmp.path().join("ds");
     let info = exo_sim::generic::import_mapped(&[csv], &map, "P01", &out, |_| {}).unwrap();
     assert_eq!(info.layout, "hipexo10");
-    let back = exo_sim::dataset::read_recording(
-        &exo_sim::dataset::session_path(&out, "P01", "S01"),
+    let back = exo_gait::dataset::read_recording(
+        &exo_gait::dataset::session_path(&out, "P01", "S01"),
         "hipexo10",
         200.0,
         "P01",

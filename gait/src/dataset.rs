@@ -10,8 +10,8 @@
 //! (f32), `terrain` (utf8: LW, SA, SD, SLA, SLD, ST), `transition`, `heel_strike`, `toe_off`,
 //! `heel_strike_other`, `toe_off_other` (bool; null where a recording has no such label).
 
-use crate::sim::{Labels, Recording};
-use crate::SimError;
+use crate::recording::{Labels, Recording};
+use crate::GaitError;
 use arrow_array::{
     Array, ArrayRef, BooleanArray, Float32Array, Float64Array, RecordBatch, StringArray,
 };
@@ -62,26 +62,26 @@ pub struct DatasetInfo {
 
 impl DatasetInfo {
     /// Reads `DIR/dataset.json`.
-    pub fn read(dir: &Path) -> Result<DatasetInfo, SimError> {
+    pub fn read(dir: &Path) -> Result<DatasetInfo, GaitError> {
         let p = dir.join("dataset.json");
-        let text = std::fs::read_to_string(&p).map_err(|e| SimError::io(&p, e))?;
-        serde_json::from_str(&text).map_err(|e| SimError::Format {
+        let text = std::fs::read_to_string(&p).map_err(|e| GaitError::io(&p, e))?;
+        serde_json::from_str(&text).map_err(|e| GaitError::Format {
             path: p,
             reason: e.to_string(),
         })
     }
 
     /// Writes `DIR/dataset.json`.
-    pub fn write(&self, dir: &Path) -> Result<(), SimError> {
-        std::fs::create_dir_all(dir).map_err(|e| SimError::io(dir, e))?;
+    pub fn write(&self, dir: &Path) -> Result<(), GaitError> {
+        std::fs::create_dir_all(dir).map_err(|e| GaitError::io(dir, e))?;
         let p = dir.join("dataset.json");
         let text = serde_json::to_string_pretty(self).expect("serialisable");
-        std::fs::write(&p, text + "\n").map_err(|e| SimError::io(&p, e))
+        std::fs::write(&p, text + "\n").map_err(|e| GaitError::io(&p, e))
     }
 }
 
 /// The Arrow schema of a session file for `layout_id`.
-pub fn session_schema(layout_id: &str) -> Result<Arc<Schema>, SimError> {
+pub fn session_schema(layout_id: &str) -> Result<Arc<Schema>, GaitError> {
     let l = layout(layout_id)?;
     let mut f = vec![Field::new("t_s", DataType::Float64, false)];
     for ch in &l.channels {
@@ -110,11 +110,11 @@ pub fn write_recording(
     dir: &Path,
     rec: &Recording,
     toe_off_known: bool,
-) -> Result<PathBuf, SimError> {
+) -> Result<PathBuf, GaitError> {
     let schema = session_schema(rec.layout)?;
     let path = session_path(dir, &rec.subject, &rec.session);
     let parent = path.parent().expect("has parent");
-    std::fs::create_dir_all(parent).map_err(|e| SimError::io(parent, e))?;
+    std::fs::create_dir_all(parent).map_err(|e| GaitError::io(parent, e))?;
     let l = &rec.labels;
     let mut cols: Vec<ArrayRef> = vec![Arc::new(Float64Array::from(rec.t_s.clone()))];
     for ch in &rec.channels {
@@ -138,7 +138,7 @@ pub fn write_recording(
     cols.push(b(&l.toe_off, toe_off_known));
     cols.push(b(&l.heel_strike_other, true));
     cols.push(b(&l.toe_off_other, toe_off_known));
-    let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| SimError::Format {
+    let batch = RecordBatch::try_new(schema.clone(), cols).map_err(|e| GaitError::Format {
         path: path.clone(),
         reason: e.to_string(),
     })?;
@@ -146,16 +146,16 @@ pub fn write_recording(
         .set_compression(Compression::SNAPPY)
         .set_created_by(format!("exo-sim {}", env!("CARGO_PKG_VERSION")))
         .build();
-    let file = std::fs::File::create(&path).map_err(|e| SimError::io(&path, e))?;
-    let mut w = ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| SimError::Format {
+    let file = std::fs::File::create(&path).map_err(|e| GaitError::io(&path, e))?;
+    let mut w = ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| GaitError::Format {
         path: path.clone(),
         reason: e.to_string(),
     })?;
-    w.write(&batch).map_err(|e| SimError::Format {
+    w.write(&batch).map_err(|e| GaitError::Format {
         path: path.clone(),
         reason: e.to_string(),
     })?;
-    w.close().map_err(|e| SimError::Format {
+    w.close().map_err(|e| GaitError::Format {
         path: path.clone(),
         reason: e.to_string(),
     })?;
@@ -163,22 +163,22 @@ pub fn write_recording(
 }
 
 /// Every session file of a dataset folder: (subject, session, path), sorted.
-pub fn list_sessions(dir: &Path) -> Result<Vec<(String, String, PathBuf)>, SimError> {
+pub fn list_sessions(dir: &Path) -> Result<Vec<(String, String, PathBuf)>, GaitError> {
     let mut out = Vec::new();
-    let rd = std::fs::read_dir(dir).map_err(|e| SimError::io(dir, e))?;
+    let rd = std::fs::read_dir(dir).map_err(|e| GaitError::io(dir, e))?;
     for e in rd.flatten() {
         let name = e.file_name().to_string_lossy().to_string();
         let Some(subject) = name.strip_prefix("subject=") else {
             continue;
         };
-        let rd2 = std::fs::read_dir(e.path()).map_err(|err| SimError::io(&e.path(), err))?;
+        let rd2 = std::fs::read_dir(e.path()).map_err(|err| GaitError::io(&e.path(), err))?;
         for s in rd2.flatten() {
             let sname = s.file_name().to_string_lossy().to_string();
             let Some(session) = sname.strip_prefix("session=") else {
                 continue;
             };
             let mut parts: Vec<PathBuf> = std::fs::read_dir(s.path())
-                .map_err(|err| SimError::io(&s.path(), err))?
+                .map_err(|err| GaitError::io(&s.path(), err))?
                 .flatten()
                 .map(|p| p.path())
                 .filter(|p| p.extension().map(|x| x == "parquet").unwrap_or(false))
@@ -200,13 +200,13 @@ pub fn read_recording(
     rate_hz: f64,
     subject: &str,
     session: &str,
-) -> Result<Recording, SimError> {
+) -> Result<Recording, GaitError> {
     let l = layout(layout_id)?;
-    let fmt = |reason: String| SimError::Format {
+    let fmt = |reason: String| GaitError::Format {
         path: path.to_path_buf(),
         reason,
     };
-    let file = std::fs::File::open(path).map_err(|e| SimError::io(path, e))?;
+    let file = std::fs::File::open(path).map_err(|e| GaitError::io(path, e))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| fmt(e.to_string()))?
         .build()
@@ -223,7 +223,7 @@ pub fn read_recording(
     };
     for batch in reader {
         let batch = batch.map_err(|e| fmt(e.to_string()))?;
-        let f64col = |name: &str| -> Result<Vec<f64>, SimError> {
+        let f64col = |name: &str| -> Result<Vec<f64>, GaitError> {
             let c = batch
                 .column_by_name(name)
                 .ok_or_else(|| fmt(format!("missing column `{name}`")))?;
@@ -235,7 +235,7 @@ pub fn read_recording(
             })?;
             Ok(a.values().to_vec())
         };
-        let f32col = |name: &str| -> Result<Vec<f32>, SimError> {
+        let f32col = |name: &str| -> Result<Vec<f32>, GaitError> {
             let c = batch
                 .column_by_name(name)
                 .ok_or_else(|| fmt(format!("missing column `{name}`")))?;
@@ -247,7 +247,7 @@ pub fn read_recording(
             })?;
             Ok(a.values().to_vec())
         };
-        let boolcol = |name: &str| -> Result<Vec<bool>, SimError> {
+        let boolcol = |name: &str| -> Result<Vec<bool>, GaitError> {
             let c = batch
                 .column_by_name(name)
                 .ok_or_else(|| fmt(format!("missing column `{name}`")))?;

@@ -27,12 +27,12 @@
 //! which scale would fix it. Without a phase column the phase labels are written as NaN
 //! (unlabelled walking, for the cloud's retrospective labeller).
 
-use crate::dataset::{write_recording, DatasetInfo};
 use crate::import::{rate_from_wraps, wraps};
-use crate::sim::{transition_flags, Labels, Recording};
 use crate::SimError;
 use arrow_array::RecordBatch;
 use arrow_schema::DataType;
+use exo_gait::dataset::{write_recording, DatasetInfo};
+use exo_gait::recording::{transition_flags, Labels, Recording};
 use exo_schemas::{layout, Terrain};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use std::collections::BTreeMap;
