@@ -258,7 +258,7 @@ pub fn run(
         svc.stop()?;
         let mut l = lat.lock().expect("lat").clone();
         let acked = acked.load(Ordering::Relaxed);
-        let p = |v: &mut Vec<f64>, q: f64| exo_sim::metrics::percentile(v, q);
+        let p = |v: &mut Vec<f64>, q: f64| exo_gait::metrics::percentile(v, q);
         let t = Trial {
             devices: n,
             published,

@@ -46,9 +46,9 @@ pub enum CloudError {
     /// A wire message or dataset file was refused.
     #[error(transparent)]
     Schema(#[from] exo_schemas::SchemaError),
-    /// A dataset could not be read.
+    /// A dataset could not be read or written.
     #[error(transparent)]
-    Dataset(#[from] exo_sim::SimError),
+    Dataset(#[from] exo_gait::GaitError),
     /// The training package raised an exception.
     #[error("python {kind}: {message}\n{traceback}")]
     Python {

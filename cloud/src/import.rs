@@ -8,8 +8,8 @@
 
 use crate::store::{now_ms, samples_from_columns, utc_date, LabelColumns, SessionMeta, Store};
 use crate::CloudError;
+use exo_gait::dataset::{list_sessions, read_recording, DatasetInfo};
 use exo_schemas::keys;
-use exo_sim::dataset::{list_sessions, read_recording, DatasetInfo};
 use std::path::Path;
 
 /// What an import did.

@@ -60,8 +60,8 @@ pub struct IngestConfig {
     pub label: bool,
     /// A live session with no data for this long is labelled, s.
     pub label_after_quiet_s: f64,
-    /// Labeller calibration file (`exo-cloud labels calibrate`); default: fitted on simulated
-    /// data of the session's layout.
+    /// Labeller calibration file (`exo-cloud labels calibrate`); default: the one shipped for the
+    /// session's layout and rate (`Calibration::shipped`, fitted on simulated walking).
     pub label_calibration: Option<std::path::PathBuf>,
     /// Refuse a batch whose seq is more than this past its session's highest stored seq (the
     /// first batch of a session: past 0). The default, 10⁷ batches, is more than 11 days of
@@ -715,9 +715,7 @@ fn compactor_loop(
                             }
                             let c = match &calibration {
                                 Some(p) => crate::labels::Calibration::read(p)?,
-                                None => crate::labels::Calibration::from_simulation(
-                                    layout, rate, 424_242, 6, 10.0,
-                                )?,
+                                None => crate::labels::Calibration::shipped(layout, rate)?,
                             };
                             cals.insert(key, c.clone());
                             Ok(c)

@@ -18,18 +18,18 @@
 //! 4. **Terrain** per left stride by a Gaussian naive Bayes classifier over stride features
 //!    (duration, range, mean, extremes of both joint angles, mean and SD of each accelerometer
 //!    axis, SD of each gyroscope axis), then a majority over the stride and its two neighbours.
-//!    `transition` follows the dataset rule (`exo_sim::sim::transition_flags`).
+//!    `transition` follows the dataset rule (`exo_gait::recording::transition_flags`).
 //!
 //! # Calibration
 //! Which extremum, the offsets, whether and on which channel to snap, and the classifier are
 //! fitted on labelled recordings of the same device type ([`Calibration::fit`]): a lab
-//! session with reference heel strikes, or the simulator ([`Calibration::from_simulation`]),
-//! and stored as JSON beside the store.
+//! session with reference heel strikes, or simulated walking (what ships per layout:
+//! [`Calibration::shipped`]), and stored as JSON beside the store.
 
 use crate::CloudError;
+use exo_gait::metrics::{circ_err, match_events, EventMatch};
+use exo_gait::recording::Recording;
 use exo_schemas::{layout, SensorLayout, Terrain};
-use exo_sim::metrics::{circ_err, match_events, EventMatch};
-use exo_sim::sim::Recording;
 use serde::{Deserialize, Serialize};
 
 /// Shortest and longest stride, s.
@@ -53,14 +53,34 @@ const MATCH_TOL_S: f64 = 0.15;
 /// Anchors must be at least this fraction as prominent as the session's median anchor.
 const RELATIVE_PROMINENCE: f64 = 0.15;
 
+/// The simulated walking the shipped calibrations are fitted on: `exo_sim::simulate_sessions`
+/// with this seed, subjects and minutes per subject, then [`Calibration::fit`].
+pub const SHIPPED_CALIBRATION_SOURCE: (u64, usize, f64) = (424_242, 6, 10.0);
+
+/// The calibrations that ship: (layout, rate in Hz, JSON).
+pub const SHIPPED_CALIBRATIONS: [(&str, f64, &str); 2] = [
+    (
+        "hipexo10",
+        100.0,
+        include_str!("../calibrations/hipexo10-100hz.json"),
+    ),
+    (
+        "paper21",
+        100.0,
+        include_str!("../calibrations/paper21-100hz.json"),
+    ),
+];
+
 /// The two sagittal joint-angle channels of a layout: (left, right).
 pub fn joint_channels(l: &SensorLayout) -> Result<(usize, usize), CloudError> {
-    let pick = |a: &str, b: &str| Some((l.index_of(a)?, l.index_of(b)?));
-    pick("hip_l_pos_rad", "hip_r_pos_rad")
-        .or_else(|| pick("thigh_l_pitch", "thigh_r_pitch"))
+    l.joint_channels()
+        .map(|[a, b]| (a, b))
         .ok_or_else(|| CloudError::Config {
             field: "layout".into(),
-            reason: format!("layout {} has no hip or thigh angle channels", l.id),
+            reason: format!(
+                "layout {} lacks its joint angle channels {} and {}",
+                l.id, l.joints[0].channel, l.joints[1].channel
+            ),
         })
 }
 
@@ -856,20 +876,34 @@ impl Calibration {
             .unwrap_or(Terrain::LW)
     }
 
-    /// A labeller fitted on the simulator (`subjects` × `minutes`, seed `seed`): the default
-    /// for devices that have no labelled lab recordings yet.
-    pub fn from_simulation(
-        layout_id: &str,
-        rate_hz: f64,
-        seed: u64,
-        subjects: usize,
-        minutes: f64,
-    ) -> Result<Calibration, CloudError> {
-        let recs = exo_sim::simulate_sessions(layout_id, rate_hz, seed, 0..subjects, minutes)?;
-        Calibration::fit(
-            &recs,
-            &format!("simulator seed {seed}, {subjects} subjects × {minutes} min"),
-        )
+    /// The calibration shipped for a layout at a rate: fitted on simulated walking of that
+    /// layout ([`SHIPPED_CALIBRATION_SOURCE`]), the default for devices that have no labelled lab
+    /// recordings yet. The cloud never simulates: these are files in `cloud/calibrations/`,
+    /// regenerated and checked by `tests/tests/calibrations.rs`. Another layout or rate is a
+    /// configuration error that says how to fit one.
+    pub fn shipped(layout_id: &str, rate_hz: f64) -> Result<Calibration, CloudError> {
+        let Some((_, _, text)) = SHIPPED_CALIBRATIONS
+            .iter()
+            .find(|(l, r, _)| *l == layout_id && (*r - rate_hz).abs() < 1e-9)
+        else {
+            return Err(CloudError::Config {
+                field: "label_calibration".into(),
+                reason: format!(
+                    "no calibration ships for layout {layout_id} at {rate_hz} Hz (shipped: {}): fit \
+                     one on labelled recordings of the device, `exo-cloud labels calibrate --data \
+                     DIR --subjects … --out cal.json`, and configure it",
+                    SHIPPED_CALIBRATIONS
+                        .iter()
+                        .map(|(l, r, _)| format!("{l} at {r} Hz"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ),
+            });
+        };
+        serde_json::from_str(text).map_err(|e| CloudError::Config {
+            field: "label_calibration".into(),
+            reason: format!("the shipped calibration of {layout_id} at {rate_hz} Hz: {e}"),
+        })
     }
 
     /// Reads a calibration file.
@@ -978,7 +1012,8 @@ impl Calibration {
         // The dataset's transition rule, over the labelled part.
         let tr_terrain: Vec<Terrain> = terrain.iter().map(|t| t.unwrap_or(Terrain::ST)).collect();
         let tr_rate: Vec<f32> = rate.iter().map(|r| r.unwrap_or(0.0)).collect();
-        let transition = exo_sim::sim::transition_flags(s.t_s, &tr_terrain, &tr_rate, s.rate_hz);
+        let transition =
+            exo_gait::recording::transition_flags(s.t_s, &tr_terrain, &tr_rate, s.rate_hz);
         Ok(SessionLabels {
             phase,
             phase_rate: rate,
@@ -1164,12 +1199,12 @@ pub fn read_dataset(
     dir: &std::path::Path,
     subjects: &[String],
 ) -> Result<Vec<Recording>, CloudError> {
-    let info = exo_sim::dataset::DatasetInfo::read(dir)?;
+    let info = exo_gait::dataset::DatasetInfo::read(dir)?;
     let l = layout(&info.layout)?;
     let mut out = Vec::new();
-    for (subject, session, path) in exo_sim::dataset::list_sessions(dir)? {
+    for (subject, session, path) in exo_gait::dataset::list_sessions(dir)? {
         if subjects.is_empty() || subjects.contains(&subject) {
-            out.push(exo_sim::dataset::read_recording(
+            out.push(exo_gait::dataset::read_recording(
                 &path,
                 l.id,
                 info.rate_hz,
@@ -1304,7 +1339,7 @@ pub fn relabelled(cal: &Calibration, rec: &Recording) -> Result<Recording, Cloud
             .collect::<Vec<f32>>()
     };
     let mut out = rec.clone();
-    out.labels = exo_sim::sim::Labels {
+    out.labels = exo_gait::recording::Labels {
         phase: nan(&lab.phase),
         phase_rate: nan(&lab.phase_rate),
         phase_other: nan(&lab.phase_other),

@@ -543,7 +543,7 @@ fn bench_refit(n: usize) -> Result<()> {
     use exo_cloud::refit::{solve, RefitConfig, RefitProblem};
     use exo_schemas::Terrain;
     let fleet = exo_sim::simulate_sessions("hipexo10", 100.0, 9000, 20..26, 4.0)?;
-    let prior = exo_sim::templates::templates_from_recordings(&fleet, 0, false, "hip_l", "fleet")
+    let prior = exo_gait::templates::templates_from_recordings(&fleet, 0, false, "hip_l", "fleet")
         .remove(&Terrain::LW)
         .context("no level-walking fleet template")?;
     let users = exo_sim::simulate_sessions("hipexo10", 100.0, 31, 0..n.clamp(1, 10), 2.0)?;
@@ -578,7 +578,7 @@ fn bench_refit(n: usize) -> Result<()> {
     }
     let mut total: Vec<f64> = ms.iter().map(|m| m.0).collect();
     let mut solver: Vec<f64> = ms.iter().map(|m| m.1).collect();
-    let pct = |v: &mut Vec<f64>, p: f64| exo_sim::metrics::percentile(v, p);
+    let pct = |v: &mut Vec<f64>, p: f64| exo_gait::metrics::percentile(v, p);
     println!(
         "{}",
         serde_json::to_string_pretty(&serde_json::json!({
@@ -610,7 +610,7 @@ fn bench_trajectory(data: &std::path::Path) -> Result<()> {
     subjects.sort();
     subjects.dedup();
     // Stable level-walking samples of a recording: (phase, angle°).
-    let lw = |r: &exo_sim::sim::Recording| -> Vec<(f64, f64)> {
+    let lw = |r: &exo_gait::recording::Recording| -> Vec<(f64, f64)> {
         let lab = &r.labels;
         (0..r.len())
             .filter(|&i| {
@@ -629,7 +629,7 @@ fn bench_trajectory(data: &std::path::Path) -> Result<()> {
         let se: f64 = p.iter().zip(&m).map(|(a, b)| (a - b).powi(2)).sum();
         (
             (se / m.len().max(1) as f64).sqrt(),
-            exo_sim::metrics::pearson(&p, &m),
+            exo_gait::metrics::pearson(&p, &m),
         )
     };
     let mut rows = Vec::new();
@@ -640,7 +640,7 @@ fn bench_trajectory(data: &std::path::Path) -> Result<()> {
             .cloned()
             .collect();
         let Some(prior) =
-            exo_sim::templates::templates_from_recordings(&others, ch, false, joint, "fleet")
+            exo_gait::templates::templates_from_recordings(&others, ch, false, joint, "fleet")
                 .remove(&Terrain::LW)
         else {
             continue;
@@ -711,12 +711,15 @@ fn dataset_and_calibration(
     data: &std::path::Path,
     subjects: &[String],
     calibration: Option<&std::path::Path>,
-) -> Result<(Vec<exo_sim::sim::Recording>, exo_cloud::labels::Calibration)> {
+) -> Result<(
+    Vec<exo_gait::recording::Recording>,
+    exo_cloud::labels::Calibration,
+)> {
     use exo_cloud::labels::{read_dataset, Calibration};
     let recs = read_dataset(data, subjects).with_context(|| format!("{}", data.display()))?;
     let cal = match calibration {
         Some(p) => Calibration::read(p)?,
-        None => Calibration::from_simulation(recs[0].layout, recs[0].rate_hz, 424_242, 6, 10.0)?,
+        None => Calibration::shipped(recs[0].layout, recs[0].rate_hz)?,
     };
     Ok((recs, cal))
 }
@@ -788,7 +791,7 @@ fn labels(cmd: LabelsCmd) -> Result<()> {
                 "{} exists: give a new folder for the relabelled dataset",
                 out.display()
             );
-            let info = exo_sim::dataset::DatasetInfo::read(&data)
+            let info = exo_gait::dataset::DatasetInfo::read(&data)
                 .with_context(|| format!("{}", data.display()))?;
             let (recs, cal) = dataset_and_calibration(&data, &subjects, calibration.as_deref())?;
             let bar = indicatif::ProgressBar::new(recs.len() as u64);
@@ -799,7 +802,7 @@ fn labels(cmd: LabelsCmd) -> Result<()> {
                     .with_context(|| format!("label {} {}", r.subject, r.session))?;
                 labelled += re.labels.phase.iter().filter(|p| p.is_finite()).count();
                 total += re.len();
-                exo_sim::dataset::write_recording(&out, &re, false)?;
+                exo_gait::dataset::write_recording(&out, &re, false)?;
                 bar.inc(1);
             }
             bar.finish_and_clear();
@@ -818,7 +821,7 @@ fn labels(cmd: LabelsCmd) -> Result<()> {
                 o.insert("toe_off".into(), serde_json::json!("not labelled (null)"));
                 o.remove("phase"); // how the source's own phase was derived: replaced
             }
-            exo_sim::dataset::DatasetInfo {
+            exo_gait::dataset::DatasetInfo {
                 source: format!("{} relabelled", info.source),
                 generator: format!("exo-cloud {} labels write", env!("CARGO_PKG_VERSION")),
                 subjects,
@@ -852,7 +855,7 @@ fn labels(cmd: LabelsCmd) -> Result<()> {
                     if let Some(c) = cache.get(&key) {
                         return Ok(c.clone());
                     }
-                    let c = Calibration::from_simulation(layout, rate, 424_242, 6, 10.0)?;
+                    let c = Calibration::shipped(layout, rate)?;
                     cache.insert(key, c.clone());
                     Ok(c)
                 },

@@ -20,6 +20,7 @@ use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus,
 };
+use exo_gait::templates::fourier_basis;
 use exo_schemas::messages::TemplateBounds;
 use exo_schemas::{Terrain, TrajectoryTemplate};
 use serde::{Deserialize, Serialize};
@@ -99,20 +100,8 @@ pub struct RefitSolution {
 
 fn basis_row(phi: f64, k: usize) -> Vec<f64> {
     let mut r = vec![0.0; 2 * k + 1];
-    fill_basis(phi, &mut r);
+    fourier_basis(phi, &mut r);
     r
-}
-
-/// [1, cos 2πφ, sin 2πφ, cos 4πφ, …] into `r` (harmonics by the angle-addition recurrence).
-fn fill_basis(phi: f64, r: &mut [f64]) {
-    r[0] = 1.0;
-    let (s1, c1) = (TAU * phi).sin_cos();
-    let (mut c, mut s) = (1.0, 0.0);
-    for h in 0..(r.len() - 1) / 2 {
-        (c, s) = (c * c1 - s * s1, s * c1 + c * s1);
-        r[2 * h + 1] = c;
-        r[2 * h + 2] = s;
-    }
 }
 
 /// Builds the QP of `p`.
@@ -142,7 +131,7 @@ pub fn build_qp(p: &RefitProblem, cfg: &RefitConfig) -> Result<Qp, CloudError> {
     let mut q = vec![0.0; nv];
     let mut r = vec![0.0; nv];
     for (phi, y) in p.phase.iter().zip(&p.angle_deg) {
-        fill_basis(*phi, &mut r);
+        fourier_basis(*phi, &mut r);
         for i in 0..nv {
             q[i] -= 2.0 * r[i] * y / n;
             let ri = 2.0 * r[i] / n;
@@ -467,7 +456,7 @@ pub fn fleet_templates(
     other_leg: bool,
     joint: &str,
 ) -> Result<BTreeMap<Terrain, TrajectoryTemplate>, CloudError> {
-    use exo_sim::templates::{template_from_grid, PhaseBins};
+    use exo_gait::templates::{template_from_grid, PhaseBins};
     let mut out = BTreeMap::new();
     for t in Terrain::ALL.into_iter().filter(|t| *t != Terrain::ST) {
         let mut bins = PhaseBins::default();
@@ -487,19 +476,18 @@ pub fn fleet_templates(
     Ok(out)
 }
 
-/// The joints of a layout the templates drive: (angle channel, joint name, other leg?).
+/// The joints of a layout the templates drive (`SensorLayout::joints`): (angle channel, joint
+/// name, other leg?); none for an unknown layout.
 pub fn joints_of(layout_id: &str) -> Vec<(&'static str, &'static str, bool)> {
-    if layout_id == "hipexo10" {
-        vec![
-            ("hip_l_pos_rad", "hip_l", false),
-            ("hip_r_pos_rad", "hip_r", true),
-        ]
-    } else {
-        vec![
-            ("thigh_l_pitch", "thigh_l", false),
-            ("thigh_r_pitch", "thigh_r", true),
-        ]
-    }
+    exo_schemas::layout(layout_id)
+        .map(|l| {
+            l.joints
+                .iter()
+                .enumerate()
+                .map(|(i, j)| (j.channel, j.name, i == 1))
+                .collect()
+        })
+        .unwrap_or_default()
 }
 
 /// Fewest labelled strides of a terrain for a wearer's refit of it.

@@ -38,8 +38,8 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-/// The label columns of a samples table, after the channels.
-pub use exo_sim::dataset::LABEL_COLUMNS;
+// The label columns of a samples table, after the channels.
+use exo_gait::dataset::LABEL_COLUMNS;
 
 /// (fleet, device, session).
 pub type SessionKey = (String, String, String);

@@ -474,9 +474,9 @@ fn imported_datasets_answer_the_built_in_queries_as_sql_does() {
     let data = dir.path().join("data");
     let recs = exo_sim::simulate_sessions("hipexo10", 100.0, 5, 0..2, 1.5).unwrap();
     for r in &recs {
-        exo_sim::dataset::write_recording(&data, r, true).unwrap();
+        exo_gait::dataset::write_recording(&data, r, true).unwrap();
     }
-    exo_sim::dataset::DatasetInfo {
+    exo_gait::dataset::DatasetInfo {
         format: "exo-dataset".into(),
         version: 1,
         layout: "hipexo10".into(),
@@ -683,7 +683,8 @@ fn the_example_config_parses_and_a_bad_one_names_the_field() {
 fn retrospective_labels_time_simulated_heel_strikes() {
     use exo_cloud::labels::{evaluate, Calibration};
     // Fitted on one simulated population, measured on another (other seed, other subjects).
-    let cal = Calibration::from_simulation("hipexo10", 100.0, 77, 6, 5.0).unwrap();
+    let sim = exo_sim::simulate_sessions("hipexo10", 100.0, 77, 0..6, 5.0).unwrap();
+    let cal = Calibration::fit(&sim, "simulator seed 77, 6 subjects × 5 min").unwrap();
     let recs = exo_sim::simulate_sessions("hipexo10", 100.0, 78, 3..6, 10.0).unwrap();
     let q = evaluate(&cal, &recs, "sim seed 78").unwrap();
     assert!(q.heel_strikes.truth > 500, "{q:?}");
@@ -715,7 +716,7 @@ fn retrospective_labels_time_simulated_heel_strikes() {
                 continue;
             }
             if re.labels.phase[i].is_finite() {
-                let d = exo_sim::metrics::circ_err(re.labels.phase[i] as f64, p as f64);
+                let d = exo_gait::metrics::circ_err(re.labels.phase[i] as f64, p as f64);
                 se += d * d;
                 n += 1;
             }

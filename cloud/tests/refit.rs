@@ -4,10 +4,10 @@
 
 use exo_cloud::refit::{build_qp, solve, template, RefitConfig, RefitProblem};
 
+use exo_gait::recording::Recording;
+use exo_gait::templates::templates_from_recordings;
 use exo_schemas::messages::{JsonMessage, TemplateBounds};
 use exo_schemas::Terrain;
-use exo_sim::sim::Recording;
-use exo_sim::templates::templates_from_recordings;
 use std::path::PathBuf;
 
 const HIP_L: usize = 0;
@@ -177,7 +177,7 @@ fn planned_rmse(angles: &[f64], recs: &[Recording]) -> (f64, f64) {
     let se: f64 = planned.iter().zip(&a).map(|(x, y)| (x - y).powi(2)).sum();
     (
         (se / a.len() as f64).sqrt(),
-        exo_sim::metrics::pearson(&planned, &a),
+        exo_gait::metrics::pearson(&planned, &a),
     )
 }
 

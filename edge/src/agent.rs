@@ -21,7 +21,6 @@
 
 use crate::checks::CheckConfig;
 use crate::core::{CoreConfig, Counters, Joints, LoopCore, TemplateSet, Tick};
-use crate::metrics::percentile;
 use crate::model::PhaseModel;
 use crate::rtalloc::{self, AllocStats};
 use crate::source::{SampleSource, SourceConfig};
@@ -31,6 +30,7 @@ use crate::update::{
     History, TemplateLimits, UpdateError,
 };
 use ed25519_dalek::VerifyingKey;
+use exo_gait::metrics::percentile;
 use exo_schemas::keys::{device_key, Stream};
 use exo_schemas::messages::{JsonMessage, UpdateOutcome};
 use exo_schemas::{

@@ -55,19 +55,13 @@ pub struct Joints {
 }
 
 impl Joints {
-    /// The joints of a layout: hip encoders for `hipexo10`, thigh pitch for `paper21`.
+    /// The joints a layout declares (`SensorLayout::joints`); a channel the layout lacks reads
+    /// channel 0 (a generic benchmark layout).
     pub fn of(layout: &SensorLayout) -> Joints {
         let idx = |n: &str| layout.index_of(n).unwrap_or(0);
-        if layout.index_of("hip_l_pos_rad").is_some() {
-            Joints {
-                names: ["hip_l", "hip_r"],
-                channels: [idx("hip_l_pos_rad"), idx("hip_r_pos_rad")],
-            }
-        } else {
-            Joints {
-                names: ["thigh_l", "thigh_r"],
-                channels: [idx("thigh_l_pitch"), idx("thigh_r_pitch")],
-            }
+        Joints {
+            names: layout.joints.map(|j| j.name),
+            channels: layout.joints.map(|j| idx(j.channel)),
         }
     }
 }

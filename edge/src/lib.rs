@@ -10,14 +10,13 @@
 //! * [`window`]: the model's ring window of the last L samples (no allocation per push).
 //! * [`tbe`]: time-based phase estimation from a causal peak detector (the fallback) and the
 //!   paper's gait-event rule.
-//! * [`template`]: trajectory templates θ(φ) from labelled strides.
+//! * [`template`]: the fleet's prior templates θ(φ) (the builders are `exo_gait::templates`).
 //! * [`model`]: the ONNX phase model run by tract on one reusable state.
 //! * [`rtalloc`]: the global allocator that recycles the loop thread's blocks (tract's tensors),
 //!   so that a tick makes no call into the system allocator after warm-up.
 //! * [`linear`]: the Transformer's linear layers as packed-weight tile kernels (AVX-512/AVX2).
 //! * `stream` (internal): the TCTST embedding's convolutions one new column per sample, with
 //!   the rest of the graph in tract.
-//! * [`metrics`]: phase RMSE with circular error, event matching, percentiles.
 
 #![warn(missing_docs)]
 
@@ -25,7 +24,6 @@ pub mod agent;
 pub mod checks;
 pub mod core;
 pub mod linear;
-pub mod metrics;
 pub mod model;
 mod rowsoftmax;
 pub mod rtalloc;

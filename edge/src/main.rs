@@ -5,7 +5,8 @@ mod cli;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
-use exo_sim::{dataset, generic, import, realism, simulate_subject, SimConfig};
+use exo_gait::dataset;
+use exo_sim::{generic, import, realism, simulate_subject, SimConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 

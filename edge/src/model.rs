@@ -392,7 +392,7 @@ impl PhaseModel {
                 NodeTime {
                     name: node.name.clone(),
                     op: node.op().name().to_string(),
-                    micros: crate::metrics::percentile(&mut t, 50.0),
+                    micros: exo_gait::metrics::percentile(&mut t, 50.0),
                 }
             })
             .collect();
@@ -400,7 +400,7 @@ impl PhaseModel {
             out.push(NodeTime {
                 name: "streaming embedding (boundary columns and copy)".into(),
                 op: "StreamFront".into(),
-                micros: crate::metrics::percentile(&mut front_us, 50.0),
+                micros: exo_gait::metrics::percentile(&mut front_us, 50.0),
             });
         }
         out.sort_by(|a, b| b.micros.total_cmp(&a.micros));

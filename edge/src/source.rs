@@ -6,17 +6,21 @@
 //! hardware driver would); the simulator and replay sources hold their samples in memory, so
 //! reading the next one never allocates or waits.
 
+use exo_gait::dataset;
+use exo_gait::recording::Recording;
 use exo_schemas::SensorLayout;
-use exo_sim::sim::Recording;
-use exo_sim::{dataset, generic};
+use exo_sim::generic;
 use std::path::{Path, PathBuf};
 
 /// Errors of the sources.
 #[derive(Debug, thiserror::Error)]
 pub enum SourceError {
-    /// Reading or generating the data failed.
+    /// Generating or importing the data failed.
     #[error(transparent)]
     Data(#[from] exo_sim::SimError),
+    /// Reading a dataset folder failed.
+    #[error(transparent)]
+    Dataset(#[from] exo_gait::GaitError),
     /// The source's layout or rate does not match what the agent runs.
     #[error("source {what}: {reason}")]
     Mismatch {

@@ -1,9 +1,9 @@
 //! Trajectory templates θ(φ) on the edge: the generic builders live in
-//! [`exo_sim::templates`] (shared with the cloud's refit); this module adds the fleet prior.
+//! [`exo_gait::templates`] (shared with the cloud's refit); this module adds the fleet prior.
 
+use exo_gait::templates::templates_from_recordings;
 use exo_schemas::Terrain;
 use exo_schemas::TrajectoryTemplate;
-pub use exo_sim::templates::*;
 use std::collections::BTreeMap;
 
 /// The fleet's prior knowledge before any wearer data: templates for both joints per terrain

@@ -557,9 +557,9 @@ fn dataset_replay_yields_every_sample_in_order_then_ends() {
     let d = tempfile::tempdir().unwrap();
     let recs = exo_sim::simulate_sessions("hipexo10", 100.0, 5, 0..1, 0.5).unwrap();
     for r in &recs {
-        exo_sim::dataset::write_recording(d.path(), r, true).unwrap();
+        exo_gait::dataset::write_recording(d.path(), r, true).unwrap();
     }
-    exo_sim::dataset::DatasetInfo {
+    exo_gait::dataset::DatasetInfo {
         format: "exo-dataset".into(),
         version: 1,
         layout: "hipexo10".into(),

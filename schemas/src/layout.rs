@@ -17,6 +17,16 @@ pub struct Channel {
     pub description: String,
 }
 
+/// A leg's sagittal joint angle channel: what the planner drives, the retrospective labeller
+/// anchors heel strikes on and the trajectory templates θ(φ) describe.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Joint {
+    /// Joint name in templates and joint targets (`hip_l`, `thigh_r`, …).
+    pub name: &'static str,
+    /// Its angle channel.
+    pub channel: &'static str,
+}
+
 /// An ordered list of channels with a nominal sample rate.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct SensorLayout {
@@ -28,6 +38,9 @@ pub struct SensorLayout {
     pub sample_rate_hz: f32,
     /// Where the layout comes from.
     pub description: &'static str,
+    /// The two legs' joint angles, the reference leg (left) first: the one place that says
+    /// which channels are joint angles.
+    pub joints: [Joint; 2],
 }
 
 impl SensorLayout {
@@ -44,6 +57,15 @@ impl SensorLayout {
     /// Channel names in order.
     pub fn names(&self) -> impl Iterator<Item = &str> {
         self.channels.iter().map(|c| c.name.as_str())
+    }
+
+    /// The positions of the two joint-angle channels ([`SensorLayout::joints`]); `None` when the
+    /// layout lacks one.
+    pub fn joint_channels(&self) -> Option<[usize; 2]> {
+        Some([
+            self.index_of(self.joints[0].channel)?,
+            self.index_of(self.joints[1].channel)?,
+        ])
     }
 }
 
@@ -106,6 +128,16 @@ fn paper21() -> SensorLayout {
         channels,
         sample_rate_hz: 100.0,
         description: "3 IMUs (thighs, pelvis) x (acc xyz, gyro xyz, pitch), 100 Hz (Ji et al.)",
+        joints: [
+            Joint {
+                name: "thigh_l",
+                channel: "thigh_l_pitch",
+            },
+            Joint {
+                name: "thigh_r",
+                channel: "thigh_r_pitch",
+            },
+        ],
     }
 }
 
@@ -155,12 +187,33 @@ fn hipexo10() -> SensorLayout {
         ],
         sample_rate_hz: 200.0,
         description: "hip exoskeleton: hip encoders L/R (angle, velocity) + pelvis IMU, 200 Hz",
+        joints: [
+            Joint {
+                name: "hip_l",
+                channel: "hip_l_pos_rad",
+            },
+            Joint {
+                name: "hip_r",
+                channel: "hip_r_pos_rad",
+            },
+        ],
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_layout_declares_its_two_joint_angles() {
+        for id in LAYOUT_IDS {
+            let l = layout(id).unwrap();
+            let [a, b] = l.joint_channels().unwrap();
+            assert_ne!(a, b, "{id}");
+            assert!(l.joints[0].name.ends_with("_l") && l.joints[1].name.ends_with("_r"));
+            assert_eq!(l.channels[a].unit, "rad", "{id}");
+        }
+    }
 
     #[test]
     fn paper21_order_and_units() {

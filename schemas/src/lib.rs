@@ -23,7 +23,7 @@ pub mod messages;
 pub mod signing;
 
 pub use error::SchemaError;
-pub use layout::{layout, Channel, SensorLayout};
+pub use layout::{layout, Channel, Joint, SensorLayout};
 pub use messages::{
     Ack, DeviceStatus, GaitEvent, GaitEventKind, ImuBatch, JointTarget, Leg, ModelManifest,
     ModelUpdate, PhaseEstimate, PhaseFlags, Terrain, TrajectoryTemplate,

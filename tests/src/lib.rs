@@ -4,8 +4,8 @@
 
 #![warn(missing_docs)]
 
+use exo_gait::recording::Recording;
 use exo_schemas::ImuBatch;
-use exo_sim::sim::Recording;
 
 /// Cuts a recording into wire batches of `per_batch` samples, as a device streams them.
 pub fn batches(rec: &Recording, device: &str, per_batch: usize) -> Vec<ImuBatch> {

@@ -67,6 +67,7 @@ fn the_router_links_zenoh_and_the_schemas_only() {
             "exo-edge",
             "exo-cloud",
             "exo-sim",
+            "exo-gait",
         ],
     );
     assert!(bad.is_empty(), "exo-router links {bad:?}");

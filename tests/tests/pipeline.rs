@@ -3,8 +3,8 @@
 //! puts it in time-based fallback from which it recovers.
 
 use exo_edge::core::{CoreConfig, LoopCore, TemplateSet};
-use exo_edge::metrics::match_events;
 use exo_edge::model::PhaseModel;
+use exo_gait::metrics::match_events;
 use exo_schemas::messages::JsonMessage;
 use exo_schemas::{ImuBatch, ModelManifest, PhaseFlags};
 use exo_sim::{simulate_subject, SimConfig};
@@ -17,7 +17,7 @@ fn model() -> PhaseModel {
     PhaseModel::load(&man, &std::fs::read(dir.join("model.onnx")).unwrap()).unwrap()
 }
 
-fn walk(minutes: f64, seed: u64) -> exo_sim::sim::Recording {
+fn walk(minutes: f64, seed: u64) -> exo_gait::recording::Recording {
     let cfg = SimConfig {
         layout: "hipexo10".into(),
         subjects: 1,

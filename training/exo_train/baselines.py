@@ -23,7 +23,7 @@ import numpy as np
 from . import data as D
 
 # The channel each layout's estimators read: the left hip/thigh sagittal angle.
-ANGLE_CHANNEL = {"hipexo10": "hip_l_pos_rad", "paper21": "thigh_l_pitch"}
+ANGLE_CHANNEL = {k: v[0] for k, v in D.JOINT_CHANNELS.items()}
 
 
 def angle_of(s: D.Session, layout: str) -> np.ndarray:
@@ -104,7 +104,7 @@ def calibrate_event_phase(sessions: list[D.Session], layout: str, rate_hz: float
 
 # The other leg's angle channel: the oscillator tracks the inter-limb angle θ_L − θ_R, the
 # signal the package is designed for (near-sinusoidal at the stride frequency).
-OTHER_ANGLE_CHANNEL = {"hipexo10": "hip_r_pos_rad", "paper21": "thigh_r_pitch"}
+OTHER_ANGLE_CHANNEL = {k: v[1] for k, v in D.JOINT_CHANNELS.items()}
 # Oscillator start frequency: 0.9 strides/s, typical of level walking (stride ≈ 1.1 s; Perry &
 # Burnfield, Gait Analysis, 2nd ed., 2010). The package's default (1e-3 rad/s) takes most of a
 # session to lock.

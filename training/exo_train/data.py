@@ -15,14 +15,15 @@ import pyarrow.parquet as pq
 
 from .models import TERRAINS
 
-LAYOUTS = {
-    "paper21": [f"{seg}_{q}" for seg in ("thigh_l", "thigh_r", "pelvis")
-                for q in ("acc_x", "acc_y", "acc_z", "gyro_x", "gyro_y", "gyro_z", "pitch")],
-    "hipexo10": ["hip_l_pos_rad", "hip_r_pos_rad", "hip_l_vel_rad_s", "hip_r_vel_rad_s",
-                 "pelvis_gyro_x", "pelvis_gyro_y", "pelvis_gyro_z",
-                 "pelvis_acc_x", "pelvis_acc_y", "pelvis_acc_z"],
-}
-"""Channel order of each layout (the schemas crate's `layout()`; checked by a test)."""
+_LAYOUTS_JSON = json.loads((Path(__file__).with_name("layouts.json")).read_text())
+"""The schemas crate's layouts (`exo_schemas::layout`), written by `tests/tests/layouts.rs`
+(`EXO_BLESS=1` regenerates it; the test fails when it is out of date)."""
+
+LAYOUTS = {lay["id"]: [c["name"] for c in lay["channels"]] for lay in _LAYOUTS_JSON}
+"""Channel order of each layout."""
+
+JOINT_CHANNELS = {lay["id"]: [j["channel"] for j in lay["joints"]] for lay in _LAYOUTS_JSON}
+"""Each layout's two joint-angle channels, the reference (left) leg first (`SensorLayout::joints`)."""
 
 WARP_SIGNALS = ["resample", "physical"]
 """How a time-warped training window's channels change (`train.RunConfig.warp_signals`)."""
@@ -163,7 +164,7 @@ def session_from_table(table: pa.Table, layout: str, subject: str, session: str,
 def rate_from_strikes(n: int, strikes: np.ndarray) -> np.ndarray:
     """1/L per sample from heel-strike indices, L the samples of the stride the sample lies in;
     before the first and after the last strike the nearest stride's (the importer's rule, `rate_from_wraps`
-    in edge/sim/src/import.rs); NaN with fewer than two strikes."""
+    in sim/src/import.rs); NaN with fewer than two strikes."""
     out = np.full(n, np.nan, dtype=np.float32)
     if len(strikes) < 2:
         return out

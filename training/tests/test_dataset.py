@@ -38,9 +38,13 @@ def test_pyarrow_reads_hive_partitions(simulated):
     names = table.column_names
     assert names[0] == "t_s"
     assert names[1:11] == HIPEXO10
-    from exo_train.data import LAYOUTS
+    from exo_train.baselines import ANGLE_CHANNEL, OTHER_ANGLE_CHANNEL
+    from exo_train.data import JOINT_CHANNELS, LAYOUTS
 
-    assert LAYOUTS["hipexo10"] == HIPEXO10  # the training package's copy of the layout
+    assert LAYOUTS["hipexo10"] == HIPEXO10  # the layouts the schemas crate wrote (layouts.json)
+    assert JOINT_CHANNELS == {"hipexo10": ["hip_l_pos_rad", "hip_r_pos_rad"],
+                              "paper21": ["thigh_l_pitch", "thigh_r_pitch"]}
+    assert ANGLE_CHANNEL["hipexo10"] == "hip_l_pos_rad" and OTHER_ANGLE_CHANNEL["paper21"] == "thigh_r_pitch"
     for c in LABELS + ["subject", "session"]:
         assert c in names
     assert set(table.column("subject").to_pylist()) == {"SIM001", "SIM002"}

@@ -2,8 +2,8 @@
 
 use anyhow::{Context, Result};
 use exo_edge::core::{CoreConfig, LoopCore, TemplateSet};
-use exo_edge::metrics::percentile;
 use exo_edge::model::PhaseModel;
+use exo_gait::metrics::percentile;
 use exo_schemas::{Channel, SensorLayout};
 use std::path::Path;
 use std::time::Instant;
@@ -70,6 +70,10 @@ pub fn run(path: &Path, o: &BenchOptions) -> Result<()> {
                     .collect(),
                 sample_rate_hz: 100.0,
                 description: "benchmark",
+                joints: ["thigh_l", "thigh_r"].map(|name| exo_schemas::Joint {
+                    name,
+                    channel: "ch0",
+                }),
             };
             &generic
         }

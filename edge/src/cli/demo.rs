@@ -8,12 +8,12 @@
 //! phase come from a separate simulated population, never from the wearer.
 
 use exo_edge::core::{CoreConfig, LoopCore};
-use exo_edge::metrics::{match_events, percentile, phase_rmse_pct, EventMatch};
 use exo_edge::model::PhaseModel;
 use exo_edge::template::FleetPrior;
+use exo_gait::metrics::{match_events, percentile, phase_rmse_pct, EventMatch};
+use exo_gait::recording::Recording;
 use exo_schemas::messages::JsonMessage;
 use exo_schemas::{ModelManifest, PhaseFlags, Terrain};
-use exo_sim::sim::Recording;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
