@@ -65,28 +65,16 @@ fn peer(
     connect: Option<u16>,
     via: Option<&str>,
 ) -> Result<zenoh::Session, CloudError> {
-    let mut c = zenoh::Config::default();
-    let z = |e: Box<dyn std::error::Error + Send + Sync>| CloudError::Zenoh(e.to_string());
-    c.insert_json5("mode", r#""peer""#).map_err(z)?;
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .map_err(z)?;
-    if let Some(p) = listen {
-        c.insert_json5("listen/endpoints", &format!(r#"["tcp/127.0.0.1:{p}"]"#))
-            .map_err(z)?;
-    }
-    if let Some(p) = connect {
-        c.insert_json5("connect/endpoints", &format!(r#"["tcp/127.0.0.1:{p}"]"#))
-            .map_err(z)?;
-    }
-    if let Some(r) = via {
-        c.insert_json5("mode", r#""client""#).map_err(z)?;
-        c.insert_json5("connect/endpoints", &format!(r#"["{r}"]"#))
-            .map_err(z)?;
-        c.insert_json5("listen/endpoints", "[]").map_err(z)?;
-    }
-    zenoh::open(c)
-        .wait()
-        .map_err(|e| CloudError::Zenoh(e.to_string()))
+    let loopback = |p: u16| vec![format!("tcp/127.0.0.1:{p}")];
+    let zc = match via {
+        Some(r) => exo_net::ZenohConfig::client(r),
+        None => exo_net::ZenohConfig {
+            listen: listen.map(loopback).unwrap_or_default(),
+            connect: connect.map(loopback).unwrap_or_default(),
+            ..Default::default()
+        },
+    };
+    Ok(zc.open()?)
 }
 
 fn free_port() -> u16 {

@@ -125,14 +125,12 @@ pub fn clarabel_check() -> Result<String, DoctorError> {
 
 /// Opens and closes a Zenoh peer session listening on loopback (no scouting).
 pub async fn zenoh_check() -> Result<String, DoctorError> {
-    let mut cfg = zenoh::Config::default();
-    for (k, v) in [
-        ("mode", r#""peer""#),
-        ("scouting/multicast/enabled", "false"),
-        ("listen/endpoints", r#"["tcp/127.0.0.1:0"]"#),
-    ] {
-        cfg.insert_json5(k, v).map_err(|e| err("zenoh", e))?;
+    let cfg = exo_net::ZenohConfig {
+        listen: vec!["tcp/127.0.0.1:0".into()],
+        ..Default::default()
     }
+    .build()
+    .map_err(|e| err("zenoh", e))?;
     let session = zenoh::open(cfg).await.map_err(|e| err("zenoh", e))?;
     let zid = session.zid().to_string();
     session.close().await.map_err(|e| err("zenoh", e))?;

@@ -35,6 +35,9 @@ pub enum CloudError {
     /// Zenoh could not be opened or used.
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The Zenoh configuration is invalid or its session could not be opened.
+    #[error(transparent)]
+    Net(#[from] exo_net::NetError),
     /// A query failed.
     #[error("query {name}: {reason}")]
     Query {

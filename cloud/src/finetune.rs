@@ -44,6 +44,11 @@ pub struct Policy {
     /// `input` (a per-channel input calibration folded into the model's normalisation) or
     /// `input+head` (`exo_train.api.fine_tune`).
     pub adapt: String,
+    /// Drop the training windows whose retrospective label the starting model contradicts by
+    /// more than this many gait cycles (0: keep every window; `exo_train.api.fine_tune`'s
+    /// `label_gate`). 0.15 by default: chosen among the learning curve's candidates on each
+    /// fold's validation wearer (docs/benchmark-hipexo10/README.md, "Per-wearer learning curve").
+    pub label_gate: f64,
 }
 
 /// The fine-tune kinds `Policy::adapt` accepts (`exo_train.api.ADAPT`).
@@ -61,6 +66,7 @@ impl Default for Policy {
             holdout: 0.25,
             threads: 2,
             adapt: "all".into(),
+            label_gate: 0.15,
         }
     }
 }
@@ -200,6 +206,7 @@ pub fn run_policy(
         parent_version: Some(base.version),
         threads: policy.threads,
         adapt: policy.adapt.clone(),
+        label_gate: policy.label_gate,
     };
     let mut record = ModelRecord {
         t_ms: now_ms(),
@@ -211,7 +218,8 @@ pub fn run_policy(
         sha256: String::new(),
         decision: "failed".into(),
         reason: String::new(),
-        details: serde_json::json!({"strides": data.strides, "new_strides": new, "adapt": policy.adapt}),
+        details: serde_json::json!({"strides": data.strides, "new_strides": new, "adapt": policy.adapt,
+                                    "label_gate": policy.label_gate}),
     };
     match trainer.fine_tune(req) {
         Err(e) => {

@@ -24,58 +24,6 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
-/// The Zenoh section of the cloud config.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ZenohConfig {
-    /// `peer`, `client` or `router`.
-    pub mode: String,
-    /// Endpoints to connect to (e.g. the site router `tcp/10.0.0.2:7447`).
-    pub connect: Vec<String>,
-    /// Endpoints to listen on.
-    pub listen: Vec<String>,
-    /// Multicast scouting (off by default: explicit endpoints).
-    pub multicast_scouting: bool,
-    /// A full Zenoh config file (JSON5: TLS, ACL, …) applied first; the fields above override it.
-    pub config_file: Option<PathBuf>,
-}
-
-impl Default for ZenohConfig {
-    fn default() -> Self {
-        ZenohConfig {
-            mode: "peer".into(),
-            connect: vec![],
-            listen: vec![],
-            multicast_scouting: false,
-            config_file: None,
-        }
-    }
-}
-
-impl ZenohConfig {
-    /// The Zenoh config.
-    pub fn build(&self) -> Result<zenoh::Config, CloudError> {
-        let mut c = match &self.config_file {
-            Some(p) => zenoh::Config::from_file(p)
-                .map_err(|e| CloudError::Zenoh(format!("{}: {e}", p.display())))?,
-            None => zenoh::Config::default(),
-        };
-        let mut set = |k: &str, v: serde_json::Value| {
-            c.insert_json5(k, &v.to_string())
-                .map_err(|e| CloudError::Zenoh(format!("{k} = {v}: {e}")))
-        };
-        set("mode", self.mode.clone().into())?;
-        set("scouting/multicast/enabled", self.multicast_scouting.into())?;
-        if !self.connect.is_empty() {
-            set("connect/endpoints", self.connect.clone().into())?;
-        }
-        if !self.listen.is_empty() {
-            set("listen/endpoints", self.listen.clone().into())?;
-        }
-        Ok(c)
-    }
-}
-
 /// The cloud's configuration (`exo-cloud serve --config F`, JSON5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -83,7 +31,7 @@ pub struct CloudConfig {
     /// The store folder.
     pub store: PathBuf,
     /// Zenoh.
-    pub zenoh: ZenohConfig,
+    pub zenoh: exo_net::ZenohConfig,
     /// Device key prefixes this instance ingests, `exo/<fleet>/<device>` with wildcards
     /// (default `exo/*/*`: everything). Shards split the fleet by these.
     pub subscribe: Vec<String>,
@@ -108,7 +56,7 @@ impl Default for CloudConfig {
     fn default() -> Self {
         CloudConfig {
             store: PathBuf::from("store"),
-            zenoh: ZenohConfig::default(),
+            zenoh: exo_net::ZenohConfig::default(),
             subscribe: vec!["exo/*/*".into()],
             ingest: IngestConfig::default(),
             queryable: true,
@@ -188,6 +136,15 @@ impl CloudConfig {
                 ),
             });
         }
+        if !(0.0..0.5).contains(&p.label_gate) {
+            return Err(CloudError::Config {
+                field: "finetune.policy.label_gate".into(),
+                reason: format!(
+                    "{} is not a gait-cycle fraction in [0, 0.5) (0: off)",
+                    p.label_gate
+                ),
+            });
+        }
         self.console.validate()?;
         if self.stats_period_s.is_nan() || self.stats_period_s <= 0.0 {
             return Err(CloudError::Config {
@@ -262,7 +219,7 @@ impl Service {
         let counters = Arc::new(Counters::default());
         let store = Store::open(&cfg.store)?;
         let mut ingestor = Ingestor::open(store.clone(), cfg.ingest.clone(), counters.clone())?;
-        let session = zenoh::open(cfg.zenoh.build()?).wait().map_err(zerr)?;
+        let session = cfg.zenoh.open()?;
         let (tx, rx) = std::sync::mpsc::sync_channel::<Incoming>(cfg.ingest.queue);
         let mut streams = vec![Stream::Imu];
         if cfg.ingest.phase {

@@ -44,6 +44,8 @@ pub struct FineTuneRequest {
     /// What the wearer's data may change (`exo_train.api.ADAPT`: `all`, `head`, `norm-bias`,
     /// `input`, `input+head`).
     pub adapt: String,
+    /// Label gate in gait cycles (0: off; `exo_train.api.fine_tune`'s `label_gate`).
+    pub label_gate: f64,
 }
 
 /// What a fine-tuning job returns.
@@ -129,6 +131,7 @@ fn run_fine_tune(py: Python<'_>, r: &FineTuneRequest) -> Result<FineTuneResult, 
         kw.set_item("version", r.version)?;
         kw.set_item("parent_version", r.parent_version)?;
         kw.set_item("adapt", r.adapt.as_str())?;
+        kw.set_item("label_gate", r.label_gate)?;
         let base = pyo3::types::PyBytes::new(py, &r.base_checkpoint);
         let out = api
             .getattr("fine_tune_onnx")?

@@ -663,7 +663,14 @@ fn the_example_config_parses_and_a_bad_one_names_the_field() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("subscribe"), "{e}");
-    for bad_policy in ["holdout: 0", "holdout: 1.5", "seconds: -1"] {
+    assert_eq!(cfg.finetune.policy.label_gate, 0.15);
+    for bad_policy in [
+        "holdout: 0",
+        "holdout: 1.5",
+        "seconds: -1",
+        "label_gate: 0.7",
+        "label_gate: -0.1",
+    ] {
         std::fs::write(
             &bad,
             format!("{{ finetune: {{ policy: {{ {bad_policy} }} }} }}"),

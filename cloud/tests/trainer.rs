@@ -80,6 +80,7 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
             parent_version: Some(1),
             threads: 1,
             adapt: "all".into(),
+            label_gate: 0.0,
         })
         .unwrap();
     assert!(r.onnx.len() > 10_000);
@@ -110,6 +111,7 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
             parent_version: Some(2),
             threads: 1,
             adapt: "input".into(),
+            label_gate: 0.0,
         })
         .unwrap();
     assert_eq!(c.manifest.version, 3);
@@ -128,6 +130,7 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
         parent_version: Some(3),
         threads: 1,
         adapt: "everything".into(),
+        label_gate: 0.0,
     });
     assert!(
         matches!(&bad, Err(CloudError::Python { kind, .. }) if kind == "ValueError"),

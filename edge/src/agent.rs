@@ -74,67 +74,6 @@ pub enum AgentError {
     Thread(String),
 }
 
-/// The Zenoh section of the config.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct ZenohConfig {
-    /// `peer` or `client`.
-    pub mode: String,
-    /// Endpoints to connect to (e.g. `tcp/127.0.0.1:7447`).
-    pub connect: Vec<String>,
-    /// Endpoints to listen on.
-    pub listen: Vec<String>,
-    /// Multicast scouting (off by default: explicit endpoints).
-    pub multicast_scouting: bool,
-    /// A full Zenoh config file (JSON5) applied first; the fields above override it.
-    pub config_file: Option<PathBuf>,
-    /// Seconds between attempts to open the session while it cannot be opened.
-    pub retry_s: f64,
-}
-
-impl Default for ZenohConfig {
-    fn default() -> Self {
-        ZenohConfig {
-            mode: "peer".into(),
-            connect: vec![],
-            listen: vec![],
-            multicast_scouting: false,
-            config_file: None,
-            retry_s: 2.0,
-        }
-    }
-}
-
-impl ZenohConfig {
-    /// The Zenoh config.
-    pub fn build(&self) -> Result<zenoh::Config, String> {
-        let mut c = match &self.config_file {
-            Some(p) => zenoh::Config::from_file(p).map_err(|e| format!("{}: {e}", p.display()))?,
-            None => zenoh::Config::default(),
-        };
-        fn js(v: &impl serde::Serialize) -> String {
-            serde_json::to_string(v).unwrap_or_default()
-        }
-        let set = |c: &mut zenoh::Config, k: &str, v: String| {
-            c.insert_json5(k, &v)
-                .map_err(|e| format!("zenoh {k} = {v}: {e}"))
-        };
-        set(&mut c, "mode", js(&self.mode))?;
-        set(
-            &mut c,
-            "scouting/multicast/enabled",
-            js(&self.multicast_scouting),
-        )?;
-        if !self.connect.is_empty() {
-            set(&mut c, "connect/endpoints", js(&self.connect))?;
-        }
-        if !self.listen.is_empty() {
-            set(&mut c, "listen/endpoints", js(&self.listen))?;
-        }
-        Ok(c)
-    }
-}
-
 /// The agent's configuration (`exo-edge run --config F`, JSON5).
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -189,7 +128,7 @@ pub struct AgentConfig {
     /// `false` runs the whole graph every tick (for comparison).
     pub stream_embedding: bool,
     /// Zenoh.
-    pub zenoh: ZenohConfig,
+    pub zenoh: exo_net::ZenohConfig,
     /// Outbox.
     pub spool: SpoolConfig,
     /// Loop core.
@@ -223,7 +162,7 @@ impl Default for AgentConfig {
             rt_priority: None,
             lock_memory: false,
             stream_embedding: true,
-            zenoh: ZenohConfig::default(),
+            zenoh: exo_net::ZenohConfig::default(),
             spool: SpoolConfig::default(),
             core: CoreConfig::default(),
             canary: CanaryConfig::default(),
@@ -843,10 +782,7 @@ struct Net {
 }
 
 fn open_net(cfg: &AgentConfig) -> Result<Net, String> {
-    let zc = cfg.zenoh.build()?;
-    let session = zenoh::open(zc)
-        .wait()
-        .map_err(|e| format!("zenoh open: {e}"))?;
+    let session = cfg.zenoh.open().map_err(|e| e.to_string())?;
     let key = |s: Stream| device_key(&cfg.fleet, &cfg.device, s).map_err(|e| e.to_string());
     let zerr = |e: zenoh::Error| format!("zenoh declare: {e}");
     let publisher = |s: Stream, block: bool| -> Result<zenoh::pubsub::Publisher<'static>, String> {

@@ -555,7 +555,7 @@ fn main() -> Result<()> {
             ack,
             seconds,
         } => cli::listen::run(
-            exo_edge::agent::ZenohConfig {
+            exo_net::ZenohConfig {
                 connect,
                 listen,
                 ..Default::default()

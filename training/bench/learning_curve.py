@@ -23,14 +23,16 @@ model's normalisation), `input+head`; each optionally with `fine_tune` settings 
 `KIND:key=value,…` with keys `lr`, `l2sp`, `warp` (time warp), `shift` (wearer-shift
 augmentation), `balance` (terrain-balanced windows), `gate` (label gate) and `select` (0: keep
 the last step instead of the best on the inner validation), e.g.
-`all:lr=5e-4,l2sp=0,warp=0.2,shift=1`.
+`all:lr=5e-4,l2sp=0,warp=0.2,shift=1`. `base` adapts nothing (the fold's model as it is).
 
 **Nested choice of the method.** `--on val` runs the methods on each fold's *validation*
 subject(s) (never a test subject; the fold's model was trained without them), adapted from that
 fold's model with labels calibrated on its training subjects, results in OUT/results-val.
 `--nested` then chooses, per fold and per budget, the method with the lowest phase RMSE on that
 fold's validation subjects and runs only that one on the fold's test subjects: the report's
-`nested` rows are the honest figure of the choice, and list each fold's pick.
+`nested` rows are the honest figure of the choice, and list each fold's pick. With `base` among
+the methods (first, so that a tie keeps the model), a fold where no adaptation beat the model on
+its validation subjects leaves its test subjects' models unchanged.
 
     .venv/bin/python training/bench/learning_curve.py --data /tmp/data/gt-hipexo-100 \\
         --runs runs/bench-shift/runs/tcn-warp-shift-w100 --folds runs/bench-shift/folds.json \\
@@ -104,13 +106,20 @@ def first_minutes(sessions: list[D.Session], order: list[str], minutes: float, r
     return out
 
 
+BASE = "base"
+"""The method that adapts nothing: a candidate of the nested choice, so that a fold whose
+validation wearers every adaptation made worse keeps its model."""
+
 SPEC_KEYS = {"lr": "lr", "l2sp": "l2sp", "warp": "time_warp", "shift": "shift_aug", "balance": "balance",
              "gate": "label_gate", "select": "select"}
 """A method spec's keys (`KIND:key=value,…`) and the `api.fine_tune` argument each sets."""
 
 
 def parse_method(spec: str) -> tuple[str, dict]:
-    """(adapt kind, fine_tune keyword arguments) of a method spec `KIND[:key=value,…]`."""
+    """(adapt kind, fine_tune keyword arguments) of a method spec `KIND[:key=value,…]`; `base` is
+    the candidate that adapts nothing (the deployed model stays)."""
+    if spec == BASE:
+        return BASE, {}
     kind, _, rest = spec.partition(":")
     if kind not in ADAPT:
         raise ValueError(f"method {spec!r}: kind {kind!r} is not one of {', '.join(ADAPT)}")
@@ -128,7 +137,8 @@ def parse_method(spec: str) -> tuple[str, dict]:
 
 def nested_choice(val_rows: list[dict], fold: int, methods: list[str], minutes: str) -> tuple[str, float] | None:
     """The method of `methods` with the lowest mean phase RMSE relative to base over fold `fold`'s
-    validation subjects at budget `minutes`, and that figure (%); None when any is missing."""
+    validation subjects at budget `minutes`, and that figure (%); None when any is missing. Ties
+    go to the method listed first (list `base` first: no change unless a method beats it)."""
     rows = [r for r in val_rows if r["fold"] == fold]
     if not rows:
         return None
@@ -261,6 +271,11 @@ def adapt_subject(a, k: int, fold: dict, s: str, todo_of, res_p: Path, role: str
     retro = D.load(lab, subjects=[s]).sessions
     for meth, m in todo:
         kind, kw = parse_method(meth)
+        if kind == BASE:
+            row["adapted"][f"{meth}@{minutes_label(m)}"] = {**row["base"], "trials": [], "minutes_used": 0.0,
+                                                             "steps": 0, "selected": "base", "wall_s": 0.0}
+            res_p.write_text(json.dumps(row, indent=1))
+            continue
         kw.setdefault("label_gate", a.label_gate)
         t0 = time.time()
         use = set(first_minutes(retro, order, m, rate))

@@ -355,7 +355,8 @@ def table_of(ds: D.Dataset) -> pa.Table:
 
 
 def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: float,
-                   subjects: list[str] | None = None, adapt: str = "all", threads: int = 2) -> dict:
+                   subjects: list[str] | None = None, adapt: str = "all", threads: int = 2,
+                   label_gate: float = 0.15) -> dict:
     """`exo-train finetune`: the user's dataset folder(s) (only `subjects` of them when given) →
     out/ckpt/best.pt, metrics.json."""
     ck = load_checkpoint(init)
@@ -366,7 +367,8 @@ def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: fl
             raise D.DataError(f"no subject {', '.join(missing)} in {', '.join(map(str, data_dirs))} "
                               f"(it has {', '.join(ds.subjects)})")
         ds = ds.select(subjects)
-    r = fine_tune(ck, table_of(ds), ds.layout, ds.rate_hz, seconds, holdout, threads, adapt=adapt)
+    r = fine_tune(ck, table_of(ds), ds.layout, ds.rate_hz, seconds, holdout, threads, adapt=adapt,
+                  label_gate=label_gate)
     out = Path(out)
     (out / "ckpt").mkdir(parents=True, exist_ok=True)
     (out / "ckpt" / "best.pt").write_bytes(r.pop("checkpoint"))
@@ -400,12 +402,13 @@ def init_checkpoint(table: pa.Table, layout: str, rate_hz: float, preset_name: s
 
 def fine_tune_onnx(base_ckpt: bytes, table: pa.Table | pa.RecordBatch, layout: str, rate_hz: float,
                    seconds: float = 30.0, holdout: float = 0.25, threads: int = 1, model_id: str = "user",
-                   version: int = 2, parent_version: int | None = None, seed: int = 0, adapt: str = "all") -> dict:
+                   version: int = 2, parent_version: int | None = None, seed: int = 0, adapt: str = "all",
+                   label_gate: float = 0.0) -> dict:
     """The cloud's fine-tuning entry point: a user's labelled samples (Arrow) in; the new
     model's ONNX bytes, its manifest (JSON text, unsigned), its checkpoint and the metrics
     before and after on the user's most recent held-out data out. The export is verified
     (onnxruntime and tract against torch) as `exo-train export` does. `adapt`: what the
-    wearer's data may change (`fine_tune`)."""
+    wearer's data may change, `label_gate` which retrospective labels it drops (`fine_tune`)."""
     import tempfile
 
     from .export import export_checkpoint
@@ -414,7 +417,8 @@ def fine_tune_onnx(base_ckpt: bytes, table: pa.Table | pa.RecordBatch, layout: s
         raise ValueError(f"holdout {holdout} is not a fraction in (0, 1): the held-out figures go into the manifest")
     if isinstance(table, pa.RecordBatch):
         table = pa.Table.from_batches([table])
-    r = fine_tune(base_ckpt, table, layout, rate_hz, seconds, holdout, threads, seed=seed, adapt=adapt)
+    r = fine_tune(base_ckpt, table, layout, rate_hz, seconds, holdout, threads, seed=seed, adapt=adapt,
+                  label_gate=label_gate)
     ck = torch.load(io.BytesIO(r["checkpoint"]), map_location="cpu", weights_only=False)
     metrics = {f"after_{k}": float(v) for k, v in r["after"].items() if isinstance(v, (int, float))}
     metrics.update({f"before_{k}": float(v) for k, v in r["before"].items() if isinstance(v, (int, float))})
@@ -422,7 +426,8 @@ def fine_tune_onnx(base_ckpt: bytes, table: pa.Table | pa.RecordBatch, layout: s
         man = export_checkpoint(ck, Path(d), None, model_id, version, parent_version, metrics,
                                 {"finetune": {"seconds": r["seconds"], "steps": r["steps"],
                                               "windows_train": r["windows_train"], "holdout": holdout,
-                                              "adapt": adapt}})
+                                              "adapt": adapt, "label_gate": label_gate,
+                                              "gated_windows": r["gated_windows"]}})
         onnx = (Path(d) / "model.onnx").read_bytes()
     return {"onnx": onnx, "manifest": json.dumps(man), "checkpoint": r["checkpoint"], "before": r["before"],
             "after": r["after"], "seconds": r["seconds"], "steps": r["steps"], "windows_train": r["windows_train"]}

@@ -282,6 +282,9 @@ def main(argv=None) -> int:
                          "normalisation layers and biases, a per-channel input calibration (offset and gain, "
                          "folded into the model's input normalisation: same graph and cost), or the last two")
     ft.add_argument("--threads", type=int, default=2, help="torch threads (default 2: the service's budget of 2 cores)")
+    ft.add_argument("--label-gate", type=float, default=0.15,
+                    help="drop the windows whose label the starting model contradicts by more than this many gait "
+                         "cycles (default 0.15, the service's; 0: keep every window)")
 
     a = p.parse_args(argv)
     try:
@@ -378,7 +381,7 @@ def main(argv=None) -> int:
             from .api import fine_tune_dirs
 
             r = fine_tune_dirs(Path(a.init), a.data, Path(a.out), a.seconds, a.holdout, a.subjects, a.adapt,
-                                 threads=a.threads)
+                                 threads=a.threads, label_gate=a.label_gate)
             held = (f"held-out phase RMSE {r['before']['phase_rmse_pct']:.2f} % → {r['after']['phase_rmse_pct']:.2f} %"
                     if r["before"] is not None else "no held-out part (--holdout 0)")
             print(f"{held} ({r['windows_train']} training windows, {r['seconds']:.0f} s); model in {a.out}")

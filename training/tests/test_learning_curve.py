@@ -66,6 +66,13 @@ def test_the_nested_choice_uses_only_the_folds_validation_rows():
     assert LC.nested_choice(val, 1, ["a", "b"], "1") == ("b", pytest.approx(-10.0))
     assert LC.nested_choice(val, 2, ["a", "b"], "1") is None  # no validation subject: no choice
     assert LC.nested_choice(val, 0, ["a", "c"], "1") is None  # a method not run on validation
+    for r in val:
+        r["adapted"]["base@1"] = {"phase_rmse_pct": r["base"]["phase_rmse_pct"]}
+    val[0]["adapted"]["a@1"]["phase_rmse_pct"] = 4.4  # every method worse than the model
+    val[0]["adapted"]["b@1"]["phase_rmse_pct"] = 4.0  # a tie with it
+    assert LC.nested_choice(val, 0, ["base", "a", "b"], "1") == ("base", pytest.approx(0.0))
+    assert LC.nested_choice(val, 1, ["base", "a", "b"], "1") == ("b", pytest.approx(-10.0))
+    assert LC.parse_method("base") == ("base", {})
 
 
 def test_the_report_lists_the_nested_picks_and_skips_partial_methods(tmp_path):

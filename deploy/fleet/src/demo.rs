@@ -183,21 +183,8 @@ fn agent_config(
 }
 
 fn subscribe_status(router: &str) -> Result<(zenoh::Session, Beats)> {
-    let mut zc = zenoh::Config::default();
-    let set = |c: &mut zenoh::Config, k: &str, v: &str| {
-        c.insert_json5(k, v)
-            .map_err(|e| anyhow::anyhow!("zenoh config {k}: {e}"))
-    };
-    set(&mut zc, "mode", "\"client\"")?;
-    set(&mut zc, "scouting/multicast/enabled", "false")?;
-    set(
-        &mut zc,
-        "connect/endpoints",
-        &serde_json::to_string(&[router])?,
-    )?;
-    let session = zenoh::open(zc)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("{e}"))
+    let session = exo_net::ZenohConfig::client(router)
+        .open()
         .context("opening the demo's Zenoh session")?;
     let beats: Beats = Default::default();
     let b = beats.clone();

@@ -13,28 +13,22 @@ pub fn config(file: Option<&Path>, listen: &[String], connect: &[String]) -> Res
             .with_context(|| format!("router config {}", p.display()))?,
         None => {
             let mut c = zenoh::Config::default();
-            set(&mut c, "scouting/multicast/enabled", "false")?;
+            set(&mut c, "scouting/multicast/enabled", &false)?;
             c
         }
     };
-    set(&mut c, "mode", "\"router\"")?;
+    set(&mut c, "mode", &"router")?;
     if !listen.is_empty() {
-        set(&mut c, "listen/endpoints", &serde_json::to_string(listen)?)?;
+        set(&mut c, "listen/endpoints", &listen)?;
     }
     if !connect.is_empty() {
-        set(
-            &mut c,
-            "connect/endpoints",
-            &serde_json::to_string(connect)?,
-        )?;
+        set(&mut c, "connect/endpoints", &connect)?;
     }
     Ok(c)
 }
 
-fn set(c: &mut zenoh::Config, key: &str, json5: &str) -> Result<()> {
-    c.insert_json5(key, json5)
-        .map_err(|e| anyhow::anyhow!("{e}"))
-        .with_context(|| format!("router config {key} = {json5}"))
+fn set(c: &mut zenoh::Config, key: &str, value: &impl serde::Serialize) -> Result<()> {
+    exo_net::set(c, key, value).context("router config")
 }
 
 /// Runs the router until SIGINT or SIGTERM.

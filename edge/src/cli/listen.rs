@@ -4,7 +4,7 @@
 //! when testing a device on the bench; it stores nothing).
 
 use anyhow::{Context, Result};
-use exo_edge::agent::ZenohConfig;
+use exo_net::ZenohConfig;
 use exo_schemas::keys::{parse_device_key, Stream};
 use exo_schemas::messages::JsonMessage;
 use exo_schemas::{Ack, DeviceStatus, GaitEvent, ImuBatch, JointTarget, PhaseEstimate};
@@ -25,9 +25,7 @@ struct Tally {
 
 /// Runs until `seconds` have passed (forever without).
 pub fn run(zenoh: ZenohConfig, fleet: &str, ack: bool, seconds: Option<f64>) -> Result<()> {
-    let session = zenoh::open(zenoh.build().map_err(anyhow::Error::msg)?)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("zenoh open: {e}"))?;
+    let session = zenoh.open()?;
     let sel = format!("exo/{fleet}/*/*");
     let tally = Arc::new(Mutex::new(Tally::default()));
     let t2 = tally.clone();
