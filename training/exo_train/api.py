@@ -129,7 +129,7 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
               progress=None, l2sp: float = 1e-3, select: bool = True, inner_val: float = 0.15,
               eval_every_s: float = 5.0, eval_stride: int = 2, adapt: str = "all",
               label_gate: float = 0.0, time_warp: float = 0.0, shift_aug: float = 0.0,
-              balance: float = 0.0) -> dict:
+              balance: float = 0.0, label_gate_max_drop: float = 0.5) -> dict:
     """Fine-tunes a base model on one user's labelled samples within `seconds`.
 
     `adapt` is what the wearer's data may change (`ADAPT`): "all" the weights; "head" the output
@@ -142,7 +142,9 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     the base model contradicts by more than that much phase: a retrospective label that is
     wrong by a whole stride (a missed or extra heel strike) is far from any plausible estimate,
     while the base's ordinary errors (a few % of the cycle) stay to be learned. The base's
-    pass over the windows counts in the budget.
+    pass over the windows counts in the budget. When the base contradicts more than
+    `label_gate_max_drop` of the training windows, it is the model that is off (an untrained or
+    foreign base), not the labels: the gate is then skipped (`gate_skipped` in the result).
 
     `time_warp`, `shift_aug` and `balance` are the training recipe's own augmentations
     (`train.RunConfig`: each window resampled in time by U(1 ± time_warp), random wearer shifts
@@ -188,9 +190,12 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     model = model_from_checkpoint(ck)
     before = evaluate_model(model, we)[0] if we is not None else None
     t_gate = time.time()
-    gated = 0
+    gated, gate_skipped = 0, False
     if label_gate > 0:
-        wt, dropped = gate_labels(model, wt, label_gate)
+        gw, dropped = gate_labels(model, wt, label_gate)
+        gate_skipped = dropped > label_gate_max_drop * len(wt.ends)
+    if label_gate > 0 and not gate_skipped:
+        wt = gw
         gated += dropped
         if wv is not None:
             wv, dropped = gate_labels(model, wv, label_gate)
@@ -264,13 +269,14 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
              "model": model.state_dict(), "mode": "fit",
              "finetune": {"steps": steps, "seconds": time.time() - t0, "holdout": holdout, "selected": selected,
                           "adapt": adapt, "lr": lr, "l2sp": l2sp, "time_warp": time_warp,
+                          "label_gate": label_gate, "gated_windows": gated, "gate_skipped": gate_skipped,
                           "shift_aug": shift_aug, "balance": balance,
                           "windows_train": int(len(wt.ends)), "eval_seconds": eval_s}}
     buf = io.BytesIO()
     torch.save(state, buf)
     return {"checkpoint": buf.getvalue(), "before": before, "after": after, "windows_train": int(len(wt.ends)),
             "steps": steps, "seconds": time.time() - t0, "selected": selected, "eval_seconds": eval_s,
-            "adapt": adapt, "gated_windows": gated}
+            "adapt": adapt, "gated_windows": gated, "gate_skipped": gate_skipped}
 
 
 def gate_labels(model: nn.Module, w: D.Windows, gate: float) -> tuple[D.Windows, int]:

@@ -433,8 +433,14 @@ def test_the_label_gate_drops_windows_the_base_contradicts(fitted, sim005_table)
     good_rate = 1 - sum(e in k for e in good.tolist()) / len(good)
     assert dropped == len(w.ends) - len(kept.ends)
     assert bad_rate > good_rate + 0.2, (bad_rate, good_rate)
-    r = fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=1.5, holdout=0.0, select=False, label_gate=0.25)
+    r = fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=1.5, holdout=0.0, select=False, label_gate=0.25,
+                  label_gate_max_drop=1.0)
     assert r["gated_windows"] > 0 and r["windows_train"] > 0  # the budget includes the base's pass
+    assert not r["gate_skipped"]
+    # A base that contradicts more than the allowed share of the labels is what is off: no gate.
+    r = fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=1.0, holdout=0.0, select=False, label_gate=0.25,
+                  label_gate_max_drop=0.0)
+    assert r["gate_skipped"] and r["gated_windows"] == 0
 
 
 def test_finetune_with_the_recipes_augmentations_records_them(fitted, sim005_table):
