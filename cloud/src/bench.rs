@@ -65,7 +65,7 @@ fn peer(
     connect: Option<u16>,
     via: Option<&str>,
 ) -> Result<zenoh::Session, CloudError> {
-    let loopback = |p: u16| vec![format!("tcp/127.0.0.1:{p}")];
+    let loopback = |p: u16| vec![exo_net::loopback(p)];
     let zc = match via {
         Some(r) => exo_net::ZenohConfig::client(r),
         None => exo_net::ZenohConfig {
@@ -78,10 +78,7 @@ fn peer(
 }
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .unwrap_or(17447)
+    exo_net::free_loopback_port().unwrap_or(17447)
 }
 
 /// One tick's (key, payload) per device.

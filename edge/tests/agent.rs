@@ -32,11 +32,7 @@ fn fixture(name: &str) -> PathBuf {
 }
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    exo_net::free_loopback_port().expect("a free loopback port")
 }
 
 fn key() -> SigningKey {
@@ -76,13 +72,12 @@ fn base_config(spool: &Path, connect: Option<u16>) -> AgentConfig {
 }
 
 fn peer(port: u16) -> zenoh::Session {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", r#""peer""#).unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    c.insert_json5("listen/endpoints", &format!(r#"["tcp/127.0.0.1:{port}"]"#))
-        .unwrap();
-    zenoh::open(c).wait().unwrap()
+    exo_net::ZenohConfig {
+        listen: vec![exo_net::loopback(port)],
+        ..Default::default()
+    }
+    .open()
+    .expect("a listening peer on loopback")
 }
 
 /// Stored batches by session: seqs in arrival order, and how often each seq arrived.

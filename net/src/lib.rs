@@ -129,6 +129,19 @@ pub fn set(
     })
 }
 
+/// A TCP port on loopback that was free a moment ago (bound, then released: the caller uses it
+/// at once, for a router or a peer it starts itself).
+pub fn free_loopback_port() -> std::io::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
+/// The TCP endpoint `tcp/127.0.0.1:{port}`.
+pub fn loopback(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
 /// Opens a session (blocking), the error as a [`NetError`].
 pub fn open(c: zenoh::Config) -> Result<zenoh::Session, NetError> {
     zenoh::open(c)

@@ -12,11 +12,7 @@ use std::path::Path;
 use std::time::Duration;
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    exo_net::free_loopback_port().expect("a free loopback port")
 }
 
 fn cloud(port: u16, store: &Path) -> Service {

@@ -10,27 +10,20 @@ use zenoh::Wait;
 
 /// A free TCP port on loopback.
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    exo_net::free_loopback_port().expect("a free loopback port")
 }
 
 /// A device-side peer connected to one service only: no multicast and no gossip, so that the
 /// services of tests running in parallel in this process never mesh with each other.
 pub fn peer(connect: u16) -> zenoh::Session {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", r#""peer""#).unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    c.insert_json5("scouting/gossip/enabled", "false").unwrap();
-    c.insert_json5(
-        "connect/endpoints",
-        &format!(r#"["tcp/127.0.0.1:{connect}"]"#),
-    )
+    let mut c = exo_net::ZenohConfig {
+        connect: vec![exo_net::loopback(connect)],
+        ..Default::default()
+    }
+    .build()
     .unwrap();
-    zenoh::open(c).wait().unwrap()
+    exo_net::set(&mut c, "scouting/gossip/enabled", &false).unwrap();
+    exo_net::open(c).unwrap()
 }
 
 /// The highest acknowledged seq per `device/session`, as the acks arrive.

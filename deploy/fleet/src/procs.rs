@@ -137,9 +137,7 @@ impl Drop for Proc {
 
 /// A free TCP port on loopback.
 pub fn free_port() -> Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
+    Ok(exo_net::free_loopback_port()?)
 }
 
 /// Waits until something accepts TCP connections on `127.0.0.1:port`.

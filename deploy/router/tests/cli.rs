@@ -4,7 +4,6 @@
 //! build the binary the fleet's fault and security tests start.)
 
 use std::io::{BufRead, BufReader};
-use std::net::TcpListener;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
@@ -14,10 +13,7 @@ use zenoh::Wait;
 const BIN: &str = env!("CARGO_BIN_EXE_exo-router");
 
 fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free loopback port")
+    exo_net::free_loopback_port().expect("a free loopback port")
 }
 
 /// The router's stderr, line by line, on a thread (so that the test can wait for a line and
@@ -64,14 +60,8 @@ fn wait_listening(port: u16, child: &mut Child, lines: &mpsc::Receiver<String>) 
 }
 
 fn client(endpoint: &str) -> zenoh::Session {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", "\"client\"").unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]"))
-        .unwrap();
-    zenoh::open(c)
-        .wait()
+    exo_net::ZenohConfig::client(endpoint)
+        .open()
         .expect("a client session through the router")
 }
 
