@@ -25,6 +25,7 @@ use crate::model::PhaseModel;
 use crate::rtalloc::{self, AllocStats};
 use crate::source::{SampleSource, SourceConfig};
 use crate::spool::{Spool, SpoolConfig, SpoolCounters};
+use crate::stepwise::{StepPlan, StepRequest, StridePredictor};
 use crate::update::{
     canary, check_contract, verify_model_update, verify_template_update, CanaryConfig, Contract,
     History, TemplateLimits, UpdateError,
@@ -39,7 +40,7 @@ use exo_schemas::{
 };
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender, TryRecvError, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -137,6 +138,31 @@ pub struct AgentConfig {
     pub canary: CanaryConfig,
     /// Safety limits applied to templates.
     pub template_limits: TemplateLimits,
+    /// Which planner makes the joint targets.
+    pub planner: PlannerConfig,
+}
+
+/// The trajectory planner's strategy.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Strategy {
+    /// Terrain templates θ(φ) (the paper's strategy 1; the per-wearer refit replaces them).
+    #[default]
+    Templates,
+    /// The step-wise predictor's next-stride curve at each heel strike of either leg (the
+    /// paper's strategy 2), the templates until it has a stride history.
+    Stepwise,
+}
+
+/// The planner section of the agent's config.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlannerConfig {
+    /// `templates` (default) or `stepwise`.
+    pub strategy: Strategy,
+    /// With `stepwise`: the folder `exo-train stride` exported (`stride.json` +
+    /// `stride.onnx`), for the source's layout.
+    pub stride_predictor: Option<PathBuf>,
 }
 
 impl Default for AgentConfig {
@@ -167,6 +193,7 @@ impl Default for AgentConfig {
             core: CoreConfig::default(),
             canary: CanaryConfig::default(),
             template_limits: TemplateLimits::default(),
+            planner: PlannerConfig::default(),
         }
     }
 }
@@ -313,6 +340,40 @@ struct RtParts {
     canary: CanaryConfig,
     rt_priority: Option<i32>,
     lock_memory: bool,
+    step: Option<StepChannels>,
+}
+
+/// The loop's side of the step-wise planner thread: requests out, predicted strides back
+/// (bounded queues of plain values: no allocation, never a wait).
+struct StepChannels {
+    requests: SyncSender<StepRequest>,
+    plans: Receiver<StepPlan>,
+}
+
+/// The planner thread: runs the step-wise predictor on each request and hands the curve back.
+/// Ends when the loop drops its request sender.
+fn planner_loop(
+    model: StridePredictor,
+    requests: Receiver<StepRequest>,
+    plans: SyncSender<StepPlan>,
+    errors: Arc<AtomicU64>,
+) {
+    let _span = tracing::info_span!("stride_planner", version = model.manifest().version).entered();
+    for r in requests {
+        match model.predict(&r) {
+            Ok(p) => {
+                if plans.try_send(p).is_err() {
+                    errors.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+            Err(e) => {
+                let n = errors.fetch_add(1, Ordering::Relaxed) + 1;
+                if n == 1 || n.is_multiple_of(1000) {
+                    tracing::warn!(error = %e, count = n, "stride prediction failed");
+                }
+            }
+        }
+    }
 }
 
 /// Locks the process's current and future pages in memory.
@@ -413,6 +474,8 @@ pub struct RtSummary {
     pub alloc_last_tick: Option<u64>,
     /// The process's memory was locked for the loop ([`AgentConfig::lock_memory`]).
     pub memory_locked: bool,
+    /// Step-wise requests the planner thread's queue could not take (it was still busy).
+    pub step_requests_dropped: u64,
 }
 
 /// CPU time the calling thread has run, µs (`None` where the clock is unavailable). One
@@ -540,7 +603,19 @@ fn rt_loop(mut p: RtParts) -> RtSummary {
                 continue;
             }
         };
+        if let Some(st) = p.step.as_ref() {
+            while let Ok(plan) = st.plans.try_recv() {
+                p.core.install_step_plan(&plan);
+            }
+        }
         let mut tick = p.core.tick(t, &buf[..n_ch]);
+        if let Some(st) = p.step.as_ref() {
+            if let Some(r) = p.core.take_step_request() {
+                if st.requests.try_send(*r).is_err() {
+                    s.step_requests_dropped += 1;
+                }
+            }
+        }
         s.ticks += 1;
         s.last_t_s = t;
         if let Some((until, base)) = watch {
@@ -864,6 +939,7 @@ struct Io {
     next_status: Instant,
     cmd: SyncSender<Command>,
     jobs: mpsc::Sender<Job>,
+    step_errors: Arc<AtomicU64>,
 }
 
 impl Io {
@@ -965,6 +1041,7 @@ impl Io {
             target_deg: [deg(tk.target_deg[0]), deg(tk.target_deg[1])],
             terrain: tk.terrain,
             template_versions: tk.template_versions,
+            stride_predictor_version: tk.stride_predictor_version,
             flags: tk.flags,
         };
         match msg.encode() {
@@ -1180,6 +1257,11 @@ impl Io {
             ("output_invalid", c.output_invalid),
             ("model_errors", c.model_errors),
             ("heel_strikes", c.heel_strikes),
+            ("step_requests", c.step_requests),
+            ("step_no_history", c.step_no_history),
+            ("step_plans", c.step_plans),
+            ("step_stale", c.step_stale),
+            ("step_errors", self.step_errors.load(Ordering::Relaxed)),
             ("model_ticks", c.model_ticks),
             ("fallback_ticks", c.fallback_ticks),
             ("late_starts", m.late_starts),
@@ -1260,6 +1342,7 @@ pub struct Agent {
     rt: Option<JoinHandle<RtSummary>>,
     io: Option<JoinHandle<(Option<DeviceStatus>, SpoolCounters)>>,
     updater: Option<JoinHandle<()>>,
+    planner: Option<JoinHandle<()>>,
     status: Arc<Mutex<Option<DeviceStatus>>>,
     session: String,
 }
@@ -1390,7 +1473,47 @@ impl Agent {
             template_versions.insert((t, s), v);
         }
         let model_version = model.as_ref().map(|m| m.manifest().version).unwrap_or(0);
-        let core = LoopCore::new(layout, rate_hz, window, core_cfg, model, templates);
+        let mut core = LoopCore::new(layout, rate_hz, window, core_cfg, model, templates);
+        let step_errors = Arc::new(AtomicU64::new(0));
+        let mut planner = None;
+        let mut step = None;
+        if cfg.planner.strategy == Strategy::Stepwise {
+            let dir = cfg.planner.stride_predictor.as_ref().ok_or_else(|| {
+                AgentError::Config(
+                    "planner.strategy is stepwise but planner.stride_predictor is not set \
+                     (the folder `exo-train stride` exported)"
+                        .into(),
+                )
+            })?;
+            let sp = StridePredictor::load_dir(dir).map_err(|e| {
+                AgentError::Config(format!("planner.stride_predictor {}: {e}", dir.display()))
+            })?;
+            let want: Vec<&str> = layout.joints.iter().map(|j| j.channel).collect();
+            if sp.manifest().layout != layout.id || sp.manifest().joints != want {
+                return Err(AgentError::Config(format!(
+                    "planner.stride_predictor {}: made for layout {} joints {:?}, the source is {} with {:?}",
+                    dir.display(),
+                    sp.manifest().layout,
+                    sp.manifest().joints,
+                    layout.id,
+                    want
+                )));
+            }
+            core.enable_stepwise(sp.manifest().history, sp.manifest().event_rule);
+            let (req_tx, req_rx) = mpsc::sync_channel::<StepRequest>(2);
+            let (plan_tx, plan_rx) = mpsc::sync_channel::<StepPlan>(2);
+            let errors = step_errors.clone();
+            planner = Some(
+                std::thread::Builder::new()
+                    .name("exo-planner".into())
+                    .spawn(move || planner_loop(sp, req_rx, plan_tx, errors))
+                    .map_err(|e| AgentError::Thread(format!("planner: {e}")))?,
+            );
+            step = Some(StepChannels {
+                requests: req_tx,
+                plans: plan_rx,
+            });
+        }
         let spool = Spool::open(cfg.spool.clone())?;
         let stop = Arc::new(AtomicBool::new(false));
         let (out_tx, out_rx) = mpsc::sync_channel::<TickMsg>(cfg.queue_ticks.max(16));
@@ -1429,6 +1552,7 @@ impl Agent {
             canary: cfg.canary,
             rt_priority: cfg.rt_priority,
             lock_memory: cfg.lock_memory,
+            step,
         };
         let rt = std::thread::Builder::new()
             .name("exo-rt".into())
@@ -1477,6 +1601,7 @@ impl Agent {
             next_status: Instant::now(),
             cmd: cmd_tx,
             jobs: job_tx,
+            step_errors,
             cfg,
         };
         let io = std::thread::Builder::new()
@@ -1488,6 +1613,7 @@ impl Agent {
             rt: Some(rt),
             io: Some(io),
             updater: Some(updater),
+            planner,
             status,
             session,
         })
@@ -1544,6 +1670,10 @@ impl Agent {
             u.join()
                 .map_err(|_| AgentError::Thread("updater panicked".into()))?;
         }
+        if let Some(p) = self.planner.take() {
+            p.join()
+                .map_err(|_| AgentError::Thread("planner panicked".into()))?;
+        }
         Ok(AgentReport {
             rt,
             status,
@@ -1563,6 +1693,9 @@ impl Drop for Agent {
             let _ = h.join();
         }
         if let Some(h) = self.updater.take() {
+            let _ = h.join();
+        }
+        if let Some(h) = self.planner.take() {
             let _ = h.join();
         }
     }

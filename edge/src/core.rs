@@ -6,6 +6,7 @@
 
 use crate::checks::{check_output, CheckConfig, SampleChecker, SampleFault};
 use crate::model::PhaseModel;
+use crate::stepwise::{EventRule, StepPlan, StepRequest, StrideHistory};
 use crate::tbe::{GaitEventRule, TimeBased};
 use crate::window::RingWindow;
 use exo_schemas::{PhaseFlags, SensorLayout, Terrain, TrajectoryTemplate};
@@ -99,8 +100,10 @@ pub struct Tick {
     pub target_deg: [f64; 2],
     /// Predicted reference-leg phase φ_{n+1}.
     pub phase_next: f64,
-    /// Versions of the templates planned from (0: none).
+    /// Versions of the templates planned from (0: none, or the step-wise planner's curve).
     pub template_versions: [u64; 2],
+    /// Version of the step-wise predictor whose curve was planned from (0: the templates).
+    pub stride_predictor_version: u64,
     /// The input fault of this sample, if any.
     pub fault: Option<SampleFault>,
 }
@@ -128,6 +131,16 @@ pub struct Counters {
     pub model_errors: u64,
     /// Heel strikes.
     pub heel_strikes: u64,
+    /// Step-wise planner: events (either leg) with a usable stride history, handed to the
+    /// predictor.
+    pub step_requests: u64,
+    /// Step-wise planner: events without one (after a gap, a stop, irregular strides): the
+    /// planner falls back to the templates until the next request is answered.
+    pub step_no_history: u64,
+    /// Step-wise planner: predicted strides installed.
+    pub step_plans: u64,
+    /// Step-wise planner: predictions that arrived after a newer event had superseded them.
+    pub step_stale: u64,
 }
 
 /// Templates per terrain for the two joints.
@@ -197,6 +210,16 @@ pub struct LoopCore {
     last: Option<(f64, f64, f64)>,
     calib: (f64, f64),
     counters: Counters,
+    stepwise: Option<Box<Stepwise>>,
+}
+
+/// The step-wise planner's state inside the loop: the stride history, the curve planned from,
+/// and the event whose prediction is awaited.
+#[derive(Debug)]
+struct Stepwise {
+    history: StrideHistory,
+    current: Option<StepPlan>,
+    awaited: Option<f64>,
 }
 
 impl LoopCore {
@@ -227,7 +250,48 @@ impl LoopCore {
             last: None,
             calib: (0.0, 0.0),
             counters: Counters::default(),
+            stepwise: None,
             cfg,
+        }
+    }
+
+    /// Turns the step-wise planner on for a predictor reading `k` strides cut by `rule`
+    /// (allocates once, here). From then on every event of either leg with a usable history
+    /// leaves a [`StepRequest`] ([`LoopCore::take_step_request`]); the loop plans from the
+    /// templates until a [`StepPlan`] is installed ([`LoopCore::install_step_plan`]), then from
+    /// that curve until a newer one replaces it or an event finds no usable history.
+    pub fn enable_stepwise(&mut self, k: usize, rule: EventRule) {
+        self.stepwise = Some(Box::new(Stepwise {
+            history: StrideHistory::new(k, rule),
+            current: None,
+            awaited: None,
+        }));
+    }
+
+    /// Turns the step-wise planner off (the templates plan again).
+    pub fn disable_stepwise(&mut self) {
+        self.stepwise = None;
+    }
+
+    /// The request left by this tick's event, once (None without the step-wise planner).
+    pub fn take_step_request(&mut self) -> Option<&StepRequest> {
+        self.stepwise.as_mut()?.history.take_request()
+    }
+
+    /// Installs the predictor's answer if it answers the latest request (a stale answer is
+    /// counted and dropped); returns whether it was installed. Copies, no allocation.
+    pub fn install_step_plan(&mut self, plan: &StepPlan) -> bool {
+        let Some(sw) = self.stepwise.as_mut() else {
+            return false;
+        };
+        if sw.awaited == Some(plan.t_s) {
+            sw.current = Some(*plan);
+            sw.awaited = None;
+            self.counters.step_plans += 1;
+            true
+        } else {
+            self.counters.step_stale += 1;
+            false
         }
     }
 
@@ -305,6 +369,11 @@ impl LoopCore {
                     self.counters.sample_gap += 1;
                     self.window.clear();
                     self.rule.reset();
+                    if let Some(sw) = self.stepwise.as_mut() {
+                        sw.history.reset();
+                        sw.current = None;
+                        sw.awaited = None;
+                    }
                 }
             }
             self.since_fault = 0;
@@ -402,6 +471,28 @@ impl LoopCore {
         } else {
             self.terrain
         };
+        let mut stepwise_plan = None;
+        if let Some(sw) = self.stepwise.as_mut() {
+            let j = self.joints.channels;
+            let ang = [(x[j[0]] as f64).to_degrees(), (x[j[1]] as f64).to_degrees()];
+            let events = sw.history.push(t, phase, ang);
+            if events.iter().any(|e| *e) {
+                // A pending request replaces the awaited one; an event without a usable
+                // history returns the plan to the templates.
+                if sw.history.has_request() {
+                    sw.awaited = Some(t);
+                    self.counters.step_requests += 1;
+                } else {
+                    sw.current = None;
+                    sw.awaited = None;
+                    self.counters.step_no_history += 1;
+                }
+            }
+            if standing {
+                sw.current = None;
+            }
+            stepwise_plan = sw.current.as_ref();
+        }
         let plan_t = terrain.unwrap_or(Terrain::LW);
         let target = |j: usize, ph: f64| {
             self.templates
@@ -409,9 +500,15 @@ impl LoopCore {
                 .map(|tpl| (tpl.angle_at(ph), tpl.version))
                 .unwrap_or((f64::NAN, 0))
         };
-        let (a0, v0) = target(0, next);
-        let (a1, v1) = target(1, next + self.cfg.other_leg_offset);
-        let target_deg = [a0, a1];
+        let (target_deg, v0, v1, stride_predictor_version) = match stepwise_plan {
+            // A predicted stride holds both joints against the reference leg's phase.
+            Some(p) => ([p.angle_at(0, next), p.angle_at(1, next)], 0, 0, p.version),
+            None => {
+                let (a0, v0) = target(0, next);
+                let (a1, v1) = target(1, next + self.cfg.other_leg_offset);
+                ([a0, a1], v0, v1, 0)
+            }
+        };
         Tick {
             t_s: t,
             phase,
@@ -429,6 +526,7 @@ impl LoopCore {
             target_deg,
             phase_next: next.rem_euclid(1.0),
             template_versions: [v0, v1],
+            stride_predictor_version,
             fault,
         }
     }

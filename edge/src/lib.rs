@@ -29,6 +29,7 @@ mod rowsoftmax;
 pub mod rtalloc;
 pub mod source;
 pub mod spool;
+pub mod stepwise;
 mod stream;
 pub mod tbe;
 pub mod template;

@@ -487,8 +487,11 @@ pub struct JointTarget {
     pub target_deg: [Option<f32>; 2],
     /// Terrain of the templates used.
     pub terrain: Option<Terrain>,
-    /// Versions of the templates used (0: none).
+    /// Versions of the templates used (0: none, or the step-wise planner's curve).
     pub template_versions: [u64; 2],
+    /// Version of the step-wise predictor whose next-stride curve was used (0: the templates).
+    #[serde(default)]
+    pub stride_predictor_version: u64,
     /// [`PhaseFlags`] bits of the estimate it was planned from.
     pub flags: PhaseFlags,
 }

@@ -328,6 +328,7 @@ fn golden_bytes() {
         target_deg: [Some(21.5), None],
         terrain: Some(Terrain::LW),
         template_versions: [2, 0],
+        stride_predictor_version: 0,
         flags: PhaseFlags(0),
     };
     check_golden("joint_target.json", &jt.encode().unwrap());

@@ -286,6 +286,20 @@ def main(argv=None) -> int:
                     help="drop the windows whose label the starting model contradicts by more than this many gait "
                          "cycles (default 0.15, the service's; 0: keep every window)")
 
+    sp = sub.add_parser("stride", help="fit and export the step-wise joint-angle predictor (the planner's "
+                                       "strategy 2: the next stride's hip curves from the last strides)")
+    sp.add_argument("--data", nargs="+", required=True, help="labelled dataset folder(s)")
+    sp.add_argument("--out", required=True, help="folder for stride.onnx, stride.json, checkpoint.pt, parity.json")
+    sp.add_argument("--train-subjects", nargs="+", help="default: every subject but the validation ones")
+    sp.add_argument("--val-subjects", nargs="+", help="early stopping on these (default: the last subject)")
+    sp.add_argument("--history", type=int, default=3, help="strides the predictor reads (K, default 3)")
+    sp.add_argument("--harmonics", type=int, default=8)
+    sp.add_argument("--hidden", type=int, default=128)
+    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--threads", type=int, default=2)
+    sp.add_argument("--id", default="stride", help="manifest id")
+    sp.add_argument("--version", type=int, default=1)
+
     a = p.parse_args(argv)
     try:
         if a.cmd in ("fit", "pretrain"):
@@ -377,6 +391,17 @@ def main(argv=None) -> int:
                 print(f"{r.name}: clean {summary['table'][0]['rows'][r.name]['phase_rmse_pct']:.2f} %, "
                       f"{ok}/{len(heads)} headline shifts within +{summary['bar_relative_pct']:.0f} %")
             print(f"report: {a.out}/report.md")
+        elif a.cmd == "stride":
+            import torch
+
+            from .stride import fit_dirs
+
+            torch.set_num_threads(a.threads)
+            m = fit_dirs(a.data, Path(a.out), a.train_subjects, a.val_subjects, a.history, a.harmonics, a.hidden,
+                         a.seed, a.id, a.version)
+            mt = m["metrics"]
+            print(f"validation {mt['val_rmse_deg']:.2f}° per stride (the last stride replayed: "
+                  f"{mt['val_last_stride_rmse_deg']:.2f}°); exported to {a.out} (stride.onnx, stride.json)")
         elif a.cmd == "finetune":
             from .api import fine_tune_dirs
 
