@@ -114,6 +114,22 @@ enum Cmd {
         #[arg(long)]
         system_allocator: bool,
     },
+    /// Time the step-wise planner: the prediction at a gait event (planner thread) and the
+    /// stride bookkeeping on every tick (loop thread).
+    BenchStride {
+        /// The folder `exo-train stride` exported (stride.json + stride.onnx).
+        #[arg(long)]
+        predictor: PathBuf,
+        /// Timed predictions.
+        #[arg(long, default_value_t = 2000)]
+        iters: usize,
+        /// Untimed predictions first.
+        #[arg(long, default_value_t = 100)]
+        warmup: usize,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Run the agent: the 100 Hz loop, Zenoh streaming, the outbox and updates.
     Run {
         /// Config file (JSON5; see edge/README.md). Without it, the defaults: a simulated
@@ -525,6 +541,12 @@ fn main() -> Result<()> {
                 },
             )
         }
+        Cmd::BenchStride {
+            predictor,
+            iters,
+            warmup,
+            json,
+        } => cli::bench::run_stride(&predictor, iters, warmup, json),
         Cmd::Run {
             config,
             device,

@@ -23,14 +23,17 @@ Rows (strategies):
   strategy 2);
 - `stepwise` — the same predictor run at the heel strikes of both legs (every half cycle, on
   the last K cycles ending at that event), so a change of terrain reaches the plan half a
-  stride sooner.
+  stride sooner;
+- `next-stride-oracle` — the stride that *follows* each event (either leg), binned against the
+  edge's phase: what a perfect step-wise predictor would give, a floor set by the phase
+  estimate and the within-stride variation (labelled oracle: it reads the future).
 Before a row has its history (the first strides, after a stop) it plans from `fleet-lw`.
 
     .venv/bin/python training/bench/trajectory.py --data /tmp/data/gt-hipexo-100 \\
         --folds runs/bench-shift/folds.json --runs runs/bench-shift/runs/tcn-warp-shift-s1-w100 \\
         --out runs/trajectory
 
-Resumable: the phase estimates (OUT/phase/SUBJECT.npz), the predictors (OUT/predictors/foldK.pt)
+Resumable: the phase estimates (OUT/phase/foldK-SUBJECT.npz), the predictors (OUT/predictors/foldK.pt)
 and the per-subject results (OUT/results/SUBJECT.json) are kept. Writes OUT/report.md,
 OUT/summary.json and OUT/transition.png (planned and measured traces over a transition).
 """
@@ -52,7 +55,7 @@ from exo_train.metrics import g_to_phase  # noqa: E402
 from exo_train.models import TERRAINS  # noqa: E402
 
 HARMONICS = 6  # the fleet templates' smoothing (`exo_gait::templates::HARMONICS`)
-ROWS = ["fleet-lw", "fleet-terrain-oracle", "last-stride", "stepwise-stride", "stepwise"]
+ROWS = ["fleet-lw", "fleet-terrain-oracle", "last-stride", "stepwise-stride", "stepwise", "next-stride-oracle"]
 
 
 def log(msg: str) -> None:
@@ -106,7 +109,7 @@ def estimates(a, ds: D.Dataset, subject: str, run: Path, out: Path) -> list[tupl
     if a.phase == "reference":
         return [(np.where(s.labelled, s.phase, np.nan).astype(np.float64), np.where(s.labelled, s.rate, np.nan))
                 for s in ds.sessions]
-    p = out / "phase" / f"{subject}.npz"
+    p = out / "phase" / f"{run.name}-{subject}.npz"  # a subject is a test subject of one fold, validation of another
     if p.exists():
         z = np.load(p)
         return [(z[f"phi{i}"], z[f"rate{i}"]) for i in range(int(z["n"]))]
@@ -160,7 +163,8 @@ def plan(a, ds: D.Dataset, s: D.Session, phi: np.ndarray, rate: np.ndarray, flee
     K = model.cfg.history
     # At each event (sample index), per row, the curve planned from until the next event; None
     # where the row has no history there (it plans from the fleet template).
-    at_event: dict[str, dict[int, np.ndarray | None]] = {r: {} for r in ("last-stride", "stepwise-stride", "stepwise")}
+    at_event: dict[str, dict[int, np.ndarray | None]] = {
+        r: {} for r in ("last-stride", "stepwise-stride", "stepwise", "next-stride-oracle")}
     for off in (0.0, 0.5):
         st = S.strides(ang, phi, ds.rate_hz, offset=off)
         keys, hist, durs = [], [], []
@@ -171,6 +175,8 @@ def plan(a, ds: D.Dataset, s: D.Session, phi: np.ndarray, rate: np.ndarray, flee
                 at_event["last-stride"][e] = st.curves[j] if one else None
                 at_event["stepwise-stride"][e] = None
             at_event["stepwise"][e] = None
+            nxt_ok = j + 1 < len(st.start) and S.history_ok(st, j + 1, 1) and st.duration_s[j + 1] <= 3.0
+            at_event["next-stride-oracle"][e] = st.curves[j + 1] if nxt_ok else None
             if S.history_ok(st, j, K):
                 keys.append(e)
                 hist.append(st.curves[j + 1 - K: j + 1])
@@ -186,12 +192,23 @@ def plan(a, ds: D.Dataset, s: D.Session, phi: np.ndarray, rate: np.ndarray, flee
                     at_event["stepwise-stride"][e] = c
     out = {r: np.full((2, n), np.nan) for r in ROWS}
     cur: dict[str, np.ndarray | None] = {r: None for r in at_event}
+    # With `--blend-ticks`, the switch to a new curve is blended: the jump between the last
+    # target and the new curve's decays linearly over that many ticks. The edge switches at once
+    # (blend 0): blending over 10 / 25 ticks raised the validation subjects' RMSE from 6.67° to
+    # 6.81° / 6.99° (docs/trajectory-hipexo10).
+    jump = {r: np.zeros(2) for r in at_event}
+    since = {r: 10 ** 9 for r in at_event}
+    last = {r: None for r in at_event}
+    blend = a.blend_ticks
     for i in range(n - 1):
+        switched = set()
         for r, evs in at_event.items():
-            if i in evs:
+            if i in evs and evs[i] is not cur[r]:
                 cur[r] = evs[i]
+                switched.add(r)
         if not (np.isfinite(phi[i]) and np.isfinite(rate[i])):
             cur = {r: None for r in cur}  # the edge's gap: the history starts again
+            last = {r: None for r in cur}
             continue
         nxt = phi[i] + rate[i]
         oracle = fleet.get(int(s.terrain[i + 1]), lw)
@@ -200,8 +217,15 @@ def plan(a, ds: D.Dataset, s: D.Session, phi: np.ndarray, rate: np.ndarray, flee
         for row, c, template in plans:
             # Templates index the other joint by the other leg's phase (φ + 0.5, as the edge);
             # a stride curve holds both joints against the reference leg's phase.
-            out[row][0, i + 1] = at(c[0], nxt)
-            out[row][1, i + 1] = at(c[1], nxt + (0.5 if template else 0.0))
+            v = np.array([at(c[0], nxt), at(c[1], nxt + (0.5 if template else 0.0))])
+            if row in at_event:
+                if row in switched and blend > 0 and last[row] is not None:
+                    jump[row], since[row] = last[row] - v, 0
+                w = max(0.0, 1.0 - since[row] / blend) if blend > 0 else 0.0
+                since[row] += 1
+                v = v + w * jump[row]
+                last[row] = v
+            out[row][:, i + 1] = v
     return out
 
 
@@ -216,7 +240,7 @@ def score(pl: np.ndarray, meas: np.ndarray, m: np.ndarray) -> dict:
 
 
 def subject_result(a, ds: D.Dataset, subject: str, fold: dict, k: int, out: Path, fleet, model) -> dict:
-    p = out / "results" / f"{subject}.json"
+    p = out / ("results" if a.on == "test" else "results-val") / f"{subject}.json"
     if p.exists():
         return json.loads(p.read_text())
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -257,12 +281,16 @@ def figure(a, ds: D.Dataset, subject: str, fold: dict, k: int, out: Path, fleet,
 
     sub = ds.select([subject])
     est = estimates(a, sub, subject, Path(a.runs) / f"fold{k}", out)
+    r4 = int(4 * ds.rate_hz)
     for s, (phi, rate) in zip(sub.sessions, est):
-        idx = np.flatnonzero(s.transition & s.walking)
-        if not len(idx):
+        # the first transition after at least 4 s of stable walking with estimates
+        stable = s.walking & ~s.transition & np.isfinite(phi)
+        idx = [i for i in np.flatnonzero(s.transition & s.walking)
+               if i >= r4 and stable[i - r4: i].mean() > 0.9]
+        if not idx:
             continue
         c = int(idx[0])
-        lo, hi = max(0, c - int(4 * ds.rate_hz)), min(len(s), c + int(6 * ds.rate_hz))
+        lo, hi = c - r4, min(len(s), c + int(6 * ds.rate_hz))
         pl = plan(a, ds, s, phi, rate, fleet, model)
         t = np.arange(lo, hi) / ds.rate_hz
         fig, ax = plt.subplots(figsize=(10, 3.6))
@@ -330,6 +358,11 @@ def main(argv=None) -> None:
     ap.add_argument("--harmonics", type=int, default=8)
     ap.add_argument("--hidden", type=int, default=128)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--blend-ticks", type=int, default=0,
+                    help="blend the switch to a new curve over this many ticks (0: switch at once)")
+    ap.add_argument("--on", choices=["test", "val"], default="test",
+                    help="score each fold's test subjects (the report) or its validation subject (for "
+                         "choosing planner settings without looking at a test subject)")
     ap.add_argument("--phase", choices=["edge", "reference"], default="edge",
                     help="plan at the fold model's estimate (what the edge has) or at the reference labels "
                          "(a diagnostic: what a perfect estimator would give)")
@@ -345,12 +378,18 @@ def main(argv=None) -> None:
         fleet = fleet_templates(ds.select(f["train"] + f["val"]))
         model = predictor(a, ds, f, k, out)
         records[k + 1] = json.loads((out / "predictors" / f"fold{k}.json").read_text())
-        for s in f["test"]:
+        for s in f[a.on]:
             res = subject_result(a, ds, s, f, k, out, fleet, model)
             log(f"fold {k + 1} {s}: " + ", ".join(f"{r} {res['rows'][r]['all']['rmse_deg']:.2f}°" for r in ROWS))
             results.append(res)
-        if k == 0 and not (out / "transition.png").exists():
+        if k == 0 and a.on == "test" and not (out / "transition.png").exists():
             figure(a, ds, f["test"][0], f, k, out, fleet, model)
+    if a.on == "val":
+        summary = {r: {p: mean_of(results, r, p, "rmse_deg") for p in ("all", "stable", "transitions")}
+                   for r in ROWS}
+        (out / "summary-val.json").write_text(json.dumps(summary, indent=1))
+        log("validation subjects: " + ", ".join(f"{r} {v['all']:.2f}°" for r, v in summary.items()))
+        return
     report(a, results, out, records)
 
 

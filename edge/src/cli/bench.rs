@@ -243,3 +243,60 @@ const PROFILE_RUNS: usize = 200;
 
 /// The tract version this binary links (the workspace pins it).
 pub const TRACT_VERSION: &str = "0.23.10";
+
+/// `exo-edge bench-stride`: the step-wise planner's two costs — the loop thread's per-tick
+/// stride bookkeeping ([`exo_edge::stepwise::StrideHistory::push`]) and the planner thread's
+/// prediction at an event ([`StridePredictor::predict`]) — on a synthetic steady walk.
+pub fn run_stride(dir: &Path, iters: usize, warmup: usize, json: bool) -> Result<()> {
+    use exo_edge::stepwise::{StrideHistory, StridePredictor};
+    use std::time::Instant;
+    let p = StridePredictor::load_dir(dir).with_context(|| format!("{}", dir.display()))?;
+    let m = p.manifest();
+    let mut h = StrideHistory::new(m.history, m.event_rule);
+    let hip = |ph: f64| -20.0 + 25.0 * (std::f64::consts::TAU * ph).cos();
+    let mut push_ns = Vec::with_capacity(iters + warmup);
+    let mut request = None;
+    let n = (iters + warmup).max(100 * (m.history + 3));
+    for i in 0..n {
+        let t = i as f64 * 0.01;
+        let ph = (t / 1.1).rem_euclid(1.0);
+        let t0 = Instant::now();
+        h.push(t, ph, [hip(ph), hip(ph + 0.5)]);
+        push_ns.push(t0.elapsed().as_secs_f64() * 1e9);
+        if let Some(r) = h.take_request() {
+            request = Some(*r);
+        }
+    }
+    let r = request.context("no stride history formed on the synthetic walk")?;
+    let mut us = Vec::with_capacity(iters);
+    for i in 0..iters + warmup {
+        let t0 = Instant::now();
+        let plan = p.predict(&r)?;
+        let dt = t0.elapsed().as_secs_f64() * 1e6;
+        std::hint::black_box(plan);
+        if i >= warmup {
+            us.push(dt);
+        }
+    }
+    let mut push = push_ns[warmup.min(push_ns.len())..].to_vec();
+    let out = serde_json::json!({
+        "predictor": dir.display().to_string(), "version": m.version, "history": m.history,
+        "predict_us": {"p50": percentile(&mut us, 50.0), "p99": percentile(&mut us, 99.0),
+                       "max": us.iter().cloned().fold(0.0, f64::max), "runs": us.len()},
+        "history_push_ns": {"p50": percentile(&mut push, 50.0), "p99": percentile(&mut push, 99.0),
+                            "max": push.iter().cloned().fold(0.0, f64::max)},
+    });
+    if json {
+        println!("{out}");
+    } else {
+        println!(
+            "stride predictor {} v{} (K = {}): prediction at an event p50 {:.0} µs, p99 {:.0} µs, max {:.0} µs ({} runs); \
+             stride bookkeeping per tick p50 {:.0} ns, p99 {:.0} ns",
+            m.id, m.version, m.history, out["predict_us"]["p50"].as_f64().unwrap_or(0.0),
+            out["predict_us"]["p99"].as_f64().unwrap_or(0.0), out["predict_us"]["max"].as_f64().unwrap_or(0.0),
+            us.len(), out["history_push_ns"]["p50"].as_f64().unwrap_or(0.0),
+            out["history_push_ns"]["p99"].as_f64().unwrap_or(0.0)
+        );
+    }
+    Ok(())
+}
