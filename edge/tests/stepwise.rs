@@ -66,6 +66,16 @@ fn the_exported_predictor_gives_in_tract_what_it_gave_in_torch() {
 }
 
 #[test]
+fn the_shipped_predictor_loads_for_the_hipexo10_layout() {
+    let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models/stride-hipexo10");
+    let p = StridePredictor::load_dir(&d).unwrap();
+    assert_eq!(p.manifest().layout, "hipexo10");
+    let layout = exo_schemas::layout("hipexo10").unwrap();
+    let want: Vec<&str> = layout.joints.iter().map(|j| j.channel).collect();
+    assert_eq!(p.manifest().joints, want);
+}
+
+#[test]
 fn a_predictor_folder_that_does_not_hold_together_is_refused_with_the_reason() {
     let d = tempfile::tempdir().unwrap();
     let copy = |man: &str| {

@@ -33,6 +33,7 @@ use arrow_array::RecordBatch;
 use arrow_schema::DataType;
 use exo_gait::dataset::{write_recording, DatasetInfo};
 use exo_gait::recording::{transition_flags, Labels, Recording};
+use exo_gait::GaitError;
 use exo_schemas::{layout, Terrain};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use std::collections::BTreeMap;
@@ -100,14 +101,18 @@ impl ChannelMapping {
     /// Reads and validates a mapping file.
     pub fn read(path: &Path) -> Result<ChannelMapping, SimError> {
         let text = std::fs::read_to_string(path).map_err(|e| SimError::io(path, e))?;
-        let m: ChannelMapping = json5::from_str(&text).map_err(|e| SimError::Format {
-            path: path.to_path_buf(),
-            reason: format!("channel mapping: {e}"),
+        let m: ChannelMapping = json5::from_str(&text).map_err(|e| {
+            SimError::Gait(GaitError::Format {
+                path: path.to_path_buf(),
+                reason: format!("channel mapping: {e}"),
+            })
         })?;
         let l = layout(&m.layout)?;
-        let fmt = |reason: String| SimError::Format {
-            path: path.to_path_buf(),
-            reason,
+        let fmt = |reason: String| {
+            SimError::Gait(GaitError::Format {
+                path: path.to_path_buf(),
+                reason,
+            })
         };
         for name in m.channels.keys() {
             if l.index_of(name).is_none() {
@@ -151,25 +156,26 @@ struct Table {
 
 impl Table {
     fn index(&self, name: &str, path: &Path) -> Result<usize, SimError> {
-        self.names
-            .iter()
-            .position(|n| n == name)
-            .ok_or_else(|| SimError::Format {
+        self.names.iter().position(|n| n == name).ok_or_else(|| {
+            SimError::Gait(GaitError::Format {
                 path: path.to_path_buf(),
                 reason: format!(
                     "column `{name}` not found (columns: {})",
                     self.names.join(", ")
                 ),
             })
+        })
     }
 }
 
 fn read_csv(path: &Path) -> Result<Table, SimError> {
     let text = std::fs::read_to_string(path).map_err(|e| SimError::io(path, e))?;
     let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let header = lines.next().ok_or_else(|| SimError::Format {
-        path: path.to_path_buf(),
-        reason: "empty file".into(),
+    let header = lines.next().ok_or_else(|| {
+        SimError::Gait(GaitError::Format {
+            path: path.to_path_buf(),
+            reason: "empty file".into(),
+        })
     })?;
     let delim = if header.contains(';') && !header.contains(',') {
         ';'
@@ -185,7 +191,7 @@ fn read_csv(path: &Path) -> Result<Table, SimError> {
     for (row, line) in lines.enumerate() {
         let cells: Vec<&str> = line.split(delim).collect();
         if cells.len() != names.len() {
-            return Err(SimError::Format {
+            return Err(SimError::Gait(GaitError::Format {
                 path: path.to_path_buf(),
                 reason: format!(
                     "line {}: {} fields, header has {}",
@@ -193,7 +199,7 @@ fn read_csv(path: &Path) -> Result<Table, SimError> {
                     cells.len(),
                     names.len()
                 ),
-            });
+            }));
         }
         for (j, c) in cells.iter().enumerate() {
             let c = c.trim().trim_matches('"');
@@ -210,9 +216,11 @@ fn read_csv(path: &Path) -> Result<Table, SimError> {
 
 fn read_parquet(path: &Path) -> Result<Table, SimError> {
     let f = std::fs::File::open(path).map_err(|e| SimError::io(path, e))?;
-    let fmt = |reason: String| SimError::Format {
-        path: path.to_path_buf(),
-        reason,
+    let fmt = |reason: String| {
+        SimError::Gait(GaitError::Format {
+            path: path.to_path_buf(),
+            reason,
+        })
     };
     let reader = ParquetRecordBatchReaderBuilder::try_new(f)
         .and_then(|b| b.build())
@@ -367,15 +375,17 @@ pub fn read_mapped(
         Some("parquet") => read_parquet(path)?,
         Some("csv") | Some("txt") => read_csv(path)?,
         _ => {
-            return Err(SimError::Format {
+            return Err(SimError::Gait(GaitError::Format {
                 path: path.to_path_buf(),
                 reason: "expected a .csv or .parquet file".into(),
-            })
+            }))
         }
     };
-    let fmt = |reason: String| SimError::Format {
-        path: path.to_path_buf(),
-        reason,
+    let fmt = |reason: String| {
+        SimError::Gait(GaitError::Format {
+            path: path.to_path_buf(),
+            reason,
+        })
     };
     let n = table.num.first().map(|c| c.len()).unwrap_or(0);
     if n < 2 {

@@ -4,6 +4,7 @@ use crate::SimError;
 use arrow_array::{Array, Float32Array, Float64Array, Int8Array, RecordBatch, StringArray};
 use exo_gait::dataset::{write_recording, DatasetInfo};
 use exo_gait::recording::{transition_flags, Labels, Recording};
+use exo_gait::GaitError;
 use exo_schemas::{layout, Terrain};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use std::path::{Path, PathBuf};
@@ -54,15 +55,19 @@ pub fn rate_from_wraps(n: usize, hs: &[usize]) -> Vec<f32> {
 
 fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a T, SimError> {
     b.column_by_name(name)
-        .ok_or_else(|| SimError::Format {
-            path: path.to_path_buf(),
-            reason: format!("missing column `{name}`"),
+        .ok_or_else(|| {
+            SimError::Gait(GaitError::Format {
+                path: path.to_path_buf(),
+                reason: format!("missing column `{name}`"),
+            })
         })?
         .as_any()
         .downcast_ref::<T>()
-        .ok_or_else(|| SimError::Format {
-            path: path.to_path_buf(),
-            reason: format!("column `{name}` has an unexpected type"),
+        .ok_or_else(|| {
+            SimError::Gait(GaitError::Format {
+                path: path.to_path_buf(),
+                reason: format!("column `{name}` has an unexpected type"),
+            })
         })
 }
 
@@ -70,9 +75,11 @@ fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str, path: &Path) -> Result<&'
 pub fn read_gt_hipexo_subject(path: &Path) -> Result<Vec<Recording>, SimError> {
     let l = layout("hipexo10")?;
     let file = std::fs::File::open(path).map_err(|e| SimError::io(path, e))?;
-    let fmt = |e: String| SimError::Format {
-        path: path.to_path_buf(),
-        reason: e,
+    let fmt = |e: String| {
+        SimError::Gait(GaitError::Format {
+            path: path.to_path_buf(),
+            reason: e,
+        })
     };
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| fmt(e.to_string()))?

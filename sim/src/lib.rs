@@ -28,33 +28,18 @@ use exo_gait::recording::Recording;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Errors of the simulator, the dataset reader/writer and the importers.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
-    /// A file or folder could not be read or written.
-    #[error("{path}: {source}")]
-    Io {
-        /// The path.
-        path: PathBuf,
-        /// The I/O error.
-        source: std::io::Error,
-    },
-    /// A file does not have the expected format or columns.
-    #[error("{path}: {reason}")]
-    Format {
-        /// The path.
-        path: PathBuf,
-        /// What is wrong.
-        reason: String,
-    },
+    /// A file could not be read or written or does not have the expected format (the
+    /// dataset's own errors: one type for every file the project reads).
+    #[error(transparent)]
+    Gait(#[from] exo_gait::GaitError),
     /// A layout or label is unknown.
     #[error(transparent)]
     Schema(#[from] exo_schemas::SchemaError),
-    /// The dataset reader or writer failed.
-    #[error(transparent)]
-    Gait(#[from] exo_gait::GaitError),
     /// An argument is out of range.
     #[error("{0}")]
     Invalid(String),
@@ -62,10 +47,10 @@ pub enum SimError {
 
 impl SimError {
     pub(crate) fn io(path: &Path, source: std::io::Error) -> SimError {
-        SimError::Io {
+        SimError::Gait(exo_gait::GaitError::Io {
             path: path.to_path_buf(),
             source,
-        }
+        })
     }
 }
 

@@ -34,3 +34,22 @@ def test_shipped_model_holds_the_export_contract(model_dir):
         x = np.asarray(x, dtype=np.float32).reshape(1, channels, man["window"])
         got = sess.run(None, {name: x})
         np.testing.assert_allclose(got[0][0], np.asarray(want[0], dtype=np.float32), atol=parity["tolerance"])
+
+
+def test_shipped_stride_predictor_holds_its_contract():
+    """`models/stride-hipexo10`: the manifest's digest is the graph's, its checkpoint loads, and
+    torch, onnxruntime and tract agree on it (`stride.parity` re-run)."""
+    import torch
+
+    from exo_train import stride as S
+
+    d = ROOT / "models" / "stride-hipexo10"
+    man = json.loads((d / "stride.json").read_text())
+    assert man["kind"] == S.STRIDE_MANIFEST and man["layout"] == "hipexo10" and man["grid"] == S.GRID
+    assert man["joints"] == D.JOINT_CHANNELS["hipexo10"]
+    assert hashlib.sha256((d / "stride.onnx").read_bytes()).hexdigest() == man["sha256"]
+    assert "AB05" not in man["fitted_on"] and man["metrics"]["val_subjects"] == ["AB05"]
+    m = S.predictor_from_checkpoint(torch.load(d / "checkpoint.pt", weights_only=False))
+    assert m.cfg.history == man["history"]
+    rep = S.parity(d / "stride.onnx", m)
+    assert rep["onnxruntime_max_abs_err_deg"] <= S.TOL and rep["tract_max_abs_err_deg"] <= S.TOL
