@@ -49,6 +49,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from exo_train import data as D  # noqa: E402
 from exo_train import stride as S  # noqa: E402
 from exo_train.metrics import g_to_phase  # noqa: E402
@@ -272,6 +273,50 @@ def subject_result(a, ds: D.Dataset, subject: str, fold: dict, k: int, out: Path
     return res
 
 
+def adapted_result(a, ds: D.Dataset, subject: str, fold: dict, k: int, out: Path, fleet, model) -> dict:
+    """Per-wearer adaptation of the step-wise predictor from the wearer's own strides, without a
+    label: the first `--adapt-minutes` of the wearer's walking (whole trials, in the order of
+    `learning_curve.walking_order`) cut and binned by the *edge's* phase estimate, exactly what
+    the device measures; the fold's predictor fine-tuned on them (the last quarter of those
+    strides for early stopping, the fold's predictor kept when no epoch beats it there);
+    both scored on the wearer's held-out trials (the last repetition of every circuit)."""
+    import learning_curve as LC
+
+    # a subject is a test subject of one fold and the validation subject of another
+    p = out / f"results-adapt-{a.adapt_minutes:g}{'-val' if a.on == 'val' else ''}" / f"{subject}.json"
+    if p.exists():
+        return json.loads(p.read_text())
+    p.parent.mkdir(parents=True, exist_ok=True)
+    sub = ds.select([subject])
+    est = estimates(a, sub, subject, Path(a.runs) / f"fold{k}", out)
+    order, held = LC.walking_order(sub.sessions)
+    pool = set(LC.first_minutes(sub.sessions, order, a.adapt_minutes, ds.rate_hz))
+    own = [S.strides(joint_angles_deg(ds, s), phi, ds.rate_hz, offset=off)
+           for s, (phi, _) in zip(sub.sessions, est) if LC.trial_of(s.session) in pool for off in (0.0, 0.5)]
+    h, d, o, y = S.samples(own, model.cfg.history)
+    cut = int(0.75 * len(y))
+    adapted, rec = S.fit_predictor((h[:cut], d[:cut], o[:cut], y[:cut]), (h[cut:], d[cut:], o[cut:], y[cut:]),
+                                   init=model, epochs=60, lr=a.adapt_lr, patience=8, seed=a.seed)
+    rows = {"fleet-lw": [], "stepwise": [], "stepwise-adapted": []}
+    meas, walk = [], []
+    for s, (phi, rate) in zip(sub.sessions, est):
+        if LC.trial_of(s.session) not in held:
+            continue
+        base = plan(a, ds, s, phi, rate, fleet, model)
+        mine = plan(a, ds, s, phi, rate, fleet, adapted)
+        rows["fleet-lw"].append(base["fleet-lw"])
+        rows["stepwise"].append(base["stepwise"])
+        rows["stepwise-adapted"].append(mine["stepwise"])
+        meas.append(joint_angles_deg(ds, s))
+        walk.append(s.walking)
+    m, w = np.concatenate(meas, axis=1), np.concatenate(walk)
+    res = {"subject": subject, "fold": k + 1, "minutes": a.adapt_minutes, "pool_trials": sorted(pool),
+           "held_trials": sorted(held), "strides": int(len(y)), "finetune": rec,
+           "rows": {r: score(np.concatenate(v, axis=1), m, w) for r, v in rows.items()}}
+    p.write_text(json.dumps(res, indent=1))
+    return res
+
+
 def figure(a, ds: D.Dataset, subject: str, fold: dict, k: int, out: Path, fleet, model) -> None:
     """Fig. 13 of the paper on real data: planned and measured left hip angle over the first
     transition of the subject's first session that has one."""
@@ -360,6 +405,11 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--blend-ticks", type=int, default=0,
                     help="blend the switch to a new curve over this many ticks (0: switch at once)")
+    ap.add_argument("--adapt-minutes", type=float, default=0.0,
+                    help="per-wearer adaptation: fine-tune each fold's predictor on the first M minutes of the "
+                         "wearer's own strides (cut by the edge's phase, no labels) and score base and adapted on "
+                         "the wearer's held-out trials (OUT/results-adapt-M)")
+    ap.add_argument("--adapt-lr", type=float, default=5e-4)
     ap.add_argument("--on", choices=["test", "val"], default="test",
                     help="score each fold's test subjects (the report) or its validation subject (for "
                          "choosing planner settings without looking at a test subject)")
@@ -378,12 +428,28 @@ def main(argv=None) -> None:
         fleet = fleet_templates(ds.select(f["train"] + f["val"]))
         model = predictor(a, ds, f, k, out)
         records[k + 1] = json.loads((out / "predictors" / f"fold{k}.json").read_text())
+        if a.adapt_minutes:
+            for s in f[a.on]:
+                res = adapted_result(a, ds, s, f, k, out, fleet, model)
+                log(f"fold {k + 1} {s}: {res['strides']} own strides; " + ", ".join(
+                    f"{r} {v['rmse_deg']:.2f}°" for r, v in res["rows"].items()))
+                results.append(res)
+            continue
         for s in f[a.on]:
             res = subject_result(a, ds, s, f, k, out, fleet, model)
             log(f"fold {k + 1} {s}: " + ", ".join(f"{r} {res['rows'][r]['all']['rmse_deg']:.2f}°" for r in ROWS))
             results.append(res)
         if k == 0 and a.on == "test" and not (out / "transition.png").exists():
             figure(a, ds, f["test"][0], f, k, out, fleet, model)
+    if a.adapt_minutes:
+        summary = {r: float(np.mean([x["rows"][r]["rmse_deg"] for x in results])) for r in results[0]["rows"]}
+        rel = [x["rows"]["stepwise-adapted"]["rmse_deg"] / x["rows"]["stepwise"]["rmse_deg"] - 1 for x in results]
+        summary["adapted_vs_stepwise_pct"] = {"mean": 100 * float(np.mean(rel)), "worst": 100 * float(np.max(rel)),
+                                              "better": int(sum(r < 0 for r in rel)), "subjects": len(rel)}
+        (out / f"summary-adapt-{a.adapt_minutes:g}{'-val' if a.on == 'val' else ''}.json").write_text(
+            json.dumps(summary, indent=1))
+        log(f"after {a.adapt_minutes:g} min of the wearer's own strides: {summary}")
+        return
     if a.on == "val":
         summary = {r: {p: mean_of(results, r, p, "rmse_deg") for p in ("all", "stable", "transitions")}
                    for r in ROWS}

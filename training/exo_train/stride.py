@@ -206,20 +206,27 @@ def samples(ss: list[Strides], history: int, max_ratio: float = 1.6) -> tuple[np
 
 def fit_predictor(train: tuple, val: tuple, cfg: PredictorConfig | None = None, epochs: int = 200,
                   lr: float = 2e-3, weight_decay: float = 1e-4, patience: int = 20, seed: int = 0,
-                  batch: int = 256, log=None) -> tuple[StridePredictor, dict]:
+                  batch: int = 256, log=None, init: StridePredictor | None = None) -> tuple[StridePredictor, dict]:
     """Trains on `train` = `samples(...)` with early stopping on `val`'s RMSE (degrees); returns
-    the best model and a record (epochs, train/val RMSE, seconds)."""
+    the best model and a record (epochs, train/val RMSE, seconds). With `init`, continues from
+    that model (its configuration and input standardisation kept): a per-wearer fine-tune, which
+    keeps `init` itself when no epoch beats it on `val`."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    cfg = cfg or PredictorConfig()
     h, d, o, y = (torch.tensor(a, dtype=torch.float32) for a in train)
     hv, dv, ov, yv = (torch.tensor(a, dtype=torch.float32) for a in val)
-    probe = StridePredictor(cfg)
-    with torch.no_grad():
-        z, _ = probe.features(h, d, o)
-    cfg.in_mean = z.mean(0).tolist()
-    cfg.in_std = (z.std(0) + 1e-3).tolist()
-    model = StridePredictor(cfg)
+    if init is not None:
+        cfg = PredictorConfig(**asdict(init.cfg))
+        model = StridePredictor(cfg)
+        model.load_state_dict(init.state_dict())
+    else:
+        cfg = cfg or PredictorConfig()
+        probe = StridePredictor(cfg)
+        with torch.no_grad():
+            z, _ = probe.features(h, d, o)
+        cfg.in_mean = z.mean(0).tolist()
+        cfg.in_std = (z.std(0) + 1e-3).tolist()
+        model = StridePredictor(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
 
     def rmse(hh, dd, oo, yy) -> float:
@@ -229,6 +236,8 @@ def fit_predictor(train: tuple, val: tuple, cfg: PredictorConfig | None = None, 
 
     best, best_state, since, t0 = math.inf, None, 0, time.time()
     v0 = rmse(hv, dv, ov, yv)  # the "last stride" predictor the zero-initialised head starts as
+    if init is not None:  # the starting model is the one to beat
+        best, best_state = v0, {k: t.clone() for k, t in model.state_dict().items()}
     ep = 0
     for ep in range(1, epochs + 1):
         model.train()
@@ -251,7 +260,8 @@ def fit_predictor(train: tuple, val: tuple, cfg: PredictorConfig | None = None, 
             break
     if best_state is not None:
         model.load_state_dict(best_state)
-    rec = {"epochs": ep, "val_rmse_deg": best, "val_last_stride_rmse_deg": v0, "train_rmse_deg": rmse(h, d, o, y),
+    rec = {"epochs": ep, "val_rmse_deg": best, "val_last_stride_rmse_deg": v0, "val_start_rmse_deg": v0,
+           "start": "model" if init is not None else "last-stride", "train_rmse_deg": rmse(h, d, o, y),
            "train_strides": int(len(y)), "val_strides": int(len(yv)), "seconds": time.time() - t0,
            "config": {k: v for k, v in asdict(cfg).items() if k not in ("in_mean", "in_std")}}
     model.eval()

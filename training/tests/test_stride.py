@@ -64,6 +64,13 @@ def test_the_predictor_starts_as_the_last_stride_and_learns_a_trend(tmp_path):
 
     model, rec = S.fit_predictor(batch(400), batch(100), cfg, epochs=60, patience=60)
     assert rec["val_rmse_deg"] < 0.5 * rec["val_last_stride_rmse_deg"], rec
+    # A per-wearer fine-tune starts from the model and never ends worse than it on its
+    # validation strides; the model it started from is not modified.
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    tuned, rec2 = S.fit_predictor(batch(50), batch(30), init=model, epochs=5, patience=5, lr=1e-2)
+    assert rec2["start"] == "model" and rec2["val_rmse_deg"] <= rec2["val_start_rmse_deg"], rec2
+    assert tuned.cfg.in_mean == model.cfg.in_mean
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
 
 
 def test_stride_cli_trains_and_exports_a_graph_torch_onnxruntime_and_tract_agree_on(sim_hipexo, tmp_path):
