@@ -171,6 +171,11 @@ impl Heartbeats {
                         .last_update
                         .as_ref()
                         .map(|u| format!("{} v{}: {}", u.what, u.version, u.reason)),
+                    planned_vs_measured_deg: s
+                        .planned_vs_measured
+                        .iter()
+                        .map(|(k, q)| (k.clone(), q.rmse_deg))
+                        .collect(),
                     problems,
                 }
             })
@@ -213,6 +218,9 @@ pub struct DeviceRow {
     pub fallback: bool,
     /// The last update it processed.
     pub last_update: Option<String>,
+    /// Planned against measured hip angle this session, per planner (`templates`,
+    /// `stepwise`), degrees (the heartbeat's `planned_vs_measured`).
+    pub planned_vs_measured_deg: BTreeMap<String, f32>,
     /// What needs a look (offline, misses, fallback, rejected updates, a deep spool).
     pub problems: Vec<String>,
 }

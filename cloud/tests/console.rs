@@ -72,6 +72,7 @@ fn status(device: &str, model_version: u64, misses: u64) -> DeviceStatus {
         fallback_s: 0.0,
         counters: BTreeMap::from([("updates_rejected".to_string(), 0)]),
         last_update: None,
+        planned_vs_measured: Default::default(),
     }
 }
 

@@ -627,6 +627,7 @@ fn status_messages_are_stored_for_the_fleet_overview() {
         fallback_s: 0.5,
         counters: Default::default(),
         last_update: None,
+        planned_vs_measured: Default::default(),
     };
     let bytes = st.encode().unwrap();
     ing.accept(Incoming::Status(Box::new(st), bytes), 2)
@@ -810,6 +811,7 @@ fn a_device_behind_the_registry_gets_the_deployed_model_again() {
         fallback_s: 0.0,
         counters: Default::default(),
         last_update: None,
+        planned_vs_measured: Default::default(),
     };
     let key_st = device_key("f1", "d1", Stream::Status).unwrap();
     // Up to date: nothing is pushed.

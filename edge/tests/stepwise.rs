@@ -218,6 +218,20 @@ fn the_agent_runs_the_predictor_on_its_planner_thread_without_allocating_on_the_
     let s = rep.status.expect("a heartbeat");
     assert_eq!(s.counters.get("step_errors"), Some(&0), "{:?}", s.counters);
     assert!(s.counters.get("step_plans").copied().unwrap_or(0) > 0);
+    // The heartbeat scores each planner against the angle measured one sample later: the
+    // templates until the history formed, the step-wise predictor after.
+    let pm = &s.planned_vs_measured;
+    let (tpl, step) = (
+        pm.get("templates").expect("templates planned first"),
+        pm.get("stepwise").expect("then the predictor"),
+    );
+    assert!(step.samples > 2 * tpl.samples, "{pm:?}");
+    for q in [tpl, step] {
+        assert!(
+            q.rmse_deg.is_finite() && q.rmse_deg > 0.0 && q.rmse_deg < 30.0,
+            "{pm:?}"
+        );
+    }
 
     // Misconfigurations say what is wrong, before the loop starts.
     let mut bad = cfg.clone();

@@ -589,6 +589,22 @@ pub struct DeviceStatus {
     pub counters: BTreeMap<String, u64>,
     /// The last update processed.
     pub last_update: Option<UpdateOutcome>,
+    /// Planned against measured joint angle this session, per planner that planned
+    /// (`templates`, `stepwise`): the target planned at one sample against the angle measured
+    /// at the next, both joints, walking samples only (the paper's trajectory metric, on the
+    /// device). Absent before the first walking sample.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub planned_vs_measured: BTreeMap<String, PlanQuality>,
+}
+
+/// How close one planner's targets came to the measured joint angle.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanQuality {
+    /// Root mean square of planned − measured, degrees.
+    pub rmse_deg: f32,
+    /// Joint samples it is over.
+    pub samples: u64,
 }
 
 impl JsonMessage for DeviceStatus {
@@ -616,6 +632,22 @@ impl JsonMessage for DeviceStatus {
         }
         if let Some(u) = &self.last_update {
             short_text("last_update.reason", &u.reason, 1024)?;
+        }
+        if self.planned_vs_measured.len() > 8 {
+            return Err(SchemaError::Oversized {
+                what: "DeviceStatus.planned_vs_measured",
+                len: self.planned_vs_measured.len(),
+                max: 8,
+            });
+        }
+        for (k, q) in &self.planned_vs_measured {
+            keys::validate_id("planned_vs_measured key", k)?;
+            in_range(
+                "planned_vs_measured.rmse_deg",
+                q.rmse_deg as f64,
+                0.0,
+                360.0,
+            )?;
         }
         Ok(())
     }

@@ -154,6 +154,7 @@ fn status() -> impl Strategy<Value = DeviceStatus> {
                 accepted: true,
                 reason: "ok".into(),
             }),
+            planned_vs_measured: BTreeMap::new(),
         }
     })
 }
@@ -361,6 +362,7 @@ fn golden_bytes() {
             accepted: true,
             reason: "ok".into(),
         }),
+        planned_vs_measured: BTreeMap::new(),
     };
     check_golden("device_status.json", &ds.encode().unwrap());
 }

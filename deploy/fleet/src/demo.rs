@@ -42,6 +42,10 @@ pub struct DemoOpts {
     pub max_s: f64,
     /// The fleet base model (model.onnx, manifest.json, checkpoint.pt).
     pub base_model: PathBuf,
+    /// The step-wise predictor (`exo-train stride`'s folder) the wearers of odd index plan
+    /// with (the others plan from the templates), so that the report compares the two
+    /// planners; none: every wearer on the templates.
+    pub stride_predictor: Option<PathBuf>,
     /// The training venv.
     pub venv: PathBuf,
     /// Simulator seed (the wearers are its subjects 0..N).
@@ -176,6 +180,10 @@ fn agent_config(
         rt_priority: Some(80),
         ..Default::default()
     };
+    if let (Some(sp), true) = (&o.stride_predictor, w.subject % 2 == 1) {
+        c.planner.strategy = exo_edge::agent::Strategy::Stepwise;
+        c.planner.stride_predictor = Some(sp.clone());
+    }
     c.zenoh.connect = vec![router.into()];
     c.spool.dir = p.root.join("spool").join(&w.device);
     c.spool.resend_after_s = 2.0;

@@ -108,6 +108,7 @@ fn main() -> Result<()> {
                 finetune_s: finetune_seconds,
                 max_s: max_seconds,
                 base_model: base_model.unwrap_or_else(|| repo.join("edge/models/base-hipexo10")),
+                stride_predictor: Some(repo.join("models/stride-hipexo10")),
                 venv,
                 seed,
                 report_only,

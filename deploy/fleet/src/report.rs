@@ -62,6 +62,9 @@ pub struct WearerSummary {
     pub trajectory_rmse_refit_deg: Option<f64>,
     /// Templates refit and installed.
     pub templates: Vec<String>,
+    /// On the device over walk 2, planned against measured hip angle per planner that planned
+    /// (`templates`, `stepwise`), degrees (the heartbeat's `planned_vs_measured`).
+    pub planned_vs_measured_deg: BTreeMap<String, f64>,
     /// Edge tick p50, µs (last heartbeat of walk 2).
     pub tick_p50_us: f64,
     /// Edge tick p99, µs.
@@ -321,6 +324,14 @@ pub fn build(
             trajectory_rmse_fleet_deg: mean_of("holdout_fleet_rms_deg"),
             trajectory_rmse_refit_deg: mean_of("holdout_refit_rms_deg"),
             templates: newest.keys().map(|s| s.to_string()).collect(),
+            planned_vs_measured_deg: last["planned_vs_measured"]
+                .as_object()
+                .map(|m| {
+                    m.iter()
+                        .filter_map(|(k, v)| Some((k.clone(), v["rmse_deg"].as_f64()?)))
+                        .collect()
+                })
+                .unwrap_or_default(),
             tick_p50_us: last["tick_p50_us"].as_f64().unwrap_or(f64::NAN),
             tick_p99_us: last["tick_p99_us"].as_f64().unwrap_or(f64::NAN),
             deadline_misses: misses,
@@ -435,6 +446,19 @@ fn f(v: Option<f64>, digits: usize) -> String {
         .unwrap_or_else(|| "—".into())
 }
 
+/// `stepwise 6.1 · templates 9.8` (the planner that planned most first), or a dash.
+fn planned(m: &BTreeMap<String, f64>) -> String {
+    if m.is_empty() {
+        return "—".into();
+    }
+    let mut v: Vec<_> = m.iter().collect();
+    v.sort_by_key(|(k, _)| if k.as_str() == "stepwise" { 0 } else { 1 });
+    v.iter()
+        .map(|(k, x)| format!("{k} {x:.1}"))
+        .collect::<Vec<_>>()
+        .join(" · ")
+}
+
 /// The Markdown report.
 pub fn markdown(
     o: &DemoOpts,
@@ -470,11 +494,11 @@ pub fn markdown(
         }
     );
     md += "## Per wearer\n\n";
-    md += "| wearer | subject (LW stride s) | walk 2 phase RMSE, base → personal, % (SD) | policy on walk 1's held-out, base → personal, % | decision (runs) | live on device: walk 1 → after update, % | trajectory RMSE fleet → refit, ° | tick p50 / p99, µs | deadline misses | updated at, s |\n";
-    md += "|---|---|---|---|---|---|---|---|---|---|\n";
+    md += "| wearer | subject (LW stride s) | walk 2 phase RMSE, base → personal, % (SD) | policy on walk 1's held-out, base → personal, % | decision (runs) | live on device: walk 1 → after update, % | trajectory RMSE fleet → refit, ° | planned vs measured on the device, walk 2, ° | tick p50 / p99, µs | deadline misses | updated at, s |\n";
+    md += "|---|---|---|---|---|---|---|---|---|---|---|\n";
     for w in &s.wearers {
         md += &format!(
-            "| {} | {} ({:.2}) | {} → {} ({} → {}) | {} → {} | {} (v{}) | {} → {} | {} → {} | {:.0} / {:.0} | {} | {} |\n",
+            "| {} | {} ({:.2}) | {} → {} ({} → {}) | {} → {} | {} (v{}) | {} → {} | {} → {} | {} | {:.0} / {:.0} | {} | {} |\n",
             w.device,
             w.subject,
             w.stride_lw_s,
@@ -490,6 +514,7 @@ pub fn markdown(
             f(w.live_phase_rmse_after_update_pct, 2),
             f(w.trajectory_rmse_fleet_deg, 2),
             f(w.trajectory_rmse_refit_deg, 2),
+            planned(&w.planned_vs_measured_deg),
             w.tick_p50_us,
             w.tick_p99_us,
             w.deadline_misses,
@@ -506,7 +531,11 @@ pub fn markdown(
            was installed (different stretches of walking, so not a paired comparison). \
            Trajectory: the planned hip angle θ(φ) against the measured one on the last 25 % of \
            the wearer's level-walking strides, for the fleet template and for a refit on the \
-           first 75 %.\n\n";
+           first 75 %. Planned vs measured on the device: every walking sample of walk 2, the \
+           target the agent planned one sample ahead against the hip angle it then measured, \
+           both hips, per planner (wearers of odd index plan with the step-wise predictor \
+           `models/stride-hipexo10`, falling back to the templates until it has 3 strides; \
+           the others from the templates).\n\n";
     for w in &s.wearers {
         md += &format!("- {}: {}\n", w.device, w.reason);
     }

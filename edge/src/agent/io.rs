@@ -2,6 +2,7 @@
 //! session.
 
 use super::*;
+use exo_schemas::messages::PlanQuality;
 
 pub(super) struct Net {
     pub(super) session: zenoh::Session,
@@ -103,6 +104,11 @@ pub(super) struct Io {
     pub(super) cmd: SyncSender<Command>,
     pub(super) jobs: mpsc::Sender<Job>,
     pub(super) step_errors: Arc<AtomicU64>,
+    /// The last walking tick's targets (for the next sample) and whether the step-wise
+    /// predictor planned them.
+    pub(super) plan_prev: Option<([f64; 2], bool)>,
+    /// Σ (planned − measured)² and joint samples, [templates, stepwise].
+    pub(super) plan_acc: [(f64, u64); 2],
 }
 
 impl Io {
@@ -118,9 +124,31 @@ impl Io {
         }
     }
 
+    /// Scores the previous tick's plan against this sample's joint angles, and keeps this
+    /// tick's plan for the next one.
+    fn score_plan(&mut self, tk: &Tick, x: &[f32]) {
+        if let Some((target, stepwise)) = self.plan_prev.take() {
+            let ch = self.joints.channels;
+            for (j, t) in target.iter().enumerate() {
+                let meas = x.get(ch[j]).map(|v| (*v as f64).to_degrees());
+                if let Some(m) = meas.filter(|m| m.is_finite() && t.is_finite()) {
+                    let acc = &mut self.plan_acc[stepwise as usize];
+                    acc.0 += (t - m).powi(2);
+                    acc.1 += 1;
+                }
+            }
+        }
+        let walking = !tk.standing
+            && tk.fault.is_none()
+            && !tk.flags.has(PhaseFlags::WARMUP)
+            && tk.target_deg.iter().all(|a| a.is_finite());
+        self.plan_prev = walking.then_some((tk.target_deg, tk.stride_predictor_version > 0));
+    }
+
     fn on_tick(&mut self, m: TickMsg) {
         let n = m.channels as usize;
         let x = &m.sample[..n];
+        self.score_plan(&m.tick, x);
         let clean = m.tick.fault.is_none();
         if let Ok(mut h) = self.history.lock() {
             h.push(x, clean);
@@ -473,6 +501,18 @@ impl Io {
             fallback_s: self.fallback_ticks as f64 / self.rate_hz,
             counters,
             last_update: self.last_update.clone(),
+            planned_vs_measured: ["templates", "stepwise"]
+                .iter()
+                .zip(self.plan_acc)
+                .filter(|(_, (_, n))| *n > 0)
+                .map(|(k, (se, n))| {
+                    let q = PlanQuality {
+                        rmse_deg: ((se / n as f64).sqrt() as f32).min(360.0),
+                        samples: n,
+                    };
+                    (k.to_string(), q)
+                })
+                .collect(),
         })
     }
 

@@ -371,6 +371,8 @@ impl Agent {
             cmd: cmd_tx,
             jobs: job_tx,
             step_errors,
+            plan_prev: None,
+            plan_acc: [(0.0, 0); 2],
             cfg,
         };
         let io = std::thread::Builder::new()
