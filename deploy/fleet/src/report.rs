@@ -535,7 +535,9 @@ pub fn markdown(
            target the agent planned one sample ahead against the hip angle it then measured, \
            both hips, per planner (wearers of odd index plan with the step-wise predictor \
            `models/stride-hipexo10`, falling back to the templates until it has 3 strides; \
-           the others from the templates).\n\n";
+           the others from the templates). The predictor was trained on real walking \
+           (gt-hipexo) and is not adapted to these simulated wearers, whose templates come \
+           from the simulator's own population and then from each wearer's refit.\n\n";
     for w in &s.wearers {
         md += &format!("- {}: {}\n", w.device, w.reason);
     }
