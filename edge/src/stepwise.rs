@@ -19,6 +19,7 @@
 //! and scored on.
 
 use exo_gait::templates::GRID;
+use exo_schemas::messages::TensorSpec;
 use serde::Deserialize;
 use std::path::Path;
 use tract_onnx::prelude::*;
@@ -86,15 +87,6 @@ impl Default for EventRule {
             min_filled: 0.6,
         }
     }
-}
-
-/// A tensor's declared name and shape.
-#[derive(Debug, Clone, Deserialize)]
-pub struct TensorSpec {
-    /// Name in the graph.
-    pub name: String,
-    /// Shape.
-    pub shape: Vec<usize>,
 }
 
 /// `stride.json`: what `exo-train stride` exported (only the fields the device needs are
@@ -206,11 +198,7 @@ impl StepPlan {
     /// θ of `joint` at phase `phase` (any real; wrapped), linear between grid points, as
     /// `TrajectoryTemplate::angle_at`.
     pub fn angle_at(&self, joint: usize, phase: f64) -> f64 {
-        let c = &self.curve[joint.min(1)];
-        let x = phase.rem_euclid(1.0) * GRID as f64;
-        let i = (x as usize).min(GRID - 1);
-        let f = x - i as f64;
-        (1.0 - f) * c[i] as f64 + f * c[(i + 1) % GRID] as f64
+        exo_schemas::messages::angle_on_grid(&self.curve[joint.min(1)], phase)
     }
 }
 
@@ -633,19 +621,23 @@ mod tests {
                 TensorSpec {
                     name: "history".into(),
                     shape: vec![1, 3, 2, GRID],
+                    dtype: "float32".into(),
                 },
                 TensorSpec {
                     name: "durations".into(),
                     shape: vec![1, 3],
+                    dtype: "float32".into(),
                 },
                 TensorSpec {
                     name: "offset".into(),
                     shape: vec![1, 1],
+                    dtype: "float32".into(),
                 },
             ],
             outputs: vec![TensorSpec {
                 name: "curve".into(),
                 shape: vec![1, 2, GRID],
+                dtype: "float32".into(),
             }],
             sha256: String::new(),
         };

@@ -836,17 +836,24 @@ pub struct TrajectoryTemplate {
 impl TrajectoryTemplate {
     /// θ at phase `phase` (any real; wrapped into [0, 1)), linear between grid points.
     pub fn angle_at(&self, phase: f64) -> f64 {
-        let n = self.angles_deg.len();
-        if n == 0 {
-            return 0.0;
-        }
-        let x = phase.rem_euclid(1.0) * n as f64;
-        let i = (x.floor() as usize).min(n - 1);
-        let f = x - i as f64;
-        let a = self.angles_deg[i];
-        let b = self.angles_deg[(i + 1) % n];
-        a + (b - a) * f
+        angle_on_grid(&self.angles_deg, phase)
     }
+}
+
+/// θ at phase `phase` (any real; wrapped into [0, 1)) of angles on the uniform grid
+/// φ_k = k / n, linear between grid points and around the cycle; 0 for an empty grid. The one
+/// interpolation every planner uses (templates and the step-wise predictor's curves).
+pub fn angle_on_grid<T: Copy + Into<f64>>(grid: &[T], phase: f64) -> f64 {
+    let n = grid.len();
+    if n == 0 {
+        return 0.0;
+    }
+    let x = phase.rem_euclid(1.0) * n as f64;
+    let i = (x.floor() as usize).min(n - 1);
+    let f = x - i as f64;
+    let a: f64 = grid[i].into();
+    let b: f64 = grid[(i + 1) % n].into();
+    a + (b - a) * f
 }
 
 impl JsonMessage for TrajectoryTemplate {

@@ -417,15 +417,9 @@ impl Agent {
     }
 
     /// Stops the loop and waits for the threads.
-    pub fn stop(mut self) -> Result<AgentReport, AgentError> {
+    pub fn stop(self) -> Result<AgentReport, AgentError> {
         self.stop.store(true, Ordering::Relaxed);
-        let rt = self
-            .rt
-            .take()
-            .ok_or_else(|| AgentError::Thread("already joined".into()))?
-            .join()
-            .map_err(|_| AgentError::Thread("rt panicked".into()))?;
-        self.finish(rt)
+        self.wait()
     }
 
     fn finish(&mut self, rt: RtSummary) -> Result<AgentReport, AgentError> {
