@@ -19,7 +19,7 @@
 use crate::analytics::{self, Format, QueryParams, Tables};
 use crate::ingest::Counters;
 use crate::CloudError;
-use exo_schemas::messages::DeviceStatus;
+use exo_schemas::messages::status::DeviceStatus;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;

@@ -46,9 +46,18 @@ pub struct Policy {
     pub adapt: String,
     /// Drop the training windows whose retrospective label the starting model contradicts by
     /// more than this many gait cycles (0: keep every window; `exo_train.api.fine_tune`'s
-    /// `label_gate`). 0.15 by default: chosen among the learning curve's candidates on each
-    /// fold's validation wearer (docs/benchmark-hipexo10/README.md, "Per-wearer learning curve").
+    /// `label_gate`). 0 by default: with `wise` 0.5 the gate lost on the validation wearers.
     pub label_gate: f64,
+    /// Keep this fraction of the fine-tune's change to the weights, θ_base + wise · (θ − θ_base)
+    /// (WiSE-FT; 1: the fine-tuned weights as they are; `exo_train.api.fine_tune`'s `wise`). 0.5
+    /// by default: the candidate best on the four validation wearers after 5 minutes of their
+    /// walking (docs/benchmark-hipexo10/learning-curve/wise/).
+    #[serde(default = "default_wise")]
+    pub wise: f64,
+}
+
+fn default_wise() -> f64 {
+    0.5
 }
 
 /// The fine-tune kinds `Policy::adapt` accepts (`exo_train.api.ADAPT`).
@@ -66,7 +75,8 @@ impl Default for Policy {
             holdout: 0.25,
             threads: 2,
             adapt: "all".into(),
-            label_gate: 0.15,
+            label_gate: 0.0,
+            wise: default_wise(),
         }
     }
 }
@@ -207,6 +217,7 @@ pub fn run_policy(
         threads: policy.threads,
         adapt: policy.adapt.clone(),
         label_gate: policy.label_gate,
+        wise: policy.wise,
     };
     let mut record = ModelRecord {
         t_ms: now_ms(),
@@ -219,7 +230,7 @@ pub fn run_policy(
         decision: "failed".into(),
         reason: String::new(),
         details: serde_json::json!({"strides": data.strides, "new_strides": new, "adapt": policy.adapt,
-                                    "label_gate": policy.label_gate}),
+                                    "label_gate": policy.label_gate, "wise": policy.wise}),
     };
     match trainer.fine_tune(req) {
         Err(e) => {

@@ -57,7 +57,7 @@ pub fn import_dataset(
     let l = exo_schemas::layout(&info.layout)?;
     let _lock = store.lock()?;
     let mut state = store.load_state()?;
-    let mut marked = crate::labels::LabelledSet::load(store)?;
+    let mut marked = crate::labels::relabel::LabelledSet::load(store)?;
     let files = list_sessions(data)?;
     let mut report = ImportReport::default();
     let source = format!("import:{}", info.source);

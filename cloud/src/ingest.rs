@@ -296,7 +296,7 @@ impl Ingestor {
     ) -> Result<Ingestor, CloudError> {
         cfg.validate()?;
         let lock = store.lock()?;
-        crate::labels::finish_replacement(&store)?;
+        crate::labels::relabel::finish_replacement(&store)?;
         let state = store.load_state()?;
         let through = state.compacted_through;
         let mut sessions = state.into_map();
@@ -667,7 +667,7 @@ fn compactor_loop(
     // Once a segment cannot be compacted, later ones are left in the WAL too: the state's
     // compacted-through mark must never pass a segment that is not in Parquet.
     let mut stuck = false;
-    let mut cals: std::collections::BTreeMap<String, crate::labels::Calibration> =
+    let mut cals: std::collections::BTreeMap<String, crate::labels::calibration::Calibration> =
         Default::default();
     for job in rx {
         match job {
@@ -705,7 +705,7 @@ fn compactor_loop(
             Job::Label { sessions } if !stuck => {
                 let _span = tracing::info_span!("label", sessions = sessions.len()).entered();
                 let r = catch_panic("labelling", &counters, || {
-                    crate::labels::label_sessions(
+                    crate::labels::relabel::label_sessions(
                         &store,
                         &sessions,
                         |layout, rate| {
@@ -714,8 +714,10 @@ fn compactor_loop(
                                 return Ok(c.clone());
                             }
                             let c = match &calibration {
-                                Some(p) => crate::labels::Calibration::read(p)?,
-                                None => crate::labels::Calibration::shipped(layout, rate)?,
+                                Some(p) => crate::labels::calibration::Calibration::read(p)?,
+                                None => {
+                                    crate::labels::calibration::Calibration::shipped(layout, rate)?
+                                }
                             };
                             cals.insert(key, c.clone());
                             Ok(c)

@@ -565,7 +565,7 @@ fn bench_refit(n: usize) -> Result<()> {
             angle_deg,
             strides,
             prior: prior.clone(),
-            bounds: exo_schemas::messages::TemplateBounds {
+            bounds: exo_schemas::messages::template::TemplateBounds {
                 min_deg: -60.0,
                 max_deg: 60.0,
                 max_vel_deg_s: 400.0,
@@ -595,7 +595,7 @@ fn bench_refit(n: usize) -> Result<()> {
 fn bench_trajectory(data: &std::path::Path) -> Result<()> {
     use exo_cloud::refit::{solve, RefitConfig, RefitProblem};
     use exo_schemas::Terrain;
-    let recs = exo_cloud::labels::read_dataset(data, &[])?;
+    let recs = exo_cloud::labels::evaluate::read_dataset(data, &[])?;
     let l = exo_schemas::layout(recs[0].layout)?;
     let ch = l
         .index_of("hip_l_pos_rad")
@@ -664,7 +664,7 @@ fn bench_trajectory(data: &std::path::Path) -> Result<()> {
             angle_deg: fit.iter().map(|x| x.1).collect(),
             strides: wraps,
             prior: prior.clone(),
-            bounds: exo_schemas::messages::TemplateBounds {
+            bounds: exo_schemas::messages::template::TemplateBounds {
                 min_deg: (lo - 15.0).max(-60.0),
                 max_deg: (hi + 15.0).min(110.0),
                 max_vel_deg_s: 400.0,
@@ -713,9 +713,9 @@ fn dataset_and_calibration(
     calibration: Option<&std::path::Path>,
 ) -> Result<(
     Vec<exo_gait::recording::Recording>,
-    exo_cloud::labels::Calibration,
+    exo_cloud::labels::calibration::Calibration,
 )> {
-    use exo_cloud::labels::{read_dataset, Calibration};
+    use exo_cloud::labels::{calibration::Calibration, evaluate::read_dataset};
     let recs = read_dataset(data, subjects).with_context(|| format!("{}", data.display()))?;
     let cal = match calibration {
         Some(p) => Calibration::read(p)?,
@@ -725,7 +725,10 @@ fn dataset_and_calibration(
 }
 
 fn labels(cmd: LabelsCmd) -> Result<()> {
-    use exo_cloud::labels::{evaluate, read_dataset, Calibration};
+    use exo_cloud::labels::{
+        calibration::Calibration,
+        evaluate::{evaluate, read_dataset},
+    };
     match cmd {
         LabelsCmd::Calibrate {
             data,
@@ -798,7 +801,7 @@ fn labels(cmd: LabelsCmd) -> Result<()> {
             let (mut labelled, mut total) = (0usize, 0usize);
             for r in &recs {
                 bar.set_message(format!("{} {}", r.subject, r.session));
-                let re = exo_cloud::labels::relabelled(&cal, r)
+                let re = exo_cloud::labels::evaluate::relabelled(&cal, r)
                     .with_context(|| format!("label {} {}", r.subject, r.session))?;
                 labelled += re.labels.phase.iter().filter(|p| p.is_finite()).count();
                 total += re.len();
@@ -845,7 +848,7 @@ fn labels(cmd: LabelsCmd) -> Result<()> {
             let fixed = calibration.as_deref().map(Calibration::read).transpose()?;
             let mut cache: std::collections::BTreeMap<String, Calibration> = Default::default();
             let bar = indicatif::ProgressBar::new(0);
-            let report = exo_cloud::labels::label_store(
+            let report = exo_cloud::labels::relabel::label_store(
                 &st,
                 |layout, rate| {
                     if let Some(c) = &fixed {

@@ -21,7 +21,7 @@ use clarabel::solver::{
     DefaultSettingsBuilder, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus,
 };
 use exo_gait::templates::fourier_basis;
-use exo_schemas::messages::TemplateBounds;
+use exo_schemas::messages::template::TemplateBounds;
 use exo_schemas::{Terrain, TrajectoryTemplate};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;

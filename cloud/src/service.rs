@@ -145,6 +145,15 @@ impl CloudConfig {
                 ),
             });
         }
+        if !(0.0..=1.0).contains(&p.wise) {
+            return Err(CloudError::Config {
+                field: "finetune.policy.wise".into(),
+                reason: format!(
+                    "{} is not the fraction of the fine-tune's change to keep, in [0, 1]",
+                    p.wise
+                ),
+            });
+        }
         self.console.validate()?;
         if self.stats_period_s.is_nan() || self.stats_period_s <= 0.0 {
             return Err(CloudError::Config {
@@ -519,9 +528,10 @@ fn finetune_worker(
             }
         }
         let t = trainer.as_ref().expect("started");
-        let (Ok(state), Ok(labelled)) =
-            (store.load_state(), crate::labels::LabelledSet::load(&store))
-        else {
+        let (Ok(state), Ok(labelled)) = (
+            store.load_state(),
+            crate::labels::relabel::LabelledSet::load(&store),
+        ) else {
             continue;
         };
         let mut wearers: Vec<(String, String)> = state

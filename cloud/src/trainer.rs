@@ -46,6 +46,8 @@ pub struct FineTuneRequest {
     pub adapt: String,
     /// Label gate in gait cycles (0: off; `exo_train.api.fine_tune`'s `label_gate`).
     pub label_gate: f64,
+    /// The fraction of the weights' change kept (`exo_train.api.fine_tune`'s `wise`; 1: all).
+    pub wise: f64,
 }
 
 /// What a fine-tuning job returns.
@@ -132,6 +134,7 @@ fn run_fine_tune(py: Python<'_>, r: &FineTuneRequest) -> Result<FineTuneResult, 
         kw.set_item("parent_version", r.parent_version)?;
         kw.set_item("adapt", r.adapt.as_str())?;
         kw.set_item("label_gate", r.label_gate)?;
+        kw.set_item("wise", r.wise)?;
         let base = pyo3::types::PyBytes::new(py, &r.base_checkpoint);
         let out = api
             .getattr("fine_tune_onnx")?

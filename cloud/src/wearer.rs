@@ -52,7 +52,7 @@ pub fn wearer_data(store: &Store, fleet: &str, device: &str) -> Result<WearerDat
         .filter(|m| m.layout.as_deref() == Some(lid.as_str()))
     {
         let dir = store.partition_dir(&format!("samples_{lid}"), m);
-        let parts = crate::labels::parquet_parts(&dir);
+        let parts = crate::labels::relabel::parquet_parts(&dir);
         for p in parts {
             let f = std::fs::File::open(&p).map_err(CloudError::io(&p))?;
             let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)

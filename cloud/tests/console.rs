@@ -7,7 +7,7 @@ mod common;
 use common::{free_port, peer};
 use exo_cloud::service::{CloudConfig, Service};
 use exo_schemas::keys::{self, Stream};
-use exo_schemas::messages::{DeviceStatus, JsonMessage};
+use exo_schemas::messages::{status::DeviceStatus, JsonMessage};
 use std::collections::BTreeMap;
 use std::io::{Read, Write};
 use std::time::{Duration, Instant};

@@ -11,7 +11,7 @@ use exo_cloud::ingest::{Accepted, Counters, Incoming, IngestConfig, Ingestor};
 use exo_cloud::store::Store;
 use exo_cloud::wal::{self, RecordKind, SegmentWriter};
 use exo_schemas::keys::{device_key, Stream};
-use exo_schemas::messages::MAX_SEQ;
+use exo_schemas::messages::imu::MAX_SEQ;
 use exo_schemas::{layout, ImuBatch};
 use polars::prelude::DataType;
 use std::collections::{BTreeMap, HashMap};

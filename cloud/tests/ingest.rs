@@ -664,13 +664,16 @@ fn the_example_config_parses_and_a_bad_one_names_the_field() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("subscribe"), "{e}");
-    assert_eq!(cfg.finetune.policy.label_gate, 0.15);
+    assert_eq!(cfg.finetune.policy.label_gate, 0.0);
+    assert_eq!(cfg.finetune.policy.wise, 0.5);
     for bad_policy in [
         "holdout: 0",
         "holdout: 1.5",
         "seconds: -1",
         "label_gate: 0.7",
         "label_gate: -0.1",
+        "wise: 1.5",
+        "wise: -0.5",
     ] {
         std::fs::write(
             &bad,
@@ -689,7 +692,7 @@ fn the_example_config_parses_and_a_bad_one_names_the_field() {
 
 #[test]
 fn retrospective_labels_time_simulated_heel_strikes() {
-    use exo_cloud::labels::{evaluate, Calibration};
+    use exo_cloud::labels::{calibration::Calibration, evaluate::evaluate};
     // Fitted on one simulated population, measured on another (other seed, other subjects).
     let sim = exo_sim::simulate_sessions("hipexo10", 100.0, 77, 0..6, 5.0).unwrap();
     let cal = Calibration::fit(&sim, "simulator seed 77, 6 subjects × 5 min").unwrap();
@@ -715,7 +718,7 @@ fn retrospective_labels_time_simulated_heel_strikes() {
     // labeller's, so their error against the reference is the one `evaluate` measured.
     let (mut se, mut n) = (0.0, 0usize);
     for r in &recs {
-        let re = exo_cloud::labels::relabelled(&cal, r).unwrap();
+        let re = exo_cloud::labels::evaluate::relabelled(&cal, r).unwrap();
         assert_eq!(re.channels, r.channels);
         assert_eq!(re.t_s, r.t_s);
         for i in 0..r.len() {

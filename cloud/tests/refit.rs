@@ -6,7 +6,7 @@ use exo_cloud::refit::{build_qp, solve, template, RefitConfig, RefitProblem};
 
 use exo_gait::recording::Recording;
 use exo_gait::templates::templates_from_recordings;
-use exo_schemas::messages::{JsonMessage, TemplateBounds};
+use exo_schemas::messages::{template::TemplateBounds, JsonMessage};
 use exo_schemas::Terrain;
 use std::path::PathBuf;
 

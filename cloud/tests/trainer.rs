@@ -81,6 +81,7 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
             threads: 1,
             adapt: "all".into(),
             label_gate: 0.0,
+            wise: 1.0,
         })
         .unwrap();
     assert!(r.onnx.len() > 10_000);
@@ -112,6 +113,7 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
             threads: 1,
             adapt: "input".into(),
             label_gate: 0.0,
+            wise: 1.0,
         })
         .unwrap();
     assert_eq!(c.manifest.version, 3);
@@ -131,6 +133,7 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
         threads: 1,
         adapt: "everything".into(),
         label_gate: 0.0,
+        wise: 1.0,
     });
     assert!(
         matches!(&bad, Err(CloudError::Python { kind, .. }) if kind == "ValueError"),

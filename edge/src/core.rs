@@ -109,7 +109,7 @@ pub struct Tick {
 }
 
 /// Counters of the loop.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Counters {
     /// Ticks.
     pub ticks: u64,

@@ -298,7 +298,7 @@ impl PhaseModel {
             }
         };
         let n_out = model.output_outlets().map_err(tract_err)?.len();
-        let spec = |name: &str, shape: Vec<usize>| exo_schemas::messages::TensorSpec {
+        let spec = |name: &str, shape: Vec<usize>| exo_schemas::messages::manifest::TensorSpec {
             name: name.into(),
             shape,
             dtype: "float32".into(),
@@ -323,7 +323,7 @@ impl PhaseModel {
             } else {
                 vec![]
             },
-            normalisation: exo_schemas::messages::Normalisation {
+            normalisation: exo_schemas::messages::manifest::Normalisation {
                 mode: "unknown".into(),
                 fitted_on: vec![],
                 mean: vec![],

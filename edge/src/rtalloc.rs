@@ -36,7 +36,7 @@ const N_ALIGNS: usize = 4;
 pub const MAX_CACHED: usize = 64 << 20;
 
 /// Counts of the calling thread's allocations while in loop mode.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct AllocStats {
     /// Allocations (and reallocations to another class) that went to the system allocator.
     pub system: u64,

@@ -114,7 +114,7 @@ impl Default for SpoolConfig {
 }
 
 /// Counters of the spool.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct SpoolCounters {
     /// Records appended.
     pub appended: u64,

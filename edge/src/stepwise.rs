@@ -19,7 +19,7 @@
 //! and scored on.
 
 use exo_gait::templates::GRID;
-use exo_schemas::messages::TensorSpec;
+use exo_schemas::messages::manifest::TensorSpec;
 use serde::Deserialize;
 use std::path::Path;
 use tract_onnx::prelude::*;
@@ -198,7 +198,7 @@ impl StepPlan {
     /// θ of `joint` at phase `phase` (any real; wrapped), linear between grid points, as
     /// `TrajectoryTemplate::angle_at`.
     pub fn angle_at(&self, joint: usize, phase: f64) -> f64 {
-        exo_schemas::messages::angle_on_grid(&self.curve[joint.min(1)], phase)
+        exo_schemas::messages::template::angle_on_grid(&self.curve[joint.min(1)], phase)
     }
 }
 

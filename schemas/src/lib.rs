@@ -24,7 +24,13 @@ pub mod signing;
 
 pub use error::SchemaError;
 pub use layout::{layout, Channel, Joint, SensorLayout};
-pub use messages::{
-    Ack, DeviceStatus, GaitEvent, GaitEventKind, ImuBatch, JointTarget, Leg, ModelManifest,
-    ModelUpdate, PhaseEstimate, PhaseFlags, Terrain, TrajectoryTemplate,
-};
+pub use messages::ack::Ack;
+pub use messages::event::{GaitEvent, GaitEventKind};
+pub use messages::imu::ImuBatch;
+pub use messages::manifest::ModelManifest;
+pub use messages::phase::PhaseEstimate;
+pub use messages::status::DeviceStatus;
+pub use messages::target::JointTarget;
+pub use messages::template::TrajectoryTemplate;
+pub use messages::update::ModelUpdate;
+pub use messages::{Leg, PhaseFlags, Terrain};

@@ -5,7 +5,7 @@
 //! in shortest round-trip form, so the same value always gives the same bytes. Devices pin
 //! the fleet's public key; [`key_id`] names it in manifests so a rotation is visible.
 
-use crate::messages::{JsonMessage, ModelManifest, TrajectoryTemplate};
+use crate::messages::{manifest::ModelManifest, template::TrajectoryTemplate, JsonMessage};
 use crate::SchemaError;
 use base64::Engine;
 use ed25519_dalek::{Signature, Signer, SigningKey, Verifier, VerifyingKey};

@@ -5,9 +5,10 @@
 //! the message's schema version).
 
 use ed25519_dalek::SigningKey;
-use exo_schemas::messages::{
-    JsonMessage, Normalisation, TemplateBounds, TensorSpec, UpdateOutcome,
-};
+use exo_schemas::messages::manifest::{Normalisation, TensorSpec};
+use exo_schemas::messages::status::UpdateOutcome;
+use exo_schemas::messages::template::TemplateBounds;
+use exo_schemas::messages::JsonMessage;
 use exo_schemas::signing::{self, sha256_hex};
 use exo_schemas::*;
 use proptest::prelude::*;
@@ -24,7 +25,7 @@ fn imu_batch() -> impl Strategy<Value = ImuBatch> {
         ids(),
         ids(),
         ids(),
-        0..=exo_schemas::messages::MAX_SEQ,
+        0..=exo_schemas::messages::imu::MAX_SEQ,
         prop_oneof![Just("paper21"), Just("hipexo10")],
         1usize..40,
         0.0f64..1e5,
@@ -518,7 +519,7 @@ fn imu_batch_faults_are_typed() {
     let mut b = ok.clone();
     b.device = "exo/*".into();
     assert!(matches!(b.encode(), Err(SchemaError::BadId { .. })));
-    let big = vec![0u8; messages::MAX_IMU_BATCH_BYTES + 1];
+    let big = vec![0u8; messages::imu::MAX_IMU_BATCH_BYTES + 1];
     assert!(matches!(
         ImuBatch::decode(&big),
         Err(SchemaError::Oversized { .. })
@@ -667,7 +668,7 @@ fn json_decoding_is_strict() {
     }
     // An unknown field inside a nested struct of a heartbeat.
     let mut st2 = st.clone();
-    st2.last_update = Some(exo_schemas::messages::UpdateOutcome {
+    st2.last_update = Some(exo_schemas::messages::status::UpdateOutcome {
         what: "model".into(),
         version: 2,
         accepted: true,
@@ -788,7 +789,7 @@ fn imu_batch_decoding_is_strict() {
     assert!(ImuBatch::decode(&trailing).is_err());
     // A seq past MAX_SEQ does not encode either.
     let mut far = b.clone();
-    far.seq = exo_schemas::messages::MAX_SEQ + 1;
+    far.seq = exo_schemas::messages::imu::MAX_SEQ + 1;
     assert!(far.encode().is_err());
 }
 

@@ -1,10 +1,12 @@
 //! The labeller calibrations that ship with the layouts (`cloud/calibrations/`,
-//! `exo_cloud::labels::Calibration::shipped`): the cloud never simulates, so these files are
+//! `exo_cloud::labels::calibration::Calibration::shipped`): the cloud never simulates, so these files are
 //! what a store without a calibration of its own labels with. Each is the fit on the simulated
 //! walking `SHIPPED_CALIBRATION_SOURCE` names; `EXO_BLESS=1 cargo test --test calibrations`
 //! rewrites them.
 
-use exo_cloud::labels::{Calibration, SHIPPED_CALIBRATIONS, SHIPPED_CALIBRATION_SOURCE};
+use exo_cloud::labels::calibration::{
+    Calibration, SHIPPED_CALIBRATIONS, SHIPPED_CALIBRATION_SOURCE,
+};
 use std::path::Path;
 
 #[test]

@@ -234,9 +234,13 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
     svc.stop().unwrap();
     let st = exo_cloud::store::Store::open_existing(&store).unwrap();
     let sim = exo_sim::simulate_sessions("hipexo10", 100.0, 5, 0..4, 3.0).unwrap();
-    let cal =
-        exo_cloud::labels::Calibration::fit(&sim, "simulator seed 5, 4 subjects × 3 min").unwrap();
-    exo_cloud::labels::label_store(&st, |_, _| Ok(cal.clone()), false, |_, _, _| {}).unwrap();
+    let cal = exo_cloud::labels::calibration::Calibration::fit(
+        &sim,
+        "simulator seed 5, 4 subjects × 3 min",
+    )
+    .unwrap();
+    exo_cloud::labels::relabel::label_store(&st, |_, _| Ok(cal.clone()), false, |_, _, _| {})
+        .unwrap();
     let trainer = exo_cloud::trainer::Trainer::start(Some(venv.clone())).unwrap();
     let data = exo_cloud::wearer::wearer_data(&st, "clinic", "exo-c").unwrap();
     assert!(data.strides >= 50, "{} labelled strides", data.strides);

@@ -21,8 +21,9 @@ Methods (`--methods`) are `api.fine_tune`'s `adapt` kinds: `all` (today's L2-SP 
 every weight), `head`, `norm-bias`, `input` (a per-channel input calibration folded into the
 model's normalisation), `input+head`; each optionally with `fine_tune` settings after a colon,
 `KIND:key=value,…` with keys `lr`, `l2sp`, `warp` (time warp), `shift` (wearer-shift
-augmentation), `balance` (terrain-balanced windows), `gate` (label gate) and `select` (0: keep
-the last step instead of the best on the inner validation), e.g.
+augmentation), `balance` (terrain-balanced windows), `gate` (label gate), `select` (0: keep
+the last step instead of the best on the inner validation) and `wise` (the weights interpolated
+back towards the base's by this fraction of the change: WiSE-FT), e.g.
 `all:lr=5e-4,l2sp=0,warp=0.2,shift=1`. `base` adapts nothing (the fold's model as it is).
 
 **Nested choice of the method.** `--on val` runs the methods on each fold's *validation*
@@ -111,7 +112,7 @@ BASE = "base"
 validation wearers every adaptation made worse keeps its model."""
 
 SPEC_KEYS = {"lr": "lr", "l2sp": "l2sp", "warp": "time_warp", "shift": "shift_aug", "balance": "balance",
-             "gate": "label_gate", "select": "select"}
+             "gate": "label_gate", "select": "select", "wise": "wise"}
 """A method spec's keys (`KIND:key=value,…`) and the `api.fine_tune` argument each sets."""
 
 
@@ -166,7 +167,7 @@ def minutes_label(m: float) -> str:
 
 
 def report(rows: list[dict], methods: list[str], minutes: list[float], out: Path, seconds: float,
-           choices: dict | None = None, role: str = "test") -> dict:
+           choices: dict | None = None, role: str = "test", labels: str = "labeller") -> dict:
     """report.md, summary.json and curve.png from the result rows (`choices`: the nested picks,
     "fold K @ M min" → (method, its validation figure))."""
     out.mkdir(parents=True, exist_ok=True)
@@ -177,14 +178,18 @@ def report(rows: list[dict], methods: list[str], minutes: list[float], out: Path
         for key, v in r.get("adapted", {}).items():
             meth, mins = key.split("@")
             got.setdefault((meth, mins), {})[r["subject"]] = v
-    summary = {"seconds": seconds, "subjects": subjects, "role": role, "base": base, "curve": {},
+    summary = {"seconds": seconds, "subjects": subjects, "role": role, "labels": labels, "base": base, "curve": {},
                "nested_choices": {k: {"method": m, "validation_relative_pct": v} for k, (m, v) in (choices or {}).items()}}
     lines = [
-        "# Per-wearer learning curve" + (" (validation subjects)" if role == "val" else ""),
+        "# Per-wearer learning curve" + (" (validation subjects)" if role == "val" else "")
+        + (" with the reference labels (an oracle bound, not the product's path)" if labels == "reference" else ""),
         "",
-        f"Each {'validation ' if role == 'val' else ''}subject adapted from its own fold's model (trained on other subjects only), on its first "
-        f"minutes of walking relabelled by the cloud's labeller (calibrated on the fold's training subjects), "
-        f"{seconds:g} s of training; phase RMSE % on its held-out trials (the last repetition of every "
+        f"Each {'validation ' if role == 'val' else ''}subject adapted from its own fold's model (trained on other "
+        "subjects only), on its first "
+        + ("minutes of walking with the dataset's reference labels (an oracle: the product only has its labeller's), "
+           if labels == "reference" else
+           "minutes of walking relabelled by the cloud's labeller (calibrated on the fold's training subjects), ")
+        + f"{seconds:g} s of training; phase RMSE % on its held-out trials (the last repetition of every "
         f"circuit it walked) against the reference labels. Relative change against the base per subject, "
         f"then the mean over subjects. Made with `training/bench/learning_curve.py`.",
         "",
@@ -267,8 +272,11 @@ def adapt_subject(a, k: int, fold: dict, s: str, todo_of, res_p: Path, role: str
         row = {"subject": s, "fold": k, "role": role, "held_out_trials": held_trials, "pool_trials": order,
                "held_out_minutes": sum(len(x) for x in sessions if trial_of(x.session) in held_trials)
                / rate / 60, "base": score(ck, held), "adapted": {}}
-    lab = retrospective(a.data, fold, k, a.out / "labels", a.exo_cloud, role)
-    retro = D.load(lab, subjects=[s]).sessions
+    if a.labels == "reference":  # the oracle: what adaptation could do with perfect labels
+        retro = sessions
+    else:
+        lab = retrospective(a.data, fold, k, a.out / "labels", a.exo_cloud, role)
+        retro = D.load(lab, subjects=[s]).sessions
     for meth, m in todo:
         kind, kw = parse_method(meth)
         if kind == BASE:
@@ -316,6 +324,9 @@ def main(argv=None) -> int:
     p.add_argument("--label-gate", type=float, default=0.0,
                    help="api.fine_tune's label_gate: drop windows whose label the base contradicts by more "
                         "than this many cycles (default 0: off)")
+    p.add_argument("--labels", choices=["labeller", "reference"], default="labeller",
+                   help="what the wearer's walking is labelled with: the cloud's labeller (default, the product's "
+                        "path) or the dataset's reference labels (an oracle: the bound perfect labels would give)")
     p.add_argument("--subjects", nargs="+", help="only these subjects")
     p.add_argument("--exo-cloud", type=Path, default=ROOT / "target" / "debug" / "exo-cloud")
     p.add_argument("--out", type=Path, required=True)
@@ -363,7 +374,7 @@ def main(argv=None) -> int:
             rows.append(row)
     shown = (["nested"] if a.nested else []) + a.methods
     summary = report(rows, shown, a.minutes, a.out if a.on == "test" else a.out / "val", a.seconds,
-                     {f"fold {k} @ {mm} min": c for (k, mm), c in choices.items()}, a.on)
+                     {f"fold {k} @ {mm} min": c for (k, mm), c in choices.items()}, a.on, a.labels)
     for meth, c in summary["curve"].items():
         print(meth, " ".join(f"{mm} min {v['relative_pct']:+.1f} %" for mm, v in c.items()))
     print(f"report: {(a.out if a.on == 'test' else a.out / 'val')}/report.md")

@@ -129,7 +129,7 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
               progress=None, l2sp: float = 1e-3, select: bool = True, inner_val: float = 0.15,
               eval_every_s: float = 5.0, eval_stride: int = 2, adapt: str = "all",
               label_gate: float = 0.0, time_warp: float = 0.0, shift_aug: float = 0.0,
-              balance: float = 0.0, label_gate_max_drop: float = 0.5) -> dict:
+              balance: float = 0.0, label_gate_max_drop: float = 0.5, wise: float = 1.0) -> dict:
     """Fine-tunes a base model on one user's labelled samples within `seconds`.
 
     `adapt` is what the wearer's data may change (`ADAPT`): "all" the weights; "head" the output
@@ -164,10 +164,18 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     every `eval_stride`-th sample; with `holdout` 0 every sample trains and before/after are None
     (the caller scores the model on data of its own).
 
+    `wise` < 1 interpolates the result's weights back towards the base's, θ_base + wise ·
+    (θ − θ_base) (WiSE-FT: Wortsman et al., "Robust fine-tuning of zero-shot models", CVPR 2022:
+    the interpolation keeps most of a fine-tune's gain on the new data and much of the base's
+    accuracy on what the new data do not cover; here, the terrains and conditions a wearer's
+    first minutes miss). Same graph, same cost.
+
     Returns `{"checkpoint": bytes, "before": metrics, "after": metrics, "windows_train": n,
     "seconds": s, "steps": k, "selected": "base" | "step <k>", "eval_seconds": time spent scoring
     the inner validation set within the budget}`.
     """
+    if not 0.0 <= wise <= 1.0:
+        raise ValueError(f"wise {wise}: expected a fraction in [0, 1]")
     torch.set_num_threads(max(1, threads))
     torch.manual_seed(seed)
     ck = base_ckpt if isinstance(base_ckpt, dict) else torch.load(io.BytesIO(base_ckpt), map_location="cpu",
@@ -264,19 +272,27 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
         else:
             model.load_state_dict(best[1])
     fold_calibration(model)
+    if wise < 1.0:
+        model.load_state_dict(interpolate_towards(model_from_checkpoint(ck).state_dict(), model.state_dict(), wise))
     after = evaluate_model(model, we)[0] if we is not None else None
     state = {**{k: v for k, v in ck.items() if k not in ("optim", "sched", "history", "epoch")},
              "model": model.state_dict(), "mode": "fit",
              "finetune": {"steps": steps, "seconds": time.time() - t0, "holdout": holdout, "selected": selected,
                           "adapt": adapt, "lr": lr, "l2sp": l2sp, "time_warp": time_warp,
                           "label_gate": label_gate, "gated_windows": gated, "gate_skipped": gate_skipped,
-                          "shift_aug": shift_aug, "balance": balance,
+                          "shift_aug": shift_aug, "balance": balance, "wise": wise,
                           "windows_train": int(len(wt.ends)), "eval_seconds": eval_s}}
     buf = io.BytesIO()
     torch.save(state, buf)
     return {"checkpoint": buf.getvalue(), "before": before, "after": after, "windows_train": int(len(wt.ends)),
             "steps": steps, "seconds": time.time() - t0, "selected": selected, "eval_seconds": eval_s,
             "adapt": adapt, "gated_windows": gated, "gate_skipped": gate_skipped}
+
+
+def interpolate_towards(base: dict, tuned: dict, a: float) -> dict:
+    """The state dict θ_base + a · (θ_tuned − θ_base) of two state dicts with the same keys
+    (`fine_tune`'s `wise`); integer tensors (counters) are the tuned model's."""
+    return {k: base[k] + a * (v - base[k]) if v.is_floating_point() else v for k, v in tuned.items()}
 
 
 def gate_labels(model: nn.Module, w: D.Windows, gate: float) -> tuple[D.Windows, int]:
@@ -362,7 +378,7 @@ def table_of(ds: D.Dataset) -> pa.Table:
 
 def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: float,
                    subjects: list[str] | None = None, adapt: str = "all", threads: int = 2,
-                   label_gate: float = 0.15) -> dict:
+                   label_gate: float = 0.0, wise: float = 0.5) -> dict:
     """`exo-train finetune`: the user's dataset folder(s) (only `subjects` of them when given) →
     out/ckpt/best.pt, metrics.json."""
     ck = load_checkpoint(init)
@@ -374,7 +390,7 @@ def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: fl
                               f"(it has {', '.join(ds.subjects)})")
         ds = ds.select(subjects)
     r = fine_tune(ck, table_of(ds), ds.layout, ds.rate_hz, seconds, holdout, threads, adapt=adapt,
-                  label_gate=label_gate)
+                  label_gate=label_gate, wise=wise)
     out = Path(out)
     (out / "ckpt").mkdir(parents=True, exist_ok=True)
     (out / "ckpt" / "best.pt").write_bytes(r.pop("checkpoint"))
@@ -409,12 +425,13 @@ def init_checkpoint(table: pa.Table, layout: str, rate_hz: float, preset_name: s
 def fine_tune_onnx(base_ckpt: bytes, table: pa.Table | pa.RecordBatch, layout: str, rate_hz: float,
                    seconds: float = 30.0, holdout: float = 0.25, threads: int = 1, model_id: str = "user",
                    version: int = 2, parent_version: int | None = None, seed: int = 0, adapt: str = "all",
-                   label_gate: float = 0.0) -> dict:
+                   label_gate: float = 0.0, wise: float = 1.0) -> dict:
     """The cloud's fine-tuning entry point: a user's labelled samples (Arrow) in; the new
     model's ONNX bytes, its manifest (JSON text, unsigned), its checkpoint and the metrics
     before and after on the user's most recent held-out data out. The export is verified
     (onnxruntime and tract against torch) as `exo-train export` does. `adapt`: what the
-    wearer's data may change, `label_gate` which retrospective labels it drops (`fine_tune`)."""
+    wearer's data may change, `label_gate` which retrospective labels it drops, `wise` how much of the
+    change it keeps (`fine_tune`)."""
     import tempfile
 
     from .export import export_checkpoint
@@ -424,7 +441,7 @@ def fine_tune_onnx(base_ckpt: bytes, table: pa.Table | pa.RecordBatch, layout: s
     if isinstance(table, pa.RecordBatch):
         table = pa.Table.from_batches([table])
     r = fine_tune(base_ckpt, table, layout, rate_hz, seconds, holdout, threads, seed=seed, adapt=adapt,
-                  label_gate=label_gate)
+                  label_gate=label_gate, wise=wise)
     ck = torch.load(io.BytesIO(r["checkpoint"]), map_location="cpu", weights_only=False)
     metrics = {f"after_{k}": float(v) for k, v in r["after"].items() if isinstance(v, (int, float))}
     metrics.update({f"before_{k}": float(v) for k, v in r["before"].items() if isinstance(v, (int, float))})
@@ -432,7 +449,7 @@ def fine_tune_onnx(base_ckpt: bytes, table: pa.Table | pa.RecordBatch, layout: s
         man = export_checkpoint(ck, Path(d), None, model_id, version, parent_version, metrics,
                                 {"finetune": {"seconds": r["seconds"], "steps": r["steps"],
                                               "windows_train": r["windows_train"], "holdout": holdout,
-                                              "adapt": adapt, "label_gate": label_gate,
+                                              "adapt": adapt, "label_gate": label_gate, "wise": wise,
                                               "gated_windows": r["gated_windows"]}})
         onnx = (Path(d) / "model.onnx").read_bytes()
     return {"onnx": onnx, "manifest": json.dumps(man), "checkpoint": r["checkpoint"], "before": r["before"],

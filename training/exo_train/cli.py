@@ -282,9 +282,12 @@ def main(argv=None) -> int:
                          "normalisation layers and biases, a per-channel input calibration (offset and gain, "
                          "folded into the model's input normalisation: same graph and cost), or the last two")
     ft.add_argument("--threads", type=int, default=2, help="torch threads (default 2: the service's budget of 2 cores)")
-    ft.add_argument("--label-gate", type=float, default=0.15,
+    ft.add_argument("--label-gate", type=float, default=0.0,
                     help="drop the windows whose label the starting model contradicts by more than this many gait "
-                         "cycles (default 0.15, the service's; 0: keep every window)")
+                         "cycles (default 0, the service's: keep every window)")
+    ft.add_argument("--wise", type=float, default=0.5,
+                    help="interpolate the fine-tuned weights back towards the starting model's: keep this fraction "
+                         "of the change (WiSE-FT; default 0.5, the service's; 1: the fine-tuned weights as they are)")
 
     sp = sub.add_parser("stride", help="fit and export the step-wise joint-angle predictor (the planner's "
                                        "strategy 2: the next stride's hip curves from the last strides)")
@@ -406,7 +409,7 @@ def main(argv=None) -> int:
             from .api import fine_tune_dirs
 
             r = fine_tune_dirs(Path(a.init), a.data, Path(a.out), a.seconds, a.holdout, a.subjects, a.adapt,
-                                 threads=a.threads, label_gate=a.label_gate)
+                                 threads=a.threads, label_gate=a.label_gate, wise=a.wise)
             held = (f"held-out phase RMSE {r['before']['phase_rmse_pct']:.2f} % → {r['after']['phase_rmse_pct']:.2f} %"
                     if r["before"] is not None else "no held-out part (--holdout 0)")
             print(f"{held} ({r['windows_train']} training windows, {r['seconds']:.0f} s); model in {a.out}")

@@ -49,6 +49,7 @@ def test_the_report_is_relative_to_each_subjects_base(tmp_path):
 def test_method_specs_set_fine_tune_arguments_and_bad_ones_are_refused():
     assert LC.parse_method("all") == ("all", {})
     assert LC.parse_method("input:select=0") == ("input", {"select": False})
+    assert LC.parse_method("all:wise=0.5") == ("all", {"wise": 0.5})
     assert LC.parse_method("all:lr=5e-4,l2sp=0,warp=0.2,shift=1,balance=0.5,gate=0.15") == (
         "all", {"lr": 5e-4, "l2sp": 0.0, "time_warp": 0.2, "shift_aug": 1.0, "balance": 0.5, "label_gate": 0.15})
     for bad, msg in (("every", "kind"), ("all:lr", "key=value"), ("all:speed=2", "key=value"),

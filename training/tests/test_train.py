@@ -462,6 +462,37 @@ def test_finetune_with_the_recipes_augmentations_records_them(fitted, sim005_tab
         fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=0.5, holdout=0.0, select=False, balance=2.0)
 
 
+def test_wise_interpolates_the_weights_back_towards_the_base(fitted, sim005_table):
+    """`fine_tune(wise=a)`: every weight is θ_base + a·(θ_ft − θ_base) of the fine-tune the same
+    seed makes with wise=1 (WiSE-FT); 0 gives the base back; outside [0, 1] is refused."""
+    import io
+
+    from exo_train.api import fine_tune
+    out, _ = fitted
+    ck = load_checkpoint(out / "ckpt" / "best.pt")
+    # Step-limited runs are not reproducible under a wall-clock budget: interpolate one result.
+    r1 = fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=1.0, holdout=0.0, select=False)
+    ft = torch.load(io.BytesIO(r1["checkpoint"]), weights_only=False)
+    r = fine_tune(ft, sim005_table, "hipexo10", 100.0, seconds=0.0, holdout=0.0, select=False, wise=0.5)
+    # With no training time the result is its own base (the fine-tuned model) whatever `wise`.
+    half = torch.load(io.BytesIO(r["checkpoint"]), weights_only=False)
+    assert half["finetune"]["wise"] == 0.5 and r["steps"] <= 1
+    from exo_train.api import interpolate_towards
+    mixed = interpolate_towards(ck["model"], ft["model"], 0.25)
+    for k, v in ck["model"].items():
+        if v.is_floating_point():
+            assert torch.allclose(mixed[k], v + 0.25 * (ft["model"][k] - v), atol=1e-6), k
+    assert all(torch.equal(interpolate_towards(ck["model"], ft["model"], 0.0)[k], v)
+               for k, v in ck["model"].items())
+    # Inside fine_tune: wise=0 trains (steps > 0) and then gives the base's weights back.
+    r0 = fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=0.5, holdout=0.0, select=False, wise=0.0)
+    back = torch.load(io.BytesIO(r0["checkpoint"]), weights_only=False)["model"]
+    assert r0["steps"] > 0
+    assert all(torch.allclose(back[k].float(), v.float(), atol=1e-6) for k, v in ck["model"].items())
+    with pytest.raises(ValueError, match="wise"):
+        fine_tune(ck, sim005_table, "hipexo10", 100.0, seconds=0.5, holdout=0.0, select=False, wise=1.5)
+
+
 def test_input_calibration_folds_exactly():
     from exo_train.api import calibrate_inputs, fold_calibration
     from exo_train.models import Normalise

@@ -5,6 +5,7 @@
 //! verifies and hot-swaps them while it keeps walking its second walk. The report compares
 //! before and after from the stored data.
 
+use crate::plan::{DemoOpts, Wearer, FLEET};
 use crate::procs::{free_port, sibling, spawn_router, Proc};
 use crate::report::{self, DemoSummary};
 use anyhow::{bail, Context, Result};
@@ -12,56 +13,13 @@ use exo_cloud::finetune::{Policy, WorkerConfig};
 use exo_cloud::service::CloudConfig;
 use exo_edge::agent::AgentConfig;
 use exo_edge::source::SourceConfig;
-use exo_schemas::messages::{DeviceStatus, JsonMessage};
+use exo_schemas::messages::{status::DeviceStatus, JsonMessage};
 use exo_schemas::{keys, signing, ModelManifest};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Wait;
-
-/// The fleet id of the demo.
-pub const FLEET: &str = "demo";
-
-/// What the demo runs.
-#[derive(Debug, Clone)]
-pub struct DemoOpts {
-    /// Output folder (emptied first).
-    pub out: PathBuf,
-    /// Simulated wearers.
-    pub wearers: usize,
-    /// Clock acceleration of the wearers.
-    pub speed: f64,
-    /// Seconds of walking (simulated time) of the first walk, the one the cloud learns from.
-    pub first_walk_s: f64,
-    /// Seconds of walking on the second walk after the wearer's updates are installed.
-    pub after_s: f64,
-    /// Training budget per wearer, s.
-    pub finetune_s: f64,
-    /// Give up waiting for updates after this many seconds of wall time in all.
-    pub max_s: f64,
-    /// The fleet base model (model.onnx, manifest.json, checkpoint.pt).
-    pub base_model: PathBuf,
-    /// The step-wise predictor (`exo-train stride`'s folder) the wearers of odd index plan
-    /// with (the others plan from the templates), so that the report compares the two
-    /// planners; none: every wearer on the templates.
-    pub stride_predictor: Option<PathBuf>,
-    /// The training venv.
-    pub venv: PathBuf,
-    /// Simulator seed (the wearers are its subjects 0..N).
-    pub seed: u64,
-    /// Only rebuild the report of an earlier run in `out` (its store and updates.json).
-    pub report_only: bool,
-}
-
-/// One wearer of the demo.
-#[derive(Debug, Clone)]
-pub struct Wearer {
-    /// Device id.
-    pub device: String,
-    /// Simulated subject (0-based) of the seed.
-    pub subject: usize,
-}
 
 /// Latest heartbeat per device, from a Zenoh subscriber.
 type Beats = Arc<Mutex<BTreeMap<String, DeviceStatus>>>;

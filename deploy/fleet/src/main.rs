@@ -3,7 +3,7 @@
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use exo_fleet::demo;
+use exo_fleet::{demo, plan};
 use std::path::PathBuf;
 
 #[derive(Parser)]
@@ -99,7 +99,7 @@ fn main() -> Result<()> {
             let venv = venv
                 .or_else(|| std::env::var_os("EXO_VENV").map(PathBuf::from))
                 .unwrap_or_else(|| repo.join(".venv"));
-            let o = demo::DemoOpts {
+            let o = plan::DemoOpts {
                 out,
                 wearers: wearers.clamp(1, 32),
                 speed,

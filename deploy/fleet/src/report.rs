@@ -2,9 +2,10 @@
 //! estimates, labels, heartbeats), the model and template registry, and each agent's final
 //! report.
 
-use crate::demo::{DemoOpts, Wearer, FLEET};
+use crate::plan::{DemoOpts, Wearer, FLEET};
 use anyhow::{Context, Result};
 use exo_cloud::analytics::{to_markdown, QueryParams, Tables};
+use exo_edge::agent::AgentReport;
 use polars::prelude::*;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -164,7 +165,7 @@ fn live_rmse(
     }))
 }
 
-fn agent_report(dir: &Path, device: &str, walk: usize) -> Result<serde_json::Value> {
+fn agent_report(dir: &Path, device: &str, walk: usize) -> Result<AgentReport> {
     let p = dir.join(format!("{device}-walk{walk}.json"));
     let text = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
     serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
@@ -231,16 +232,10 @@ pub fn build(
             agent_report(reports, &w.device, 0)?,
             agent_report(reports, &w.device, 1)?,
         ];
-        let sent: u64 = reps
-            .iter()
-            .map(|r| r["rt"]["ticks"].as_u64().unwrap_or(0))
-            .sum();
-        let misses: u64 = reps
-            .iter()
-            .map(|r| r["rt"]["deadline_misses"].as_u64().unwrap_or(0))
-            .sum();
-        let last = &reps[1]["status"];
-        let session = |k: usize| reps[k]["session"].as_str().unwrap_or_default().to_string();
+        let sent: u64 = reps.iter().map(|r| r.rt.ticks).sum();
+        let misses: u64 = reps.iter().map(|r| r.rt.deadline_misses).sum();
+        let last = reps[1].status.as_ref();
+        let session = |k: usize| reps[k].session.clone();
         // Before: the base model over walk 1. After: whatever the device ran on walk 2 once
         // the cloud's decisions were installed (the personal model, or the base it kept).
         let before = live_rmse(&t, &w.device, &session(0), 0.0)?;
@@ -320,20 +315,20 @@ pub fn build(
             reason: rec
                 .map(|r| r.reason.clone())
                 .unwrap_or_else(|| "no fine-tuning attempt was recorded".into()),
-            model_version: last["model_version"].as_u64().unwrap_or(0),
+            model_version: last.map_or(0, |s| s.model_version),
             trajectory_rmse_fleet_deg: mean_of("holdout_fleet_rms_deg"),
             trajectory_rmse_refit_deg: mean_of("holdout_refit_rms_deg"),
             templates: newest.keys().map(|s| s.to_string()).collect(),
-            planned_vs_measured_deg: last["planned_vs_measured"]
-                .as_object()
-                .map(|m| {
-                    m.iter()
-                        .filter_map(|(k, v)| Some((k.clone(), v["rmse_deg"].as_f64()?)))
+            planned_vs_measured_deg: last
+                .map(|s| {
+                    s.planned_vs_measured
+                        .iter()
+                        .map(|(k, v)| (k.clone(), v.rmse_deg as f64))
                         .collect()
                 })
                 .unwrap_or_default(),
-            tick_p50_us: last["tick_p50_us"].as_f64().unwrap_or(f64::NAN),
-            tick_p99_us: last["tick_p99_us"].as_f64().unwrap_or(f64::NAN),
+            tick_p50_us: last.map_or(f64::NAN, |s| s.tick_p50_us as f64),
+            tick_p99_us: last.map_or(f64::NAN, |s| s.tick_p99_us as f64),
             deadline_misses: misses,
             updated_at_s: updated_at.get(&w.device).copied(),
         });

@@ -2,7 +2,7 @@
 //! session.
 
 use super::*;
-use exo_schemas::messages::PlanQuality;
+use exo_schemas::messages::status::PlanQuality;
 
 pub(super) struct Net {
     pub(super) session: zenoh::Session,
@@ -165,7 +165,7 @@ impl Io {
         }
         self.batch_t.push(m.tick.t_s);
         for v in x {
-            if v.is_finite() && v.abs() <= exo_schemas::messages::MAX_SAMPLE_ABS {
+            if v.is_finite() && v.abs() <= exo_schemas::messages::imu::MAX_SAMPLE_ABS {
                 self.batch_x.push(*v);
             } else {
                 if !v.is_nan() {

@@ -50,7 +50,7 @@ use crate::update::{
 use ed25519_dalek::VerifyingKey;
 use exo_gait::metrics::percentile;
 use exo_schemas::keys::{device_key, Stream};
-use exo_schemas::messages::{JsonMessage, UpdateOutcome};
+use exo_schemas::messages::{status::UpdateOutcome, JsonMessage};
 use exo_schemas::{
     signing, DeviceStatus, GaitEvent, GaitEventKind, ImuBatch, JointTarget, Leg, ModelManifest,
     PhaseEstimate, PhaseFlags, Terrain, TrajectoryTemplate,
@@ -92,8 +92,9 @@ pub enum AgentError {
     Thread(String),
 }
 
-/// Figures of a finished run.
-#[derive(Debug, Clone, serde::Serialize)]
+/// Figures of a finished run (what `exo-edge run --report` writes; the demo's report reads it
+/// back with this type).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct AgentReport {
     /// The loop's figures.
     pub rt: RtSummary,

@@ -214,7 +214,7 @@ fn set_realtime(prio: i32) -> Result<(), String> {
 }
 
 /// What the loop thread measured.
-#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, serde::Serialize, serde::Deserialize)]
 pub struct RtSummary {
     /// Ticks.
     pub ticks: u64,
