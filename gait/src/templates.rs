@@ -3,7 +3,7 @@
 //! (fleet prior) and the cloud (the prior of each wearer's refit).
 
 use crate::recording::Recording;
-use exo_schemas::messages::TemplateBounds;
+use exo_schemas::messages::template::TemplateBounds;
 use exo_schemas::{Terrain, TrajectoryTemplate};
 use std::collections::BTreeMap;
 use std::f64::consts::TAU;
