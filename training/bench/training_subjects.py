@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from exo_train.bench_report import paired_t  # noqa: E402
-from exo_train.benchmark import LABELS  # noqa: E402
+from exo_train.methods import LABELS  # noqa: E402
 
 
 def load(folder: Path, methods: list[str], window: int) -> tuple[int, dict[str, dict[str, float]]]:

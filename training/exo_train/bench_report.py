@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 
 from . import data as D
+from .methods import LABELS, LEARNED, METHODS, SEED_FAMILIES, labels_for
 from .models import TERRAINS
+from .results import costs, nested_choices
 
 WALK_TERRAINS = [t for t in TERRAINS if t != "ST"]
 
@@ -93,8 +95,6 @@ def write_parquet(out: Path, results: dict, folds: list[dict]) -> Path:
 def cost_lines(cost: dict, methods: list[str], window: int, labels: dict | None = None) -> list[str]:
     """Parameters and training time per fold of each learned method, from `benchmark.costs`
     (the cost each learned result file carries)."""
-    from .benchmark import LABELS
-
     names = labels or LABELS
     rows = []
     for m in methods:
@@ -133,7 +133,6 @@ SIZES = ["tctst", "tctst-mid", "tctst-pre", "tctst-pre-mid"]
 def size_lines(agg: dict, ws: str, labels: dict | None = None) -> list[str]:
     """Table II: TCTST at the paper's model sizes, when a run has more than the default one
     (`edge`, the `cpu` budget's; a method's own `preset` override otherwise)."""
-    from .benchmark import LABELS, METHODS
     from .models import PRESETS
 
     names = labels or LABELS
@@ -157,7 +156,6 @@ def bar_lines(agg: dict, ws: str, proposed: str, bar_pct: float | None, referenc
     estimator, every learned baseline and an absolute phase-RMSE figure. With the per-subject
     `results`, each method is compared on the test subjects both have (a method still running
     may have fewer)."""
-    from .benchmark import LABELS, LEARNED, METHODS
 
     names = labels or LABELS
     a = agg.get(proposed, {}).get(ws)
@@ -267,7 +265,6 @@ def _lookback_plot(path: Path, results: dict, methods: list[str], plt, names: di
     """Fig. 7: phase RMSE, its change against the reference look-back on the same subjects, and
     phase-rate MAE, versus look-back, for the methods run at more than one look-back. A hollow
     marker is a mean over fewer test subjects than the fullest point (its n written beside it)."""
-    from .benchmark import LABELS, LEARNED, METHODS
 
     names = names or LABELS
     multi = [m for m in methods if len(results.get(m, {})) > 1]
@@ -327,8 +324,6 @@ def _lookback_plot(path: Path, results: dict, methods: list[str], plt, names: di
 
 def _plots(out: Path, results: dict, methods: list[str], windows: list[int], proposed: str) -> list[str]:
     import matplotlib
-
-    from .benchmark import labels_for
 
     names = labels_for(proposed)
     matplotlib.use("Agg")
@@ -512,16 +507,12 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
     """The report of the benchmark folder `out` (its folds, runs and costs), with t-tests and the
     bar against `proposed`: `report.md`, `summary.json`, `results.parquet` and the figures, written
     to `dest` (default `out`)."""
-    from .benchmark import labels_for
-
     names = labels_for(proposed)
 
     out = Path(out)
     dest = Path(dest) if dest is not None else out
     dest.mkdir(parents=True, exist_ok=True)
     sm = summary(results, proposed)
-    from .benchmark import costs
-
     cost = costs(out)
     (dest / "summary.json").write_text(json.dumps({"results": results, **sm, "costs": cost}, indent=1,
                                                  default=float))
@@ -588,8 +579,6 @@ def write_report(out: Path, results: dict, ds: D.Dataset, methods: list[str], wi
                           "over test subjects)."]
         lines.append("")
     lines += lookback_lines(sm["lookback"], windows, names, methods)
-    from .benchmark import METHODS, SEED_FAMILIES, nested_choices
-
     lines += selection_lines(methods, METHODS, nested_choices(out), names)
     lines += seed_lines(results, SEED_FAMILIES, windows, names)
     if files:

@@ -9,7 +9,8 @@ import pytest
 from exo_train import baselines as B
 from exo_train import data as D
 from exo_train.bench_report import marks, mean_std, paired_t, summary
-from exo_train.benchmark import LABELS, METHODS, run_benchmark
+from exo_train.benchmark import run_benchmark
+from exo_train.methods import LABELS, METHODS
 from exo_train.models import build, preset
 
 
@@ -102,7 +103,8 @@ def test_lookback_figure_pairs_each_look_back_with_the_reference_on_the_same_sub
 def test_each_pretraining_variant_has_its_own_folder():
     from pathlib import Path
 
-    from exo_train.benchmark import METHODS, pretrain_dir
+    from exo_train.methods import METHODS
+    from exo_train.results import pretrain_dir
 
     pre = {m: pretrain_dir(Path("R"), over, 100, 2) for m, (_, over) in METHODS.items() if over.get("pretrain")}
     assert pre["tctst-pre"] == Path("R/runs/pretrain-tcn-w100/fold2")
@@ -295,7 +297,7 @@ def test_a_lost_run_folder_is_restored_from_its_report_whole_folds_only(tmp_path
     assert r["cost"]["epochs"] == 15
     # The cost table outlives the run folders: it is read from the result files.
     from exo_train.bench_report import cost_lines
-    from exo_train.benchmark import costs
+    from exo_train.results import costs
 
     row = [x for x in cost_lines(costs(out), ["tcn", "tctst", "tbe"], 100) if x.startswith("| TCN")]
     assert row == ["| TCN | 0.35 M | 1.2 | 14 | — | — | 2 |"]  # results older than the CPU figure
@@ -391,7 +393,7 @@ def test_a_nested_method_chooses_each_fold_on_its_validation_subject_only(tmp_pa
     lower one is chosen, and the test subjects get that candidate's figures — whatever the
     candidates score on the test subjects."""
     from exo_train.api import evaluate_run
-    from exo_train.benchmark import nested_choices
+    from exo_train.results import nested_choices
 
     out = tmp_path / "bench"
     res = run_benchmark([str(sim_hipexo)], out, budget="ci", methods=["nested-ci"], windows=[100], folds=2,
