@@ -277,6 +277,10 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
                 min_new_strides: 20,
                 min_improvement_pct: 1.0,
                 seconds: 8.0,
+                // The whole fine-tune (not the default's half, chosen for real wearers): what is
+                // tested is the path to the device, and 8 s of training on a loaded machine
+                // must clear the 1 % bar.
+                wise: 1.0,
                 ..Default::default()
             },
         };

@@ -100,6 +100,10 @@ fn cloud_config(o: &DemoOpts, p: &Paths, router: &str) -> CloudConfig {
             // One round per wearer in the demo: walk 2 is what the outcome is measured on.
             min_interval_s: 3600.0,
             seconds: o.finetune_s,
+            // The simulated wearers are far from the real walking the base model learned from:
+            // the whole fine-tune closes that gap. The default's half (`wise` 0.5) was chosen
+            // on real wearers, whose base errors are a few per cent.
+            wise: 1.0,
             ..Default::default()
         },
     };
