@@ -69,6 +69,11 @@ pub struct Tables {
     /// query that reads samples: the others (fleet overview, SQL over small tables) do not
     /// walk the store's folders.
     sample_parts: std::sync::OnceLock<Option<BTreeMap<[String; 4], Vec<PathBuf>>>>,
+    /// Every store's `tables` folder: where a failed query looks for the damaged file.
+    table_dirs: Vec<PathBuf>,
+    /// Tables that could not be registered (a damaged file), with why; the others stay
+    /// queryable.
+    broken: BTreeMap<String, String>,
 }
 
 /// The Parquet files of every `fleet=/device=/date=/session=` folder under `dir`, into `out`;
@@ -125,6 +130,24 @@ fn index_partitions(dir: &Path, out: &mut BTreeMap<[String; 4], Vec<PathBuf>>) -
 
 fn pe(name: &str) -> impl Fn(PolarsError) -> CloudError + '_ {
     move |e| CloudError::query(name, e)
+}
+
+/// `reason`, followed by the damaged Parquet files under `dirs` when there are any, and how to
+/// set them aside.
+fn damage_note(reason: &str, dirs: &[PathBuf], root: &Path) -> String {
+    let found = crate::fsck::locate_damage(dirs);
+    if found.is_empty() {
+        return reason.to_string();
+    }
+    let files: Vec<String> = found
+        .iter()
+        .map(|(p, d)| format!("{} ({d})", p.display()))
+        .collect();
+    format!(
+        "{reason}; damaged store file(s): {}; `exo-cloud fsck --store {} --quarantine` sets them aside (the rest of the store stays queryable)",
+        files.join("; "),
+        root.display()
+    )
 }
 
 fn hive_schema() -> SchemaRef {
@@ -205,6 +228,7 @@ impl Tables {
     pub fn open(root: &Path) -> Result<Tables, CloudError> {
         let tables = root.join("tables");
         let mut frames = BTreeMap::new();
+        let mut broken = BTreeMap::new();
         let rd = match std::fs::read_dir(&tables) {
             Ok(rd) => rd,
             Err(_) => {
@@ -225,7 +249,7 @@ impl Tables {
             if !has_parquet(&dir) {
                 continue;
             }
-            let lf = if name == "sessions" || name == "models" || name == "templates" {
+            let scan = if name == "sessions" || name == "models" || name == "templates" {
                 let p = dir.join(format!("{name}.parquet"));
                 LazyFrame::scan_parquet(
                     PlRefPath::new(p.to_string_lossy().to_string()),
@@ -243,22 +267,36 @@ impl Tables {
                     ..Default::default()
                 };
                 LazyFrame::scan_parquet(PlRefPath::new(glob), args)
+            };
+            match scan {
+                Ok(lf) => {
+                    frames.insert(name, lf);
+                }
+                Err(e) => {
+                    let why = damage_note(&e.to_string(), &[dir], root);
+                    broken.insert(name, why);
+                }
             }
-            .map_err(pe(&name))?;
-            frames.insert(name, lf);
         }
         let layouts: Vec<String> = frames
             .keys()
             .filter(|k| k.starts_with("samples_"))
             .cloned()
             .collect();
-        let sample_dirs = layouts.iter().map(|l| tables.join(l)).collect();
-        register_samples(&mut frames)?;
+        let sample_dirs: Vec<PathBuf> = layouts.iter().map(|l| tables.join(l)).collect();
+        if let Err(e) = register_samples(&mut frames) {
+            broken.insert(
+                "samples".into(),
+                damage_note(&e.to_string(), &sample_dirs, root),
+            );
+        }
         Ok(Tables {
             root: root.to_path_buf(),
             frames,
             sample_dirs,
             sample_parts: Default::default(),
+            table_dirs: vec![tables],
+            broken,
         })
     }
 
@@ -273,9 +311,13 @@ impl Tables {
         }
         let mut parts: BTreeMap<String, Vec<LazyFrame>> = BTreeMap::new();
         let mut sample_dirs = Vec::new();
+        let mut table_dirs = Vec::new();
+        let mut broken = BTreeMap::new();
         for r in roots {
             let t = Tables::open(r)?;
             sample_dirs.extend(t.sample_dirs);
+            table_dirs.extend(t.table_dirs);
+            broken.extend(t.broken);
             for (name, lf) in t.frames {
                 if name != "samples" {
                     parts.entry(name).or_default().push(lf);
@@ -291,12 +333,19 @@ impl Tables {
             };
             frames.insert(name, lf);
         }
-        register_samples(&mut frames)?;
+        if let Err(e) = register_samples(&mut frames) {
+            broken.insert(
+                "samples".into(),
+                damage_note(&e.to_string(), &sample_dirs, first),
+            );
+        }
         Ok(Tables {
             root: first.clone(),
             frames,
             sample_dirs,
             sample_parts: Default::default(),
+            table_dirs,
+            broken,
         })
     }
 
@@ -331,6 +380,9 @@ impl Tables {
 
     /// One table.
     pub fn table(&self, name: &str) -> Result<LazyFrame, CloudError> {
+        if let Some(why) = self.broken.get(name) {
+            return Err(CloudError::query(name, why));
+        }
         self.frames.get(name).cloned().ok_or_else(|| {
             CloudError::query(
                 name,
@@ -352,7 +404,7 @@ impl Tables {
         }
         ctx.execute(query)
             .and_then(|lf| lf.collect())
-            .map_err(pe("sql"))
+            .map_err(|e| self.failed("sql", e))
     }
 
     /// Runs a built-in query.
@@ -374,7 +426,16 @@ impl Tables {
                 ))
             }
         };
-        lf.collect().map_err(pe(name))
+        lf.collect().map_err(|e| self.failed(name, e))
+    }
+
+    /// A query that Polars could not run: the error, and the damaged store files that explain
+    /// it when there are any ([`crate::fsck::locate_damage`]).
+    fn failed(&self, name: &str, e: PolarsError) -> CloudError {
+        CloudError::query(
+            name,
+            damage_note(&e.to_string(), &self.table_dirs, &self.root),
+        )
     }
 
     /// Samples of every layout, with the columns every layout shares.

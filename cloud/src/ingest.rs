@@ -24,7 +24,7 @@
 //! seq, is refused and counted (`session_mismatch`, `seq_ahead`); it is not stored and earns
 //! no ack. Seq sets are sets of ranges, so no operation costs more for a larger seq.
 
-use crate::store::{now_ms, SessionKey, SessionMeta, Store, StoreLock, StoreState};
+use crate::store::{SessionKey, SessionMeta, Store, StoreLock, StoreState};
 use crate::wal::{self, RecordKind, SegmentWriter};
 use crate::CloudError;
 use exo_schemas::{Ack, DeviceStatus, GaitEvent, ImuBatch, PhaseEstimate};
@@ -283,6 +283,11 @@ pub struct Ingestor {
     pending: Arc<Mutex<u64>>,
     sent_for_labels: std::collections::HashSet<SessionKey>,
     last_label_check: Instant,
+    /// The origin of the monotonic clock the timers (gap timeout, quiet time before labelling)
+    /// run on: a step of the wall clock never fires or holds them.
+    clock: Instant,
+    /// Monotonic ms of each session's last stored message in this run.
+    last_data: HashMap<SessionKey, u64>,
 }
 
 impl Ingestor {
@@ -363,6 +368,8 @@ impl Ingestor {
             compactor: Some(compactor),
             pending,
             sent_for_labels: Default::default(),
+            clock: Instant::now(),
+            last_data: HashMap::new(),
             last_label_check: Instant::now(),
         };
         for id in replay {
@@ -459,6 +466,8 @@ impl Ingestor {
             bump(&self.counters.wal_errors, 1);
             return Err(e);
         }
+        let mono = self.mono_ms();
+        self.last_data.insert(key.clone(), mono);
         let meta = self.sessions.get_mut(&key).expect("inserted above");
         match batch {
             Some(b) => {
@@ -496,7 +505,7 @@ impl Ingestor {
             }
             bump(&self.counters.syncs, 1);
         }
-        let now = now_ms();
+        let now = self.mono_ms();
         let timeout_ms = (self.cfg.gap_timeout_s * 1000.0) as u64;
         let mut acks = Vec::new();
         for (key, dup) in std::mem::take(&mut self.touched) {
@@ -515,6 +524,11 @@ impl Ingestor {
         }
         bump(&self.counters.acks, acks.len() as u64);
         Ok(acks)
+    }
+
+    /// Milliseconds on the monotonic clock since this ingestor opened.
+    fn mono_ms(&self) -> u64 {
+        self.clock.elapsed().as_millis() as u64
     }
 
     /// Rolls the segment when it is big or old enough, queueing it for compaction.
@@ -539,14 +553,15 @@ impl Ingestor {
         }
         self.last_label_check = Instant::now();
         let quiet_ms = (self.cfg.label_after_quiet_s * 1000.0) as u64;
-        let now = now_ms();
+        let now = self.mono_ms();
+        // A session not heard from in this run counts as quiet since the start.
         let ready: Vec<SessionMeta> = self
             .sessions
             .iter()
             .filter(|(k, m)| {
                 m.source == "live"
                     && m.layout.is_some()
-                    && m.last_received_ms + quiet_ms < now
+                    && self.last_data.get(*k).copied().unwrap_or(0) + quiet_ms < now
                     && !self.sent_for_labels.contains(*k)
             })
             .map(|(_, m)| m.clone())

@@ -5,6 +5,7 @@
 //! * [`store`]: the Parquet tables, the session state that deduplicates batches, compaction.
 //! * [`ingest`]: the single writer: validate, deduplicate, append, sync, acknowledge.
 //! * [`service`]: Zenoh subscribers, `Ack` publisher and the query queryable around it.
+//! * [`fsck`]: integrity of the stored Parquet files (checksums, footers, data, columns), quarantine.
 //! * [`import`]: recorded datasets into the store.
 //! * [`labels`]: retrospective labels (offline heel strikes, φ, φ', terrain) and their quality.
 //! * [`refit`]: per-wearer trajectory templates as a QP solved with Clarabel.
@@ -24,6 +25,7 @@ pub mod console;
 pub mod doctor;
 mod error;
 pub mod finetune;
+pub mod fsck;
 pub mod import;
 pub mod ingest;
 pub mod labels;

@@ -60,6 +60,21 @@ enum Cmd {
         #[arg(long)]
         date: Option<String>,
     },
+    /// Check every Parquet file of the store (checksum, footer, every row group, columns) and
+    /// report the damaged ones; exit status 1 while damage is left in the tables.
+    Fsck {
+        /// The store folder.
+        #[arg(long)]
+        store: PathBuf,
+        /// Move the damaged files to STORE/quarantine/tables (with a .why note each), rebuild
+        /// the sessions, models and templates tables from the store's state, remove stale
+        /// temporary files. Takes the writer lock: stop `exo-cloud serve` first.
+        #[arg(long)]
+        quarantine: bool,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Run a built-in query or SQL over the store.
     Query {
         /// Built-in query name (omit with --sql; `list` lists them).
@@ -327,6 +342,11 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&report)?);
             Ok(())
         }
+        Cmd::Fsck {
+            store,
+            quarantine,
+            json,
+        } => fsck(&store, quarantine, json),
         Cmd::Query {
             name,
             sql,
@@ -933,5 +953,82 @@ fn watch_signals(flag: Arc<AtomicBool>) -> Result<()> {
                 std::process::exit(130);
             });
         })?;
+    Ok(())
+}
+
+/// `exo-cloud fsck`.
+fn fsck(store: &std::path::Path, quarantine: bool, json: bool) -> Result<()> {
+    let st = Store::open_existing(store).with_context(|| format!("store {}", store.display()))?;
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} files [{elapsed_precise}, ETA {eta}]",
+        )
+        .expect("template"),
+    );
+    let report = exo_cloud::fsck::check_store(&st, quarantine, |i, n| {
+        bar.set_length(n);
+        bar.set_position(i);
+    })
+    .with_context(|| {
+        format!(
+            "fsck {}{}",
+            store.display(),
+            if quarantine { " --quarantine" } else { "" }
+        )
+    })?;
+    bar.finish_and_clear();
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "{} Parquet files ({:.1} MB, {} rows intact): {} verified by checksum, {} without one",
+            report.files,
+            report.bytes as f64 / 1e6,
+            report.rows,
+            report.verified,
+            report.unverified
+        );
+        for d in &report.damaged {
+            println!(
+                "DAMAGED tables/{} (table {}{}{}): {}",
+                d.file.display(),
+                d.table,
+                d.partition
+                    .as_ref()
+                    .map(|p| format!(", session {p}"))
+                    .unwrap_or_default(),
+                d.rows.map(|n| format!(", {n} rows")).unwrap_or_default(),
+                d.damage
+            );
+        }
+        for f in &report.stale_temporaries {
+            println!("stale temporary file tables/{}", f.display());
+        }
+        for f in &report.orphan_checksums {
+            println!(
+                "checksum file without its Parquet file tables/{}",
+                f.display()
+            );
+        }
+        for f in &report.quarantined {
+            println!("quarantined -> {}", f.display());
+        }
+        for t in &report.rebuilt {
+            println!("rebuilt table {t} from the store's state");
+        }
+        if report.damaged.is_empty() {
+            println!("no damage");
+        } else if !quarantine {
+            println!(
+                "{} damaged file(s); `exo-cloud fsck --store {} --quarantine` sets them aside",
+                report.damaged.len(),
+                store.display()
+            );
+        }
+    }
+    if report.damage_left() > 0 {
+        std::process::exit(1);
+    }
     Ok(())
 }

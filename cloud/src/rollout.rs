@@ -169,6 +169,12 @@ impl Registry {
     /// Appends a model record and refreshes the `models` table.
     pub fn record(&self, r: &ModelRecord) -> Result<(), CloudError> {
         append_jsonl(&self.root.join("state").join("registry.jsonl"), r)?;
+        self.write_models_table()
+    }
+
+    /// Writes the `models` table from the registry's records (also how `exo-cloud fsck`
+    /// rebuilds it).
+    pub fn write_models_table(&self) -> Result<(), CloudError> {
         let all = self.models()?;
         let s = |f: fn(&ModelRecord) -> String| -> ArrayRef {
             Arc::new(StringArray::from_iter_values(all.iter().map(f)))
@@ -238,6 +244,12 @@ impl Registry {
     /// Appends a template record and refreshes the `templates` table.
     pub fn record_template(&self, r: &TemplateRecord) -> Result<(), CloudError> {
         append_jsonl(&self.root.join("state").join("templates.jsonl"), r)?;
+        self.write_templates_table()
+    }
+
+    /// Writes the `templates` table from the template records (also how `exo-cloud fsck`
+    /// rebuilds it).
+    pub fn write_templates_table(&self) -> Result<(), CloudError> {
         let all = self.templates()?;
         let s = |f: fn(&TemplateRecord) -> String| -> ArrayRef {
             Arc::new(StringArray::from_iter_values(all.iter().map(f)))

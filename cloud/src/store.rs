@@ -13,6 +13,8 @@
 //! STORE/tables/events/fleet=F/device=D/date=…/session=S/part-*.parquet
 //! STORE/tables/status/fleet=F/device=D/date=…/session=S/part-*.parquet
 //! STORE/tables/sessions/sessions.parquet
+//! STORE/tables/**/.<part>.crc32                     each Parquet file's CRC-32 and length
+//! STORE/quarantine/tables/<table>/…                damaged Parquet files set aside by fsck
 //! ```
 //! The columns of each table are in `docs/storage.md`. A part file compacted from WAL
 //! segment N is named `part-{N:010}.parquet`, so compacting a segment again (after a crash
@@ -153,12 +155,14 @@ pub struct SessionMeta {
     pub t_first_s: Option<f64>,
     /// Time of the last stored sample.
     pub t_last_s: Option<f64>,
-    /// Since when (Unix ms) the lowest gap has been open unchanged.
-    #[serde(default)]
+    /// Since when the lowest gap has been open unchanged, in ms of the ingestor's monotonic
+    /// clock (a wall-clock step neither fires nor holds the gap timeout). Not kept across
+    /// restarts: a gap's timeout starts again with the service.
+    #[serde(skip)]
     pub gap_since_ms: Option<u64>,
     /// That gap (first and last missing seq) when it was last looked at: a gap that shrinks is
     /// still being filled, and its timeout starts again.
-    #[serde(default)]
+    #[serde(skip)]
     pub gap_seen: Option<(u64, u64)>,
 }
 
@@ -391,7 +395,8 @@ impl Store {
             .join(format!("session={}", s.session))
     }
 
-    fn write_sessions_table(&self, sessions: &[SessionMeta]) -> Result<(), CloudError> {
+    /// Writes the `sessions` table from `sessions` (also how `exo-cloud fsck` rebuilds it).
+    pub fn write_sessions_table(&self, sessions: &[SessionMeta]) -> Result<(), CloudError> {
         let schema = Arc::new(Schema::new(vec![
             Field::new("fleet", DataType::Utf8, false),
             Field::new("device", DataType::Utf8, false),
@@ -923,7 +928,68 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CloudError> {
     wal::sync_dir(dir)
 }
 
-/// Writes one record batch as a zstd Parquet file, atomically (temporary file, fsync, rename).
+/// The checksum file of the Parquet file `path`: `.<stem>.crc32` beside it (hidden, so scans of
+/// `*.parquet` and the partition index never see it). Each line is `<crc32 hex> <length>`, the
+/// CRC-32 and length of an accepted content of the file; `exo-cloud fsck` checks the file
+/// against it ([`crate::fsck`]).
+pub fn checksum_path(path: &Path) -> PathBuf {
+    let stem = path
+        .file_stem()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_default();
+    path.with_file_name(format!(".{stem}.crc32"))
+}
+
+/// The accepted (CRC-32, length) pairs of `path`'s checksum file; empty when there is none or
+/// it cannot be read (a file then counts as unverified, not damaged).
+pub fn read_checksums(path: &Path) -> Vec<(u32, u64)> {
+    let Ok(text) = std::fs::read_to_string(checksum_path(path)) else {
+        return Vec::new();
+    };
+    text.lines()
+        .filter_map(|l| {
+            let (c, n) = l.trim().split_once(' ')?;
+            Some((u32::from_str_radix(c, 16).ok()?, n.parse().ok()?))
+        })
+        .collect()
+}
+
+fn write_checksums(path: &Path, sums: &[(u32, u64)]) -> Result<(), CloudError> {
+    let text: String = sums.iter().map(|(c, n)| format!("{c:08x} {n}\n")).collect();
+    let p = checksum_path(path);
+    let tmp = p.with_extension("crc32.tmp");
+    {
+        use std::io::Write;
+        let mut f = File::create(&tmp).map_err(CloudError::io(&tmp))?;
+        f.write_all(text.as_bytes()).map_err(CloudError::io(&tmp))?;
+        f.sync_all().map_err(CloudError::io(&tmp))?;
+    }
+    std::fs::rename(&tmp, &p).map_err(CloudError::io(&p))
+}
+
+/// A file writer that keeps the CRC-32 and length of what went through it.
+struct Summed {
+    file: File,
+    crc: crc32fast::Hasher,
+    len: u64,
+}
+
+impl std::io::Write for Summed {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.file.write(buf)?;
+        self.crc.update(&buf[..n]);
+        self.len += n as u64;
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+/// Writes one record batch as a zstd Parquet file, atomically (temporary file, fsync, rename),
+/// with its checksum file ([`checksum_path`]). A file that replaces another is accepted by its
+/// checksum file before and after the rename (the new content's line is added first, the old
+/// one dropped after), so a crash at any point leaves a file its checksum file accepts.
 pub fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<(), CloudError> {
     let dir = path.parent().expect("a file path");
     std::fs::create_dir_all(dir).map_err(CloudError::io(dir))?;
@@ -937,15 +1003,72 @@ pub fn write_parquet(path: &Path, batch: &RecordBatch) -> Result<(), CloudError>
         .set_compression(Compression::ZSTD(Default::default()))
         .set_created_by(format!("exo-cloud {}", env!("CARGO_PKG_VERSION")))
         .build();
-    let file = File::create(&tmp).map_err(CloudError::io(&tmp))?;
+    let file = Summed {
+        file: File::create(&tmp).map_err(CloudError::io(&tmp))?,
+        crc: crc32fast::Hasher::new(),
+        len: 0,
+    };
     let mut w = ArrowWriter::try_new(file, batch.schema(), Some(props))
         .map_err(|e| CloudError::format(path, e))?;
     w.write(batch).map_err(|e| CloudError::format(path, e))?;
-    let file = w.into_inner().map_err(|e| CloudError::format(path, e))?;
-    file.sync_all().map_err(CloudError::io(&tmp))?;
-    drop(file);
+    let summed = w.into_inner().map_err(|e| CloudError::format(path, e))?;
+    summed.file.sync_all().map_err(CloudError::io(&tmp))?;
+    let sum = (summed.crc.finalize(), summed.len);
+    drop(summed.file);
+    let old: Vec<(u32, u64)> = if path.exists() {
+        read_checksums(path)
+    } else {
+        Vec::new()
+    };
+    let mut accepted = old.clone();
+    if !accepted.contains(&sum) {
+        accepted.push(sum);
+    }
+    write_checksums(path, &accepted)?;
     std::fs::rename(&tmp, path).map_err(CloudError::io(path))?;
+    if accepted.len() > 1 {
+        write_checksums(path, &[sum])?;
+    }
     wal::sync_dir(dir)
+}
+
+/// Renames the Parquet file `from` (written by [`write_parquet`]) to `to`, replacing it, with
+/// the same checksum-file protocol: `to`'s checksum file accepts both contents until the
+/// rename is done.
+pub fn rename_part(from: &Path, to: &Path) -> Result<(), CloudError> {
+    let new = read_checksums(from);
+    let mut accepted = if to.exists() {
+        read_checksums(to)
+    } else {
+        Vec::new()
+    };
+    for s in &new {
+        if !accepted.contains(s) {
+            accepted.push(*s);
+        }
+    }
+    if !new.is_empty() {
+        write_checksums(to, &accepted)?;
+    }
+    std::fs::rename(from, to).map_err(CloudError::io(to))?;
+    if !new.is_empty() && accepted.len() > new.len() {
+        write_checksums(to, &new)?;
+    }
+    remove_if_present(&checksum_path(from))
+}
+
+/// Removes a Parquet file and its checksum file (either may already be gone).
+pub fn remove_part(path: &Path) -> Result<(), CloudError> {
+    remove_if_present(path)?;
+    remove_if_present(&checksum_path(path))
+}
+
+fn remove_if_present(path: &Path) -> Result<(), CloudError> {
+    match std::fs::remove_file(path) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+        Err(e) => Err(CloudError::io(path)(e)),
+    }
 }
 
 #[cfg(test)]

@@ -162,6 +162,60 @@ fn a_gap_older_than_the_timeout_is_given_up_and_a_late_batch_is_still_stored() {
     assert_eq!(stored(dir.path()).len(), 4);
 }
 
+#[test]
+fn wall_clock_steps_neither_fire_nor_hold_the_gap_timeout() {
+    // The received stamps are the wall clock as the service reads it at arrival; here it jumps
+    // an hour ahead, then an hour back. The gap timeout runs on the monotonic clock: an hour
+    // of wall clock gives nothing up, and half a second of real time does, whatever the stamps.
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(dir.path()).unwrap();
+    let counters = Arc::new(Counters::default());
+    let cfg = IngestConfig {
+        gap_timeout_s: 0.5,
+        ..Default::default()
+    };
+    let mut ing = Ingestor::open(store, cfg, counters.clone()).unwrap();
+    let t0 = exo_cloud::store::now_ms();
+    const HOUR: u64 = 3_600_000;
+    ing.accept(incoming(batch("d1", "s1", 0)), t0).unwrap();
+    ing.accept(incoming(batch("d1", "s1", 2)), t0).unwrap();
+    assert_eq!(ing.commit().unwrap()[0].seq, 0);
+    ing.accept(incoming(batch("d1", "s1", 3)), t0 + HOUR)
+        .unwrap();
+    ing.commit().unwrap();
+    ing.accept(incoming(batch("d1", "s1", 4)), t0 - HOUR)
+        .unwrap();
+    ing.commit().unwrap();
+    assert_eq!(counters.gaps_skipped.load(Ordering::Relaxed), 0);
+    let watermark = |ing: &Ingestor| {
+        ing.sessions()
+            .values()
+            .next()
+            .and_then(|m| m.ack_watermark())
+    };
+    assert_eq!(
+        watermark(&ing),
+        Some(0),
+        "nothing past the gap acknowledged"
+    );
+    std::thread::sleep(Duration::from_millis(700));
+    ing.accept(incoming(batch("d1", "s1", 5)), t0 - HOUR)
+        .unwrap();
+    assert_eq!(
+        ing.commit().unwrap()[0].seq,
+        5,
+        "given up after the real timeout"
+    );
+    assert_eq!(counters.gaps_skipped.load(Ordering::Relaxed), 1);
+    // Dedup is by seq, never by time: the stepped stamps stored each batch once.
+    assert_eq!(
+        ing.accept(incoming(batch("d1", "s1", 3)), t0).unwrap(),
+        Accepted::Duplicate
+    );
+    ing.close().unwrap();
+    assert_eq!(stored(dir.path()).len(), 5);
+}
+
 fn service(port: u16, store: &Path) -> Service {
     let mut cfg = CloudConfig {
         store: store.to_path_buf(),

@@ -273,14 +273,10 @@ pub fn finish_replacement(store: &crate::store::Store) -> Result<(), CloudError>
     };
     let rec: Replacement = serde_json::from_slice(&text).map_err(|e| CloudError::format(&p, e))?;
     if rec.staged.exists() {
-        std::fs::rename(&rec.staged, &rec.target).map_err(CloudError::io(&rec.target))?;
+        crate::store::rename_part(&rec.staged, &rec.target)?;
     }
     for f in &rec.remove {
-        match std::fs::remove_file(f) {
-            Ok(()) => {}
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-            Err(e) => return Err(CloudError::io(f)(e)),
-        }
+        crate::store::remove_part(f)?;
     }
     crate::wal::sync_dir(&rec.dir)?;
     std::fs::remove_file(&p).map_err(CloudError::io(&p))?;
