@@ -283,6 +283,14 @@ impl Registry {
     }
 }
 
+/// Whether a push stamped `t_ms` (wall clock) is younger than `min`. A stamp in the future
+/// means the wall clock stepped back since: not young, so a device still running an older
+/// version is not left without its model for as long as the step.
+fn pushed_within(t_ms: u64, min: std::time::Duration) -> bool {
+    let now = now_ms();
+    now >= t_ms && now - t_ms < min.as_millis() as u64
+}
+
 /// Signs `manifest` and puts the `ModelUpdate` on the device's model key.
 pub fn push_model(
     session: &zenoh::Session,
@@ -444,7 +452,7 @@ impl Reconciler {
         }
         let mut n = 0;
         for ((terrain, joint), r) in newest {
-            let young = now_ms().saturating_sub(r.t_ms) < self.min_interval.as_millis() as u64;
+            let young = pushed_within(r.t_ms, self.min_interval);
             if young
                 || running
                     .get(&format!("{terrain}/{joint}"))
@@ -483,7 +491,7 @@ impl Reconciler {
         };
         // A heartbeat sent before the device took a fresh push is not a reason to push again:
         // the record's own push counts as the last one.
-        let young = now_ms().saturating_sub(rec.t_ms) < self.min_interval.as_millis() as u64;
+        let young = pushed_within(rec.t_ms, self.min_interval);
         if running_version >= rec.version || young {
             return Ok(false);
         }
@@ -510,5 +518,23 @@ impl Reconciler {
         self.last_push.insert(k, std::time::Instant::now());
         self.pushes += 1;
         Ok(true)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_push_stamped_in_the_future_is_not_young() {
+        const HOUR: u64 = 3_600_000;
+        let min = std::time::Duration::from_secs(10);
+        let now = now_ms();
+        assert!(pushed_within(now - 1_000, min));
+        assert!(!pushed_within(now - HOUR, min));
+        assert!(
+            !pushed_within(now + HOUR, min),
+            "the wall clock stepped back an hour after the push"
+        );
     }
 }
