@@ -67,6 +67,15 @@ pub struct IngestConfig {
     /// first batch of a session: past 0). The default, 10⁷ batches, is more than 11 days of
     /// walking at 10 batches a second: far beyond what a device's spool drops in an outage.
     pub max_seq_ahead: u64,
+    /// Messages a second one device may have admitted, over all its streams; beyond it (and
+    /// its burst) its messages are dropped before the writer queue and counted
+    /// (`rate_limited`). An honest device sends about 110 a second at 100 Hz (an estimate per
+    /// sample, 10 batches, events, a heartbeat) and re-sends its backlog at 50 batches a
+    /// second: the default is many times that, and keeps one flooding device from filling
+    /// the queue the others share.
+    pub device_rate: f64,
+    /// Messages one device may send at once above `device_rate` (a reconnect's backlog).
+    pub device_burst: f64,
 }
 
 impl Default for IngestConfig {
@@ -84,6 +93,8 @@ impl Default for IngestConfig {
             label_after_quiet_s: 60.0,
             label_calibration: None,
             max_seq_ahead: 10_000_000,
+            device_rate: 2_000.0,
+            device_burst: 20_000.0,
         }
     }
 }
@@ -112,7 +123,74 @@ impl IngestConfig {
         if self.max_seq_ahead == 0 {
             return bad("max_seq_ahead", "must be positive");
         }
+        if !(self.device_rate > 0.0 && self.device_rate.is_finite()) {
+            return bad(
+                "device_rate",
+                "must be a positive number of messages a second",
+            );
+        }
+        if !(self.device_burst >= 1.0 && self.device_burst.is_finite()) {
+            return bad("device_burst", "must be at least 1 message");
+        }
         Ok(())
+    }
+}
+
+/// Per-device admission: a token bucket per `exo/<fleet>/<device>` key prefix, checked on the
+/// subscriber threads before a message is decoded or queued, so one device sending far above
+/// its rate takes at most `device_rate` of the writer's work and never the queue's room.
+#[derive(Debug)]
+pub struct Admission {
+    rate: f64,
+    burst: f64,
+    clock: Instant,
+    buckets: Mutex<HashMap<String, (f64, f64)>>,
+}
+
+/// Most devices the admission tracks at once; past it the buckets start again (a burst for
+/// everyone, never a refusal).
+const MAX_TRACKED_DEVICES: usize = 1 << 17;
+
+impl Admission {
+    /// Buckets of `cfg.device_rate` messages a second, `cfg.device_burst` deep.
+    pub fn new(cfg: &IngestConfig) -> Admission {
+        Admission {
+            rate: cfg.device_rate,
+            burst: cfg.device_burst,
+            clock: Instant::now(),
+            buckets: Mutex::new(HashMap::new()),
+        }
+    }
+
+    /// Whether the message on `key` (`exo/<fleet>/<device>/…`) is admitted; a refusal is
+    /// counted in `rate_limited`.
+    pub fn admit(&self, key: &str, counters: &Counters) -> bool {
+        let device = match key.match_indices('/').nth(2) {
+            Some((i, _)) => &key[..i],
+            None => key,
+        };
+        let now = self.clock.elapsed().as_secs_f64();
+        let Ok(mut buckets) = self.buckets.lock() else {
+            return true;
+        };
+        if !buckets.contains_key(device) {
+            if buckets.len() >= MAX_TRACKED_DEVICES {
+                buckets.clear();
+            }
+            buckets.insert(device.to_string(), (self.burst, now));
+        }
+        let Some((tokens, last)) = buckets.get_mut(device) else {
+            return true;
+        };
+        *tokens = (*tokens + (now - *last) * self.rate).min(self.burst);
+        *last = now;
+        if *tokens >= 1.0 {
+            *tokens -= 1.0;
+            true
+        } else {
+            bump(&counters.rate_limited, 1);
+            false
+        }
     }
 }
 
@@ -163,6 +241,8 @@ pub struct Counters {
     pub key_mismatch: AtomicU64,
     /// Messages dropped because the writer queue was full.
     pub queue_full: AtomicU64,
+    /// Messages dropped because their device sent more than `device_rate` (and its burst).
+    pub rate_limited: AtomicU64,
     /// `Ack`s published.
     pub acks: AtomicU64,
     /// WAL group commits (fsyncs).
@@ -207,6 +287,7 @@ impl Counters {
             ("oversized", g(&self.oversized)),
             ("key_mismatch", g(&self.key_mismatch)),
             ("queue_full", g(&self.queue_full)),
+            ("rate_limited", g(&self.rate_limited)),
             ("acks", g(&self.acks)),
             ("syncs", g(&self.syncs)),
             ("wal_errors", g(&self.wal_errors)),

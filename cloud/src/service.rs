@@ -279,6 +279,7 @@ impl Service {
         };
         let status_tx = reconciler.as_ref().map(|_| status_tx);
         let beats = Arc::new(crate::console::Heartbeats::default());
+        let admission = Arc::new(crate::ingest::Admission::new(&cfg.ingest));
         let online_s = cfg.console.online_s;
         for prefix in &cfg.subscribe {
             for s in &streams {
@@ -287,9 +288,13 @@ impl Service {
                 let c = counters.clone();
                 let stx = status_tx.clone();
                 let hb = beats.clone();
+                let adm = admission.clone();
                 let sub = session
                     .declare_subscriber(key.clone())
                     .callback(move |sample| {
+                        if !adm.admit(sample.key_expr().as_str(), &c) {
+                            return;
+                        }
                         let bytes = sample.payload().to_bytes();
                         if let Some(m) = decode_message(sample.key_expr().as_str(), &bytes, &c) {
                             if let Incoming::Status(st, _) = &m {

@@ -257,6 +257,80 @@ fn phase(device: &str, t: f64) -> PhaseEstimate {
 }
 
 #[test]
+fn a_device_flooding_far_above_its_rate_is_limited_and_the_others_keep_their_acks() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let mut cfg = CloudConfig {
+        store: dir.path().to_path_buf(),
+        ..Default::default()
+    };
+    cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
+    cfg.ingest.device_rate = 200.0;
+    cfg.ingest.device_burst = 200.0;
+    let svc = Service::start(cfg).unwrap();
+    let honest = peer(port);
+    let (acks, _sub) = ack_watch(&honest);
+    let flooder = peer(port);
+    std::thread::sleep(Duration::from_millis(500));
+    let c = svc.counters().clone();
+    // The honest device: 40 batches at 20 a second (twice the agent's rate), beside a flood
+    // of valid batches as fast as the flooder's session takes them.
+    let sender = std::thread::spawn(move || {
+        let key = device_key("f1", "d1", Stream::Imu).unwrap();
+        for seq in 0..40 {
+            honest
+                .put(&key, batch("d1", "s1", seq).encode().unwrap())
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .wait()
+                .unwrap();
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        (Instant::now(), honest)
+    });
+    let key = device_key("f1", "d9", Stream::Imu).unwrap();
+    let t0 = Instant::now();
+    let mut sent = 0u64;
+    while !sender.is_finished() {
+        flooder
+            .put(&key, batch("d9", "s1", sent).encode().unwrap())
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .unwrap();
+        sent += 1;
+    }
+    let flood_s = t0.elapsed().as_secs_f64();
+    let (last_put, _honest) = sender.join().unwrap();
+    wait_for("the honest device's last ack", 10.0, || {
+        acks.lock().unwrap().get("d1/s1") == Some(&39)
+    });
+    let ack_after = last_put.elapsed();
+    wait_for("every flood batch stored or counted", 10.0, || {
+        let s = c.snapshot();
+        s["rate_limited"] + s["stored_batches"] == sent + 40
+    });
+    let snap = c.snapshot();
+    let flooder_stored = snap["stored_batches"] - 40;
+    let bound = 200.0 + 200.0 * (flood_s + 0.5);
+    eprintln!(
+        "flood: {sent} batches in {flood_s:.2} s ({:.0}/s), {flooder_stored} admitted and stored, {} rate-limited; the honest device's last ack {:.0} ms after its last batch",
+        sent as f64 / flood_s,
+        snap["rate_limited"],
+        ack_after.as_secs_f64() * 1e3
+    );
+    assert!(
+        sent as f64 > 2.0 * bound,
+        "the flood outran the limit ({sent} sent)"
+    );
+    assert!(
+        (flooder_stored as f64) <= bound,
+        "the flooder got {flooder_stored} batches in, beyond its rate ({bound:.0})"
+    );
+    assert_eq!(snap["queue_full"], 0, "the shared queue never filled");
+    assert!(svc.is_running());
+    svc.stop().unwrap();
+}
+
+#[test]
 fn the_service_acks_over_zenoh_survives_a_malformed_flood_and_answers_queries() {
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
