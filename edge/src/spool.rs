@@ -128,6 +128,8 @@ pub struct SpoolCounters {
     pub dropped_batches: u64,
     /// Batches not spooled under `reject_new`.
     pub rejected_batches: u64,
+    /// Batches whose write failed (a full disk): published live, not durable on the device.
+    pub failed_appends: u64,
     /// Bytes cut off torn or corrupt segment tails at start.
     pub truncated_bytes: u64,
     /// Acks for unknown sessions or already acknowledged seqs.
@@ -377,7 +379,16 @@ impl Spool {
         rec.extend_from_slice(&(payload.len() as u32).to_le_bytes());
         rec.extend_from_slice(&crc32fast::hash(payload).to_le_bytes());
         rec.extend_from_slice(payload);
-        file.write_all(&rec).map_err(io(&seg.path))?;
+        if let Err(e) = file.write_all(&rec) {
+            // A full disk (or another write error) may have left part of the record: cut it
+            // off, and put the next record in a new segment, so that no record ever lands
+            // behind a torn one (recovery would cut it off with the tail).
+            let _ = file.set_len(seg.bytes);
+            let path = seg.path.clone();
+            self.active = None;
+            self.counters.failed_appends += 1;
+            return Err(io(&path)(e));
+        }
         seg.entries.push(Entry {
             session: session.to_string(),
             seq,
@@ -591,6 +602,56 @@ mod tests {
 
     fn put(sp: &mut Spool, s: &str, seq: u64) {
         sp.append(s, seq, format!("{s}:{seq}").as_bytes()).unwrap();
+    }
+
+    #[test]
+    fn a_full_disk_loses_only_the_batches_written_while_it_was_full() {
+        // The segment the spool writes next is a link to /dev/full: every write to it fails
+        // with ENOSPC from the kernel, as on a full disk. The one after it is a plain file
+        // (space has returned).
+        if !Path::new("/dev/full").exists() {
+            eprintln!("skipped: no /dev/full on this system");
+            return;
+        }
+        let d = tempfile::tempdir().unwrap();
+        let mut sp = Spool::open_with(cfg(d.path()), key).unwrap();
+        for i in 0..4 {
+            put(&mut sp, "s1", i);
+        }
+        // Segment 0 holds 0..=3 (four per segment); the next append rolls to segment 1.
+        let full = d.path().join(format!("seg-{:016}.spool", 1));
+        std::os::unix::fs::symlink("/dev/full", &full).unwrap();
+        let e = sp.append("s1", 4, b"s1:4").unwrap_err();
+        assert!(e.to_string().contains("space"), "{e}");
+        assert_eq!(sp.counters().failed_appends, 1);
+        for i in 5..9 {
+            put(&mut sp, "s1", i);
+        }
+        assert_eq!(sp.depth(), 8, "every batch but the one written while full");
+        drop(sp);
+        // The empty segment was collected with its link; remove it if it was not.
+        let _ = std::fs::remove_file(&full);
+        let mut sp = Spool::open_with(cfg(d.path()), key).unwrap();
+        assert_eq!(sp.counters().recovered, 8);
+        assert_eq!(
+            sp.counters().truncated_bytes,
+            0,
+            "no record behind a torn one"
+        );
+        let mut seqs = Vec::new();
+        let t0 = Instant::now() + Duration::from_secs(10);
+        for k in 0..20 {
+            for r in sp.due(t0 + Duration::from_secs(k)).unwrap() {
+                seqs.push(key(&r.payload).unwrap().1);
+            }
+            if seqs.len() >= 8 {
+                break;
+            }
+            sp.ack("s1", seqs.last().copied().unwrap_or(0)).ok();
+        }
+        seqs.sort();
+        seqs.dedup();
+        assert_eq!(seqs, vec![0, 1, 2, 3, 5, 6, 7, 8]);
     }
 
     #[test]

@@ -466,6 +466,7 @@ impl Io {
             ("spool_errors", self.counters.spool_errors),
             ("spool_dropped_batches", sc.dropped_batches),
             ("spool_rejected_batches", sc.rejected_batches),
+            ("spool_failed_appends", sc.failed_appends),
             ("spool_recovered", sc.recovered),
             ("spool_truncated_bytes", sc.truncated_bytes),
             ("spool_acked", sc.acked),
