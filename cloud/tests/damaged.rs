@@ -8,6 +8,9 @@ use exo_cloud::store::{checksum_path, read_checksums, write_parquet, Store};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+mod common;
+use common::write_sim_dataset;
+
 fn exo_cloud(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_exo-cloud"))
         .args(args)
@@ -26,23 +29,7 @@ fn text(o: &Output) -> String {
 /// A store holding three simulated wearers' imported sessions.
 fn store_of_three(dir: &Path) -> Store {
     let data = dir.join("data");
-    let recs = exo_sim::simulate_sessions("hipexo10", 100.0, 9, 0..3, 1.0).unwrap();
-    for r in &recs {
-        exo_gait::dataset::write_recording(&data, r, true).unwrap();
-    }
-    exo_gait::dataset::DatasetInfo {
-        format: "exo-dataset".into(),
-        version: 1,
-        layout: "hipexo10".into(),
-        rate_hz: 100.0,
-        source: "simulator".into(),
-        seed: Some(9),
-        generator: "test".into(),
-        subjects: recs.iter().map(|r| r.subject.clone()).collect(),
-        notes: serde_json::json!({}),
-    }
-    .write(&data)
-    .unwrap();
+    write_sim_dataset(&data, 9, 0..3, 1.0);
     let store = Store::open(&dir.join("store")).unwrap();
     let r =
         exo_cloud::import::import_dataset(&store, &data, "lab", Some("2026-12-01"), |_, _, _| {})

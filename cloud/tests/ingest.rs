@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use zenoh::Wait;
 
 mod common;
-use common::{ack_watch, free_port, peer};
+use common::{ack_watch, free_port, peer, write_sim_dataset};
 
 const N: usize = 10;
 
@@ -600,23 +600,7 @@ fn kill_9_of_the_cloud_mid_stream_loses_no_acknowledged_batch_and_stores_nothing
 fn imported_datasets_answer_the_built_in_queries_as_sql_does() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
-    let recs = exo_sim::simulate_sessions("hipexo10", 100.0, 5, 0..2, 1.5).unwrap();
-    for r in &recs {
-        exo_gait::dataset::write_recording(&data, r, true).unwrap();
-    }
-    exo_gait::dataset::DatasetInfo {
-        format: "exo-dataset".into(),
-        version: 1,
-        layout: "hipexo10".into(),
-        rate_hz: 100.0,
-        source: "simulator".into(),
-        seed: Some(5),
-        generator: "test".into(),
-        subjects: recs.iter().map(|r| r.subject.clone()).collect(),
-        notes: serde_json::json!({}),
-    }
-    .write(&data)
-    .unwrap();
+    let recs = write_sim_dataset(&data, 5, 0..2, 1.5);
     let store = Store::open(&dir.path().join("store")).unwrap();
     let r =
         exo_cloud::import::import_dataset(&store, &data, "lab", Some("2026-12-01"), |_, _, _| {})

@@ -8,6 +8,34 @@ use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use zenoh::Wait;
 
+/// Simulated hipexo10 walking of `subjects` at 100 Hz (`minutes` each, `seed`), written as a
+/// dataset folder at `data` (docs/datasets.md); the recordings.
+pub fn write_sim_dataset(
+    data: &std::path::Path,
+    seed: u64,
+    subjects: std::ops::Range<usize>,
+    minutes: f64,
+) -> Vec<exo_gait::recording::Recording> {
+    let recs = exo_sim::simulate_sessions("hipexo10", 100.0, seed, subjects, minutes).unwrap();
+    for r in &recs {
+        exo_gait::dataset::write_recording(data, r, true).unwrap();
+    }
+    exo_gait::dataset::DatasetInfo {
+        format: "exo-dataset".into(),
+        version: 1,
+        layout: "hipexo10".into(),
+        rate_hz: 100.0,
+        source: "simulator".into(),
+        seed: Some(seed),
+        generator: "test".into(),
+        subjects: recs.iter().map(|r| r.subject.clone()).collect(),
+        notes: serde_json::json!({}),
+    }
+    .write(data)
+    .unwrap();
+    recs
+}
+
 /// A free TCP port on loopback.
 pub fn free_port() -> u16 {
     exo_net::free_loopback_port().expect("a free loopback port")
