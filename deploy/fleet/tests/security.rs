@@ -175,7 +175,9 @@ fn under_mtls_and_acl_a_device_streams_only_as_itself() {
             walk: 0,
         },
         speed: 4.0,
-        duration_s: Some(20.0),
+        // Longer than the test needs: the agent is stopped once the forged push is counted (a
+        // loaded machine takes seconds over the mTLS handshakes before the push is sent).
+        duration_s: Some(240.0),
         fleet_prior: false,
         ..Default::default()
     };
@@ -186,6 +188,7 @@ fn under_mtls_and_acl_a_device_streams_only_as_itself() {
     ac.spool.dir = dir.path().join("spool");
     ac.spool.resend_after_s = 1.0;
     let agent = Agent::start(ac).unwrap();
+    let agent_started = std::time::Instant::now();
 
     // The same certificate, trying to be exo-02 and to push a model to exo-02.
     let mut zc = zenoh::Config::from_file(&dev_cfg).unwrap();
@@ -235,7 +238,7 @@ fn under_mtls_and_acl_a_device_streams_only_as_itself() {
         std::thread::sleep(Duration::from_millis(50));
     }
     // The cloud identity may push models; one signed with another key is refused by the edge.
-    {
+    let (push, frame) = {
         use exo_schemas::messages::JsonMessage;
         let fixture = repo().join("edge/tests/fixtures/tiny-hipexo10");
         let mut man = exo_schemas::ModelManifest::decode(
@@ -251,11 +254,25 @@ fn under_mtls_and_acl_a_device_streams_only_as_itself() {
         }
         .encode()
         .unwrap();
-        watcher
-            .put(device_key(FLEET, "exo-01", Stream::Model).unwrap(), frame)
+        // A client drops a put no subscriber is known to match, and the router may tell the
+        // cloud's session of exo-01's model subscription a moment after exo-01's first batches
+        // arrive: wait until the push has somewhere to go, so a refusal is what is measured.
+        let push = watcher
+            .declare_publisher(device_key(FLEET, "exo-01", Stream::Model).unwrap())
+            .congestion_control(zenoh::qos::CongestionControl::Block)
             .wait()
             .unwrap();
-    }
+        let t0 = std::time::Instant::now();
+        while !push.matching_status().wait().unwrap().matching() {
+            assert!(
+                t0.elapsed() < Duration::from_secs(15),
+                "exo-01's model subscription did not reach the cloud's session in 15 s"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        push.put(frame.clone()).wait().unwrap();
+        (push, frame)
+    };
     // Control: the same session's puts on its own key do reach the cloud.
     let own_key = device_key(FLEET, "exo-01", Stream::Imu).unwrap();
     for seq in 0..5 {
@@ -287,20 +304,46 @@ fn under_mtls_and_acl_a_device_streams_only_as_itself() {
         "a client without a fleet certificate opened a session"
     );
 
-    let rep = agent.wait().unwrap();
+    // The refusal is counted by the running agent (its status is refreshed every status
+    // period); at least 20 s of walking (5 s at 4x) are streamed before it is stopped.
+    // A push is best effort (the cloud's rollout pushes again until the device's status shows
+    // the outcome; a loaded machine has been seen to lose one): push again every 3 s, as it does.
+    let t0 = std::time::Instant::now();
+    let mut pushes = 1;
+    loop {
+        let counted = agent
+            .status()
+            .is_some_and(|s| s.counters.contains_key("update_rejected_signature"));
+        if counted && agent_started.elapsed() >= Duration::from_secs_f64(5.5) {
+            break;
+        }
+        if !counted && t0.elapsed() >= Duration::from_secs(3 * pushes) {
+            push.put(frame.clone()).wait().unwrap();
+            pushes += 1;
+        }
+        assert!(
+            !agent.finished() && t0.elapsed() < Duration::from_secs(30),
+            "the edge never counted the forged model: {:?}",
+            agent.status().map(|s| s.counters)
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let rep = agent.stop().unwrap();
     assert!(rep.rt.ticks >= 1900, "{} ticks", rep.rt.ticks);
     let st = rep.status.clone().unwrap();
-    assert_eq!(
-        st.counters.get("update_rejected_signature").copied(),
-        Some(1),
-        "the forged model was refused by the edge: {:?}",
+    let refused = st.counters.get("update_rejected_signature").copied();
+    assert!(
+        refused.is_some_and(|n| (1..=pushes).contains(&n)),
+        "the forged model was refused by the edge ({pushes} pushes): {:?}",
         st.counters
     );
+    assert_eq!(st.counters.get("update_model_accepted"), None);
     assert_eq!(st.model_version, 0, "no model was installed");
     std::thread::sleep(Duration::from_secs(2));
     let received = svc.counters().snapshot();
     svc.stop().unwrap();
     drop(rogue);
+    drop(push);
     drop(watcher);
     router.stop(Duration::from_secs(10)).unwrap();
 

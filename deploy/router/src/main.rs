@@ -61,7 +61,15 @@ fn main() -> Result<()> {
             config,
             listen,
             connect,
-        } => serve::run(serve::config(config.as_deref(), &listen, &connect)?),
+        } => {
+            serve::run(serve::config(config.as_deref(), &listen, &connect)?)?;
+            // The session is closed and everything is said (stderr is unbuffered). The Zenoh
+            // runtime's worker threads outlive `main`, and a normal exit runs the C library's
+            // exit handlers while they may still touch TLS state: under load that raced into a
+            // SIGSEGV after a clean stop. Leave without running them.
+            // SAFETY: `_exit` only ends the process; nothing is left to flush or release.
+            unsafe { libc::_exit(0) }
+        }
         Cmd::Acl { devices, base, out } => acl::run(&devices, base.as_deref(), out.as_deref()),
     }
 }
