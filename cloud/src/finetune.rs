@@ -93,6 +93,9 @@ pub struct WorkerConfig {
     pub base_checkpoint: Option<std::path::PathBuf>,
     /// Its version (what the devices run).
     pub base_version: u64,
+    /// Labelled recordings of other wearers (dataset folders, docs/datasets.md): the terrains a
+    /// wearer's held-out walking covers thinly are checked on them against the fleet base.
+    pub anchor: Vec<std::path::PathBuf>,
     /// The venv with the training package (default: `$EXO_VENV`).
     pub venv: Option<std::path::PathBuf>,
     /// The decision thresholds and budget.
@@ -106,6 +109,7 @@ impl Default for WorkerConfig {
             period_s: 600.0,
             base_checkpoint: None,
             base_version: 1,
+            anchor: Vec::new(),
             venv: None,
             policy: Policy::default(),
         }
@@ -120,11 +124,15 @@ pub struct BaseModel {
     pub version: u64,
 }
 
-/// The decision rule on the metrics before and after (`exo_train` metric names).
+/// The decision rule on the metrics before and after (`exo_train` metric names) on the
+/// wearer's held-out walking, and, when given, on other wearers' walking (`anchor`: before,
+/// after): a terrain the held-out walking covers with fewer than `min_terrain_samples` samples
+/// is judged on the anchor instead, against the fleet base.
 pub fn decide(
     policy: &Policy,
     before: &serde_json::Value,
     after: &serde_json::Value,
+    anchor: Option<(&serde_json::Value, &serde_json::Value)>,
 ) -> (bool, String) {
     let get = |m: &serde_json::Value, k: &str| m.get(k).and_then(|v| v.as_f64());
     let (Some(b), Some(a)) = (get(before, "phase_rmse_pct"), get(after, "phase_rmse_pct")) else {
@@ -140,22 +148,46 @@ pub fn decide(
             ),
         );
     }
+    let min_n = policy.min_terrain_samples as f64;
+    let worse = |tb: f64, ta: f64| ta > tb * (1.0 + policy.max_terrain_worse_pct / 100.0);
     for t in Terrain::ALL {
-        let n = get(before, &format!("{}_samples", t.code())).unwrap_or(f64::INFINITY);
-        if n < policy.min_terrain_samples as f64 {
-            continue;
-        }
         let k = format!("{}_phase_rmse_pct", t.code());
-        if let (Some(tb), Some(ta)) = (get(before, &k), get(after, &k)) {
-            if ta > tb * (1.0 + policy.max_terrain_worse_pct / 100.0) {
-                return (
-                    false,
-                    format!(
-                        "{} worse: {tb:.2} → {ta:.2} % (more than {:.1} %)",
-                        t.code(),
-                        policy.max_terrain_worse_pct
-                    ),
-                );
+        let n = format!("{}_samples", t.code());
+        // Without a sample count the figures are taken as well sampled (the older metrics).
+        let held = get(before, &n).unwrap_or(if get(before, &k).is_some() {
+            f64::INFINITY
+        } else {
+            0.0
+        });
+        if held >= min_n {
+            if let (Some(tb), Some(ta)) = (get(before, &k), get(after, &k)) {
+                if worse(tb, ta) {
+                    return (
+                        false,
+                        format!(
+                            "{} worse: {tb:.2} → {ta:.2} % (more than {:.1} %)",
+                            t.code(),
+                            policy.max_terrain_worse_pct
+                        ),
+                    );
+                }
+            }
+        } else if let Some((ab, aa)) = anchor {
+            if get(ab, &n).unwrap_or(0.0) < min_n {
+                continue;
+            }
+            if let (Some(tb), Some(ta)) = (get(ab, &k), get(aa, &k)) {
+                if worse(tb, ta) {
+                    return (
+                        false,
+                        format!(
+                            "{} worse on other wearers' walking: {tb:.2} → {ta:.2} % (more than \
+                             {:.1} %; the wearer's held-out walking has {held:.0} samples of it)",
+                            t.code(),
+                            policy.max_terrain_worse_pct
+                        ),
+                    );
+                }
             }
         }
     }
@@ -165,8 +197,11 @@ pub fn decide(
 /// One round of the policy for one wearer (`data`: their labelled samples, from
 /// [`wearer_data`](crate::wearer::wearer_data)): decides whether to fine-tune, fine-tunes,
 /// records the attempt, and pushes the model when it is deployed (`session`: the Zenoh session
-/// to push on; none: record only). Returns the record, or `None` when there were too few new
-/// strides.
+/// to push on; none: record only). `base` is the wearer's deployed model (or the fleet base
+/// when they have none); `fleet_base`, when `base` is the wearer's own, is the fleet base the
+/// round starts from instead when it scores better on the inner validation walking; `anchor`
+/// are other wearers' labelled recordings the thinly covered terrains are checked on. Returns
+/// the record, or `None` when there were too few new strides.
 #[cfg(feature = "trainer")]
 #[allow(clippy::too_many_arguments)]
 pub fn run_policy(
@@ -178,6 +213,8 @@ pub fn run_policy(
     device: &str,
     data: &crate::wearer::WearerData,
     base: &BaseModel,
+    fleet_base: Option<&BaseModel>,
+    anchor: &[std::path::PathBuf],
     policy: &Policy,
 ) -> Result<Option<ModelRecord>, CloudError> {
     let reg = Registry::of(store);
@@ -218,6 +255,9 @@ pub fn run_policy(
         adapt: policy.adapt.clone(),
         label_gate: policy.label_gate,
         wise: policy.wise,
+        reference_checkpoint: fleet_base.map(|b| b.checkpoint.clone()),
+        reference_version: fleet_base.map(|b| b.version),
+        anchor: anchor.to_vec(),
     };
     let mut record = ModelRecord {
         t_ms: now_ms(),
@@ -238,9 +278,24 @@ pub fn run_policy(
         }
         Ok(r) => {
             record.sha256 = signing::sha256_hex(&r.onnx);
-            let (ok, reason) = decide(policy, &r.before, &r.after);
+            let anchor = (!r.anchor_before.is_null() && !r.anchor_after.is_null())
+                .then_some((&r.anchor_before, &r.anchor_after));
+            let (ok, reason) = decide(policy, &r.before, &r.after, anchor);
             record.details["before"] = r.before.clone();
             record.details["after"] = r.after.clone();
+            record.details["start"] = r.start.clone().into();
+            for (k, v) in [
+                ("reference", &r.reference),
+                ("anchor_before", &r.anchor_before),
+                ("anchor_after", &r.anchor_after),
+            ] {
+                if !v.is_null() {
+                    record.details[k] = v.clone();
+                }
+            }
+            if r.parent_version.is_some() {
+                record.parent_version = r.parent_version;
+            }
             record.details["train_seconds"] = r.seconds.into();
             let mut manifest = r.manifest.clone();
             reg.keep_files(fleet, device, &manifest, &r.onnx, Some(&r.checkpoint))?;
@@ -273,19 +328,46 @@ mod tests {
         let after =
             json!({"phase_rmse_pct": 3.6, "LW_phase_rmse_pct": 2.9, "SD_phase_rmse_pct": 13.0});
         assert!(
-            decide(&p, &before, &after).0,
+            decide(&p, &before, &after, None).0,
             "{:?}",
-            decide(&p, &before, &after)
+            decide(&p, &before, &after, None)
         );
         // Level walking (well sampled) 20 % worse: rejected, and the reason names it.
         let after = json!({"phase_rmse_pct": 3.6, "LW_phase_rmse_pct": 3.6});
-        let (ok, why) = decide(&p, &before, &after);
+        let (ok, why) = decide(&p, &before, &after, None);
         assert!(!ok && why.starts_with("LW worse"), "{why}");
         // Too little gain.
         let after = json!({"phase_rmse_pct": 3.9});
-        let (ok, why) = decide(&p, &before, &after);
+        let (ok, why) = decide(&p, &before, &after, None);
         assert!(!ok && why.contains("less than the required"), "{why}");
         // No metrics.
-        assert!(!decide(&p, &json!({}), &json!({})).0);
+        assert!(!decide(&p, &json!({}), &json!({}), None).0);
+    }
+
+    #[test]
+    fn a_thinly_held_out_terrain_is_judged_on_other_wearers_walking() {
+        let p = Policy::default();
+        let before = json!({"phase_rmse_pct": 4.0, "LW_phase_rmse_pct": 3.0, "LW_samples": 5000,
+                            "SD_phase_rmse_pct": 10.0, "SD_samples": 200});
+        let after =
+            json!({"phase_rmse_pct": 3.6, "LW_phase_rmse_pct": 2.9, "SD_phase_rmse_pct": 9.0});
+        // On the anchor the fine-tune lost the stairs: SD 12 → 15 % over 3,000 samples.
+        let ab = json!({"phase_rmse_pct": 5.0, "SD_phase_rmse_pct": 12.0, "SD_samples": 3000,
+                        "LW_phase_rmse_pct": 3.0, "LW_samples": 9000});
+        let aa = json!({"phase_rmse_pct": 5.5, "SD_phase_rmse_pct": 15.0, "SD_samples": 3000,
+                        "LW_phase_rmse_pct": 4.0, "LW_samples": 9000});
+        let (ok, why) = decide(&p, &before, &after, Some((&ab, &aa)));
+        assert!(
+            !ok && why.starts_with("SD worse on other wearers' walking"),
+            "{why}"
+        );
+        // LW is well held out, so its anchor figure (worse too) does not decide: with SD kept,
+        // the round is deployed.
+        let aa = json!({"SD_phase_rmse_pct": 12.5, "SD_samples": 3000, "LW_phase_rmse_pct": 4.0});
+        assert!(decide(&p, &before, &after, Some((&ab, &aa))).0);
+        // An anchor with too few samples of the terrain says nothing.
+        let ab = json!({"SD_phase_rmse_pct": 12.0, "SD_samples": 100});
+        let aa = json!({"SD_phase_rmse_pct": 30.0, "SD_samples": 100});
+        assert!(decide(&p, &before, &after, Some((&ab, &aa))).0);
     }
 }

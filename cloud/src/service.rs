@@ -575,7 +575,16 @@ fn finetune_worker(
             if stop.load(Ordering::SeqCst) {
                 break;
             }
-            let base = match reg.deployed(fleet, device) {
+            let fleet_base = || {
+                w.base_checkpoint
+                    .as_ref()
+                    .and_then(|p| std::fs::read(p).ok())
+                    .map(|c| BaseModel {
+                        checkpoint: c,
+                        version: w.base_version,
+                    })
+            };
+            let personal = match reg.deployed(fleet, device) {
                 Ok(Some(r)) => std::fs::read(
                     reg.model_dir(fleet, device, r.version)
                         .join("checkpoint.pt"),
@@ -586,16 +595,13 @@ fn finetune_worker(
                     version: r.version,
                 }),
                 _ => None,
-            }
-            .or_else(|| {
-                w.base_checkpoint
-                    .as_ref()
-                    .and_then(|p| std::fs::read(p).ok())
-                    .map(|c| BaseModel {
-                        checkpoint: c,
-                        version: w.base_version,
-                    })
-            });
+            };
+            // A wearer with a model of their own starts from it, or from the fleet base when
+            // that scores better on their inner validation walking.
+            let (base, reference) = match personal {
+                Some(p) => (Some(p), fleet_base()),
+                None => (fleet_base(), None),
+            };
             let Some(base) = base else {
                 tracing::warn!(
                     device,
@@ -613,6 +619,8 @@ fn finetune_worker(
                     device,
                     data,
                     &base,
+                    reference.as_ref(),
+                    &w.anchor,
                     &w.policy,
                 )
             }) {

@@ -48,6 +48,14 @@ pub struct FineTuneRequest {
     pub label_gate: f64,
     /// The fraction of the weights' change kept (`exo_train.api.fine_tune`'s `wise`; 1: all).
     pub wise: f64,
+    /// The fleet base when `base_checkpoint` is the wearer's deployed model: scored on the same
+    /// held-out walking, and the round starts from it when it scores better on the inner
+    /// validation set.
+    pub reference_checkpoint: Option<Vec<u8>>,
+    /// Its version (the result's parent when the round started from it).
+    pub reference_version: Option<u64>,
+    /// Other wearers' labelled recordings (dataset folders) the terrains are checked on.
+    pub anchor: Vec<PathBuf>,
 }
 
 /// What a fine-tuning job returns.
@@ -65,6 +73,17 @@ pub struct FineTuneResult {
     pub after: serde_json::Value,
     /// Training seconds.
     pub seconds: f64,
+    /// What the round started from: `init` (the request's base) or `reference`.
+    pub start: String,
+    /// The new model's parent version (the reference's when the round started from it).
+    pub parent_version: Option<u64>,
+    /// Metrics of the reference on the held-out data (null without one).
+    pub reference: serde_json::Value,
+    /// Metrics on the anchor recordings of the reference (else the start) before, and of the
+    /// new model after (null without anchor data).
+    pub anchor_before: serde_json::Value,
+    /// See `anchor_before`.
+    pub anchor_after: serde_json::Value,
 }
 
 struct InitRequest {
@@ -119,7 +138,7 @@ fn setup(py: Python<'_>, venv: Option<&Path>) -> PyResult<()> {
 }
 
 /// (onnx, manifest JSON, checkpoint, before JSON, after JSON, seconds) from Python.
-type RawResult = (Vec<u8>, String, Vec<u8>, String, String, f64);
+type RawResult = (Vec<u8>, String, Vec<u8>, String, f64);
 
 fn run_fine_tune(py: Python<'_>, r: &FineTuneRequest) -> Result<FineTuneResult, CloudError> {
     let go = || -> PyResult<RawResult> {
@@ -135,32 +154,60 @@ fn run_fine_tune(py: Python<'_>, r: &FineTuneRequest) -> Result<FineTuneResult, 
         kw.set_item("adapt", r.adapt.as_str())?;
         kw.set_item("label_gate", r.label_gate)?;
         kw.set_item("wise", r.wise)?;
+        if let Some(c) = &r.reference_checkpoint {
+            kw.set_item("reference_ckpt", pyo3::types::PyBytes::new(py, c))?;
+            kw.set_item("reference_version", r.reference_version)?;
+        }
+        if !r.anchor.is_empty() {
+            let dirs: Vec<String> = r.anchor.iter().map(|p| p.display().to_string()).collect();
+            kw.set_item("anchor_dirs", dirs)?;
+        }
         let base = pyo3::types::PyBytes::new(py, &r.base_checkpoint);
         let out = api
             .getattr("fine_tune_onnx")?
             .call((base, table, r.layout.as_str(), r.rate_hz), Some(&kw))?;
+        // Everything but the bytes, as one JSON text.
         let json = py.import("json")?;
-        let dumps = |k: &str| -> PyResult<String> {
-            json.call_method1("dumps", (out.get_item(k)?,))?.extract()
-        };
+        let meta = PyDict::new(py);
+        for k in [
+            "before",
+            "after",
+            "start",
+            "parent_version",
+            "reference",
+            "anchor_before",
+            "anchor_after",
+        ] {
+            meta.set_item(k, out.get_item(k)?)?;
+        }
         Ok((
             out.get_item("onnx")?.extract()?,
             out.get_item("manifest")?.extract()?,
             out.get_item("checkpoint")?.extract()?,
-            dumps("before")?,
-            dumps("after")?,
+            json.call_method1("dumps", (meta,))?.extract()?,
             out.get_item("seconds")?.extract()?,
         ))
     };
-    let (onnx, manifest, checkpoint, before, after, seconds) = go().map_err(|e| py_err(py, e))?;
+    let (onnx, manifest, checkpoint, meta, seconds) = go().map_err(|e| py_err(py, e))?;
     let manifest = ModelManifest::decode(manifest.as_bytes())?;
-    let parse = |s: &str| serde_json::from_str(s).unwrap_or(serde_json::Value::Null);
+    let mut meta: serde_json::Value =
+        serde_json::from_str(&meta).unwrap_or(serde_json::Value::Null);
+    let mut take = |k: &str| {
+        meta.get_mut(k)
+            .map(serde_json::Value::take)
+            .unwrap_or_default()
+    };
     Ok(FineTuneResult {
         onnx,
         manifest,
         checkpoint,
-        before: parse(&before),
-        after: parse(&after),
+        before: take("before"),
+        after: take("after"),
+        start: take("start").as_str().unwrap_or("init").to_string(),
+        parent_version: take("parent_version").as_u64(),
+        reference: take("reference"),
+        anchor_before: take("anchor_before"),
+        anchor_after: take("anchor_after"),
         seconds,
     })
 }

@@ -11,6 +11,8 @@ use exo_cloud::CloudError;
 use std::path::PathBuf;
 use std::sync::Arc;
 
+mod common;
+
 fn venv() -> Option<PathBuf> {
     let v = std::env::var_os("EXO_VENV")
         .map(PathBuf::from)
@@ -64,12 +66,14 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
     let Some(venv) = venv() else { return };
     let trainer = Trainer::start(Some(venv)).unwrap();
     let batch = wearer_batch(3.0);
+    let anchor = tempfile::tempdir().unwrap();
+    common::write_sim_dataset(anchor.path(), 21, 2..4, 1.0);
     let base = trainer
         .init_checkpoint(batch.clone(), "hipexo10", 100.0, "tiny", 100)
         .unwrap();
     let r = trainer
         .fine_tune(FineTuneRequest {
-            base_checkpoint: base,
+            base_checkpoint: base.clone(),
             samples: batch.clone(),
             layout: "hipexo10".into(),
             rate_hz: 100.0,
@@ -82,9 +86,14 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
             adapt: "all".into(),
             label_gate: 0.0,
             wise: 1.0,
+            reference_checkpoint: None,
+            reference_version: None,
+            anchor: Vec::new(),
         })
         .unwrap();
     assert!(r.onnx.len() > 10_000);
+    assert_eq!(r.start, "init");
+    assert!(r.reference.is_null() && r.anchor_before.is_null());
     assert_eq!(r.manifest.layout, "hipexo10");
     assert_eq!(
         (r.manifest.version, r.manifest.parent_version),
@@ -114,9 +123,26 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
             adapt: "input".into(),
             label_gate: 0.0,
             wise: 1.0,
+            // The untrained start as the fleet base, and other wearers' walking as the anchor.
+            reference_checkpoint: Some(base.clone()),
+            reference_version: Some(1),
+            anchor: vec![anchor.path().to_path_buf()],
         })
         .unwrap();
     assert_eq!(c.manifest.version, 3);
+    // Whichever start won on the inner validation walking is the new model's parent.
+    let parent = if c.start == "reference" { 1 } else { 2 };
+    assert!(
+        ["init", "reference"].contains(&c.start.as_str()),
+        "{}",
+        c.start
+    );
+    assert_eq!(c.manifest.parent_version, Some(parent));
+    assert!(c.reference["phase_rmse_pct"].as_f64().unwrap().is_finite());
+    for m in [&c.anchor_before, &c.anchor_after] {
+        assert!(m["phase_rmse_pct"].as_f64().unwrap().is_finite(), "{m}");
+        assert!(m["samples"].as_u64().unwrap() > 0, "{m}");
+    }
     let record = serde_json::to_value(&c.manifest.training_data).unwrap();
     assert_eq!(record["finetune"]["adapt"], "input", "{record}");
     // An unknown kind is a typed Python error, not a crash.
@@ -134,6 +160,9 @@ fn a_fine_tune_job_runs_end_to_end_and_a_python_error_is_typed() {
         adapt: "everything".into(),
         label_gate: 0.0,
         wise: 1.0,
+        reference_checkpoint: None,
+        reference_version: None,
+        anchor: Vec::new(),
     });
     assert!(
         matches!(&bad, Err(CloudError::Python { kind, .. }) if kind == "ValueError"),

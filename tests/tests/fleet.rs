@@ -273,6 +273,7 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
             base_checkpoint: Some(base),
             base_version: 1,
             venv: Some(venv),
+            anchor: Vec::new(),
             policy: Policy {
                 min_new_strides: 20,
                 min_improvement_pct: 1.0,

@@ -129,7 +129,8 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
               progress=None, l2sp: float = 1e-3, select: bool = True, inner_val: float = 0.15,
               eval_every_s: float = 5.0, eval_stride: int = 2, adapt: str = "all",
               label_gate: float = 0.0, time_warp: float = 0.0, shift_aug: float = 0.0,
-              balance: float = 0.0, label_gate_max_drop: float = 0.5, wise: float = 1.0) -> dict:
+              balance: float = 0.0, label_gate_max_drop: float = 0.5, wise: float = 1.0,
+              reference_ckpt: bytes | dict | None = None, anchor_dirs=None, anchor_windows: int = 3000) -> dict:
     """Fine-tunes a base model on one user's labelled samples within `seconds`.
 
     `adapt` is what the wearer's data may change (`ADAPT`): "all" the weights; "head" the output
@@ -170,16 +171,27 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     accuracy on what the new data do not cover; here, the terrains and conditions a wearer's
     first minutes miss). Same graph, same cost.
 
+    `reference_ckpt` is the fleet's base model when `base_ckpt` is the wearer's deployed one: it
+    is scored on the same held-out walking (`reference` in the result), and with `select` the
+    round starts from whichever of the two scores better on the inner validation set (`start`:
+    "init" or "reference"; never chosen on the held-out part that decides the deployment).
+
+    `anchor_dirs` are labelled recordings of other wearers (dataset folders, `data.load`), at most
+    `anchor_windows` windows of them scored before (with the reference, else the starting model)
+    and after (`anchor_before`, `anchor_after`, per terrain): what the deployment rule checks the
+    terrains a wearer's own held-out walking covers too thinly against, so that a fine-tune on
+    level walking cannot quietly unlearn the stairs.
+
     Returns `{"checkpoint": bytes, "before": metrics, "after": metrics, "windows_train": n,
     "seconds": s, "steps": k, "selected": "base" | "step <k>", "eval_seconds": time spent scoring
-    the inner validation set within the budget}`.
+    the inner validation set within the budget, "start", "reference", "anchor_before",
+    "anchor_after"}`.
     """
     if not 0.0 <= wise <= 1.0:
         raise ValueError(f"wise {wise}: expected a fraction in [0, 1]")
     torch.set_num_threads(max(1, threads))
     torch.manual_seed(seed)
-    ck = base_ckpt if isinstance(base_ckpt, dict) else torch.load(io.BytesIO(base_ckpt), map_location="cpu",
-                                                                   weights_only=False)
+    ck = _checkpoint(base_ckpt)
     if (ck["layout"], float(ck["rate_hz"])) != (layout, float(rate_hz)):
         raise D.DataError(f"base model is {ck['layout']} at {ck['rate_hz']} Hz; data are {layout} at {rate_hz} Hz")
     sessions = sessions_from_table(table, layout)
@@ -197,6 +209,27 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
         wv = None
     model = model_from_checkpoint(ck)
     before = evaluate_model(model, we)[0] if we is not None else None
+    start, reference, rmodel = "init", None, None
+    if reference_ckpt is not None:
+        rck = _checkpoint(reference_ckpt)
+        if (rck["layout"], float(rck["rate_hz"])) != (layout, float(rate_hz)):
+            raise D.DataError(f"reference model is {rck['layout']} at {rck['rate_hz']} Hz; data are {layout} "
+                              f"at {rate_hz} Hz")
+        rmodel = model_from_checkpoint(rck)
+        rwe = we if rck["window"] == L or not te else D.windows(D.Dataset(layout, rate_hz, te), rck["window"],
+                                                                 stride=max(1, eval_stride))
+        reference = evaluate_model(rmodel, rwe)[0] if rwe is not None and len(rwe.ends) else None
+        if select and wv is not None and rck["window"] == L:
+            if evaluate_model(rmodel, wv)[0]["phase_rmse_pct"] < evaluate_model(model, wv)[0]["phase_rmse_pct"]:
+                ck, model, start = rck, model_from_checkpoint(rck), "reference"
+    anchor_w = None
+    if anchor_dirs:
+        ads = D.load([str(d) for d in anchor_dirs])
+        if (ads.layout, float(ads.rate_hz)) != (layout, float(rate_hz)):
+            raise D.DataError(f"anchor data are {ads.layout} at {ads.rate_hz} Hz; the model is {layout} at {rate_hz} Hz")
+        n = sum(len(x) for x in ads.sessions)
+        anchor_w = D.windows(ads, L, stride=max(1, n // max(1, anchor_windows)))
+    anchor_before = evaluate_model(rmodel or model, anchor_w)[0] if anchor_w is not None else None
     t_gate = time.time()
     gated, gate_skipped = 0, False
     if label_gate > 0:
@@ -275,18 +308,24 @@ def fine_tune(base_ckpt: bytes | dict, table: pa.Table, layout: str, rate_hz: fl
     if wise < 1.0:
         model.load_state_dict(interpolate_towards(model_from_checkpoint(ck).state_dict(), model.state_dict(), wise))
     after = evaluate_model(model, we)[0] if we is not None else None
+    anchor_after = evaluate_model(model, anchor_w)[0] if anchor_w is not None else None
     state = {**{k: v for k, v in ck.items() if k not in ("optim", "sched", "history", "epoch")},
              "model": model.state_dict(), "mode": "fit",
              "finetune": {"steps": steps, "seconds": time.time() - t0, "holdout": holdout, "selected": selected,
                           "adapt": adapt, "lr": lr, "l2sp": l2sp, "time_warp": time_warp,
                           "label_gate": label_gate, "gated_windows": gated, "gate_skipped": gate_skipped,
                           "shift_aug": shift_aug, "balance": balance, "wise": wise,
-                          "windows_train": int(len(wt.ends)), "eval_seconds": eval_s}}
+                          "windows_train": int(len(wt.ends)), "eval_seconds": eval_s, "start": start}}
     buf = io.BytesIO()
     torch.save(state, buf)
     return {"checkpoint": buf.getvalue(), "before": before, "after": after, "windows_train": int(len(wt.ends)),
             "steps": steps, "seconds": time.time() - t0, "selected": selected, "eval_seconds": eval_s,
-            "adapt": adapt, "gated_windows": gated, "gate_skipped": gate_skipped}
+            "adapt": adapt, "gated_windows": gated, "gate_skipped": gate_skipped, "start": start,
+            "reference": reference, "anchor_before": anchor_before, "anchor_after": anchor_after}
+
+
+def _checkpoint(c: bytes | dict) -> dict:
+    return c if isinstance(c, dict) else torch.load(io.BytesIO(c), map_location="cpu", weights_only=False)
 
 
 def interpolate_towards(base: dict, tuned: dict, a: float) -> dict:
@@ -378,10 +417,13 @@ def table_of(ds: D.Dataset) -> pa.Table:
 
 def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: float,
                    subjects: list[str] | None = None, adapt: str = "all", threads: int = 2,
-                   label_gate: float = 0.0, wise: float = 0.5) -> dict:
+                   label_gate: float = 0.0, wise: float = 0.5, reference: Path | None = None,
+                   anchor=None) -> dict:
     """`exo-train finetune`: the user's dataset folder(s) (only `subjects` of them when given) →
-    out/ckpt/best.pt, metrics.json."""
+    out/ckpt/best.pt, metrics.json. `reference`, `anchor`: `fine_tune`'s `reference_ckpt` (a
+    checkpoint file) and `anchor_dirs`."""
     ck = load_checkpoint(init)
+    ref = load_checkpoint(reference) if reference is not None else None
     ds = D.load(data_dirs)
     if subjects:
         missing = sorted(set(subjects) - set(ds.subjects))
@@ -390,7 +432,7 @@ def fine_tune_dirs(init: Path, data_dirs, out: Path, seconds: float, holdout: fl
                               f"(it has {', '.join(ds.subjects)})")
         ds = ds.select(subjects)
     r = fine_tune(ck, table_of(ds), ds.layout, ds.rate_hz, seconds, holdout, threads, adapt=adapt,
-                  label_gate=label_gate, wise=wise)
+                  label_gate=label_gate, wise=wise, reference_ckpt=ref, anchor_dirs=anchor)
     out = Path(out)
     (out / "ckpt").mkdir(parents=True, exist_ok=True)
     (out / "ckpt" / "best.pt").write_bytes(r.pop("checkpoint"))
@@ -425,13 +467,16 @@ def init_checkpoint(table: pa.Table, layout: str, rate_hz: float, preset_name: s
 def fine_tune_onnx(base_ckpt: bytes, table: pa.Table | pa.RecordBatch, layout: str, rate_hz: float,
                    seconds: float = 30.0, holdout: float = 0.25, threads: int = 1, model_id: str = "user",
                    version: int = 2, parent_version: int | None = None, seed: int = 0, adapt: str = "all",
-                   label_gate: float = 0.0, wise: float = 1.0) -> dict:
+                   label_gate: float = 0.0, wise: float = 1.0, reference_ckpt: bytes | None = None,
+                   reference_version: int | None = None, anchor_dirs=None) -> dict:
     """The cloud's fine-tuning entry point: a user's labelled samples (Arrow) in; the new
     model's ONNX bytes, its manifest (JSON text, unsigned), its checkpoint and the metrics
     before and after on the user's most recent held-out data out. The export is verified
     (onnxruntime and tract against torch) as `exo-train export` does. `adapt`: what the
     wearer's data may change, `label_gate` which retrospective labels it drops, `wise` how much of the
-    change it keeps (`fine_tune`)."""
+    change it keeps, `reference_ckpt` the fleet base the round may start from instead (its version
+    `reference_version` is then the new model's parent), `anchor_dirs` other wearers' walking the
+    terrains are checked on (`fine_tune`)."""
     import tempfile
 
     from .export import export_checkpoint
@@ -441,7 +486,9 @@ def fine_tune_onnx(base_ckpt: bytes, table: pa.Table | pa.RecordBatch, layout: s
     if isinstance(table, pa.RecordBatch):
         table = pa.Table.from_batches([table])
     r = fine_tune(base_ckpt, table, layout, rate_hz, seconds, holdout, threads, seed=seed, adapt=adapt,
-                  label_gate=label_gate, wise=wise)
+                  label_gate=label_gate, wise=wise, reference_ckpt=reference_ckpt, anchor_dirs=anchor_dirs)
+    if r["start"] == "reference" and reference_version is not None:
+        parent_version = reference_version
     ck = torch.load(io.BytesIO(r["checkpoint"]), map_location="cpu", weights_only=False)
     metrics = {f"after_{k}": float(v) for k, v in r["after"].items() if isinstance(v, (int, float))}
     metrics.update({f"before_{k}": float(v) for k, v in r["before"].items() if isinstance(v, (int, float))})
@@ -450,7 +497,9 @@ def fine_tune_onnx(base_ckpt: bytes, table: pa.Table | pa.RecordBatch, layout: s
                                 {"finetune": {"seconds": r["seconds"], "steps": r["steps"],
                                               "windows_train": r["windows_train"], "holdout": holdout,
                                               "adapt": adapt, "label_gate": label_gate, "wise": wise,
-                                              "gated_windows": r["gated_windows"]}})
+                                              "gated_windows": r["gated_windows"], "start": r["start"]}})
         onnx = (Path(d) / "model.onnx").read_bytes()
     return {"onnx": onnx, "manifest": json.dumps(man), "checkpoint": r["checkpoint"], "before": r["before"],
-            "after": r["after"], "seconds": r["seconds"], "steps": r["steps"], "windows_train": r["windows_train"]}
+            "after": r["after"], "seconds": r["seconds"], "steps": r["steps"], "windows_train": r["windows_train"],
+            "start": r["start"], "parent_version": parent_version, "reference": r["reference"],
+            "anchor_before": r["anchor_before"], "anchor_after": r["anchor_after"]}

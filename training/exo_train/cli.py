@@ -288,6 +288,11 @@ def main(argv=None) -> int:
     ft.add_argument("--wise", type=float, default=0.5,
                     help="interpolate the fine-tuned weights back towards the starting model's: keep this fraction "
                          "of the change (WiSE-FT; default 0.5, the service's; 1: the fine-tuned weights as they are)")
+    ft.add_argument("--reference", help="the fleet base checkpoint when --init is the wearer's own model: scored on "
+                                        "the same held-out walking, and the start when it scores better on the "
+                                        "inner validation walking")
+    ft.add_argument("--anchor", nargs="+", help="other wearers' labelled dataset folder(s), scored before and after "
+                                                "per terrain (what the service checks thinly held-out terrains on)")
 
     sp = sub.add_parser("stride", help="fit and export the step-wise joint-angle predictor (the planner's "
                                        "strategy 2: the next stride's hip curves from the last strides)")
@@ -409,10 +414,16 @@ def main(argv=None) -> int:
             from .api import fine_tune_dirs
 
             r = fine_tune_dirs(Path(a.init), a.data, Path(a.out), a.seconds, a.holdout, a.subjects, a.adapt,
-                                 threads=a.threads, label_gate=a.label_gate, wise=a.wise)
+                                 threads=a.threads, label_gate=a.label_gate, wise=a.wise,
+                                 reference=Path(a.reference) if a.reference else None, anchor=a.anchor)
             held = (f"held-out phase RMSE {r['before']['phase_rmse_pct']:.2f} % → {r['after']['phase_rmse_pct']:.2f} %"
                     if r["before"] is not None else "no held-out part (--holdout 0)")
-            print(f"{held} ({r['windows_train']} training windows, {r['seconds']:.0f} s); model in {a.out}")
+            print(f"{held} ({r['windows_train']} training windows, {r['seconds']:.0f} s, from the "
+                  f"{'reference' if r['start'] == 'reference' else 'initial model'}); model in {a.out}")
+            if r["reference"] is not None:
+                print(f"reference on the held-out part: {r['reference']['phase_rmse_pct']:.2f} %")
+            if r["anchor_before"] is not None:
+                print(f"anchor: {r['anchor_before']['phase_rmse_pct']:.2f} % → {r['anchor_after']['phase_rmse_pct']:.2f} %")
     except (D.DataError, ValueError, FileNotFoundError) as err:
         print(f"exo-train {a.cmd}: error: {err}", file=sys.stderr)
         return 2

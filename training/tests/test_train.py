@@ -339,6 +339,16 @@ def test_finetune_on_one_held_out_subject_of_a_folder(fitted, sim_hipexo, tmp_pa
     assert 0 < m["windows_train"] < n * 0.75 / 2
     assert np.isfinite(m["before"]["phase_rmse_pct"]) and np.isfinite(m["after"]["phase_rmse_pct"])
     assert "held-out phase RMSE" in capsys.readouterr().out
+    # With the fleet base as the reference and other wearers' walking as the anchor.
+    rc = main(["finetune", "--init", str(out / "ckpt" / "best.pt"), "--data", str(sim_hipexo),
+               "--out", str(tmp_path / "ft3"), "--seconds", "1", "--subjects", "SIM006",
+               "--reference", str(out / "ckpt" / "best.pt"), "--anchor", str(sim_hipexo)])
+    assert rc == 0
+    m = json.loads((tmp_path / "ft3" / "metrics.json").read_text())
+    assert m["start"] == "init"  # the same model: the wearer's is kept on a tie
+    assert m["reference"]["phase_rmse_pct"] == m["before"]["phase_rmse_pct"]
+    assert m["anchor_before"]["samples"] > 0 and np.isfinite(m["anchor_after"]["phase_rmse_pct"])
+    assert "anchor:" in capsys.readouterr().out
     rc = main(["finetune", "--init", str(out / "ckpt" / "best.pt"), "--data", str(sim_hipexo),
                "--out", str(tmp_path / "ft2"), "--seconds", "1", "--subjects", "AB99"])
     assert rc == 2
@@ -656,3 +666,35 @@ def test_every_subcommand_prints_its_help(cmd, capsys):
     assert e.value.code == 0
     out = capsys.readouterr().out
     assert out.startswith("usage: ") and "--help" in out
+
+
+def test_finetune_starts_from_the_fleet_base_when_it_scores_better_and_checks_the_anchor(fitted, sim005_table,
+                                                                                        sim_hipexo):
+    """`fine_tune(reference_ckpt=…)`: the reference (the fleet base) is scored on the same held-out
+    walking, and the round starts from it when it beats the wearer's model on the inner
+    validation set; `anchor_dirs` are scored before and after, per terrain."""
+    import copy
+    import io
+
+    from exo_train.api import fine_tune
+    out, _ = fitted
+    good = load_checkpoint(out / "ckpt" / "best.pt")
+    # A wearer's model that estimates the phase half a cycle off: the G head's rows negated.
+    bad = copy.deepcopy(good)
+    heads = [k for k, v in bad["model"].items() if v.ndim >= 1 and v.shape[0] == 3]
+    assert heads, "no output head of G found"
+    for k in heads:
+        bad["model"][k] = -bad["model"][k]
+    r = fine_tune(bad, sim005_table, "hipexo10", 100.0, seconds=0.5, holdout=0.25, reference_ckpt=good,
+                  anchor_dirs=[sim_hipexo], anchor_windows=500)
+    assert r["start"] == "reference"
+    assert r["reference"]["phase_rmse_pct"] < r["before"]["phase_rmse_pct"] - 10
+    assert r["after"]["phase_rmse_pct"] < r["before"]["phase_rmse_pct"] - 10
+    assert torch.load(io.BytesIO(r["checkpoint"]), weights_only=False)["finetune"]["start"] == "reference"
+    for m in (r["anchor_before"], r["anchor_after"]):
+        assert np.isfinite(m["phase_rmse_pct"]) and m["samples"] > 0
+        assert any(k.endswith("_phase_rmse_pct") and k != "phase_rmse_pct" for k in m)
+    # The other way round: the wearer's own model is kept as the start.
+    r = fine_tune(good, sim005_table, "hipexo10", 100.0, seconds=0.5, holdout=0.25, reference_ckpt=bad)
+    assert r["start"] == "init" and r["anchor_before"] is None
+    assert r["reference"]["phase_rmse_pct"] > r["before"]["phase_rmse_pct"] + 10

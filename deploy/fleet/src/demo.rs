@@ -93,6 +93,7 @@ fn cloud_config(o: &DemoOpts, p: &Paths, router: &str) -> CloudConfig {
         base_checkpoint: Some(o.base_model.join("checkpoint.pt")),
         base_version: 1,
         venv: Some(o.venv.clone()),
+        anchor: Vec::new(),
         policy: Policy {
             // Most of walk 1 (about one stride per simulated second).
             min_new_strides: ((o.first_walk_s * 0.6) as u64).clamp(20, 200),
