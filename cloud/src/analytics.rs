@@ -12,7 +12,7 @@
 //! plan over the hive scan (docs/benchmarks.md, "analytics against DuckDB").
 //!
 //! Built-in queries ([`BUILTIN`]): `sessions`, `session-summary`, `user-trends`,
-//! `estimator-quality`, `fleet-overview`. Stride figures come from the heel-strike labels of
+//! `estimator-quality`, `fleet-overview`, `wearer-curve`. Stride figures come from the heel-strike labels of
 //! the samples (imported datasets, or retrospective labels); a stride counts when it lasts
 //! 0.4–3.0 s (shorter or longer intervals are pauses, turns or detector faults).
 
@@ -23,7 +23,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The built-in queries and what they answer.
-pub const BUILTIN: [(&str, &str); 5] = [
+pub const BUILTIN: [(&str, &str); 6] = [
     ("sessions", "every stored session: source, layout, rate, samples, batches"),
     (
         "session-summary",
@@ -40,6 +40,10 @@ pub const BUILTIN: [(&str, &str); 5] = [
     (
         "fleet-overview",
         "per device: last seen, sessions, stored samples and hours, deadline misses, fallback time, tick p99",
+    ),
+    (
+        "wearer-curve",
+        "per device (wearer) and model version: phase RMSE of the device's model estimates against the stored labels on the walking that version ran on, beside its fine-tuning round (decision, start, held-out before/after, fleet base, anchor)",
     ),
 ];
 
@@ -416,6 +420,7 @@ impl Tables {
             "user-trends" => self.user_trends(p)?,
             "estimator-quality" => self.estimator_quality(p)?,
             "fleet-overview" => self.fleet_overview(p)?,
+            "wearer-curve" => self.wearer_curve(p)?,
             _ => {
                 return Err(CloudError::query(
                     name,
@@ -704,7 +709,9 @@ impl Tables {
             .sort(["fleet", "device", "date"], SortMultipleOptions::default()))
     }
 
-    fn estimator_quality(&self, p: &QueryParams) -> Result<LazyFrame, CloudError> {
+    /// The device estimates joined to the stored labels on walking (not standing), with the
+    /// circular error `err` in cycles.
+    fn labelled_estimates(&self, p: &QueryParams) -> Result<LazyFrame, CloudError> {
         let key_us = |lf: LazyFrame| {
             lf.with_column(
                 (col("t_s") * lit(1e6) + lit(0.5))
@@ -741,7 +748,12 @@ impl Tables {
             + lit(1.5);
         let err = w.clone() - w.floor_div(lit(1.0)) - lit(0.5);
         Ok(j.filter(col("terrain_true").neq(lit("ST")))
-            .with_column(err.alias("err"))
+            .with_column(err.alias("err")))
+    }
+
+    fn estimator_quality(&self, p: &QueryParams) -> Result<LazyFrame, CloudError> {
+        Ok(self
+            .labelled_estimates(p)?
             .group_by([col("model_version"), col("terrain_true"), col("transition")])
             .agg([
                 len().alias("samples"),
@@ -754,6 +766,64 @@ impl Tables {
                 ["model_version", "terrain", "transition"],
                 SortMultipleOptions::default(),
             ))
+    }
+
+    /// Per wearer and model version: how the version did on the walking it ran on (which no
+    /// version was trained on before it ran), beside the fine-tuning round that made it.
+    fn wearer_curve(&self, p: &QueryParams) -> Result<LazyFrame, CloudError> {
+        let live = self
+            .labelled_estimates(p)?
+            .filter(col("fallback").not().and(col("model_version").gt(lit(0))))
+            .group_by([col("fleet"), col("device"), col("model_version")])
+            .agg([
+                len().alias("samples"),
+                (lit(100.0) * (col("err") * col("err")).mean().sqrt()).alias("phase_rmse_pct"),
+                col("session").n_unique().alias("sessions"),
+            ]);
+        let k = [col("fleet"), col("device"), col("model_version")];
+        let rounds_cols = [
+            col("decision"),
+            col("start"),
+            col("heldout_before_pct"),
+            col("heldout_after_pct"),
+            col("heldout_base_pct"),
+            col("anchor_before_pct"),
+            col("anchor_after_pct"),
+            col("t_ms").alias("decided_t_ms"),
+        ];
+        // A store written before the round's figures were columns has a models table without
+        // them until its next round: the versions alone then.
+        let models = self.table("models").ok().filter(|m| {
+            m.clone()
+                .collect_schema()
+                .is_ok_and(|s| s.contains("heldout_after_pct"))
+        });
+        let by_device = QueryParams {
+            session: None,
+            ..p.clone()
+        };
+        let j = match models {
+            Some(m) => {
+                let mut sel = vec![
+                    col("fleet"),
+                    col("device"),
+                    col("version").alias("model_version"),
+                ];
+                sel.extend(rounds_cols);
+                live.join(
+                    filtered(m, &by_device).select(sel),
+                    k.clone(),
+                    k,
+                    JoinArgs::new(JoinType::Left),
+                )
+            }
+            // No fine-tuning round yet: the versions the devices ran, without a round's figures.
+            None => live,
+        };
+        Ok(j.sort(
+            ["fleet", "device", "model_version"],
+            SortMultipleOptions::default(),
+        ))
     }
 
     fn fleet_overview(&self, p: &QueryParams) -> Result<LazyFrame, CloudError> {

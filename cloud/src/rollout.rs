@@ -15,7 +15,7 @@
 
 use crate::store::{now_ms, write_parquet, Store};
 use crate::CloudError;
-use arrow::array::{ArrayRef, BooleanArray, RecordBatch, StringArray, UInt64Array};
+use arrow::array::{ArrayRef, BooleanArray, Float64Array, RecordBatch, StringArray, UInt64Array};
 use arrow::datatypes::{DataType, Field, Schema};
 use ed25519_dalek::SigningKey;
 use exo_schemas::keys::{device_key, Stream};
@@ -190,8 +190,23 @@ impl Registry {
             Field::new("decision", DataType::Utf8, false),
             Field::new("deployed", DataType::Boolean, false),
             Field::new("reason", DataType::Utf8, false),
+            Field::new("start", DataType::Utf8, true),
+            Field::new("heldout_before_pct", DataType::Float64, true),
+            Field::new("heldout_after_pct", DataType::Float64, true),
+            Field::new("heldout_base_pct", DataType::Float64, true),
+            Field::new("anchor_before_pct", DataType::Float64, true),
+            Field::new("anchor_after_pct", DataType::Float64, true),
             Field::new("details", DataType::Utf8, false),
         ]));
+        // The round's figures out of its details, as columns the queries can use.
+        let fig = |k: &'static str| -> ArrayRef {
+            Arc::new(Float64Array::from_iter(all.iter().map(|r| {
+                r.details
+                    .get(k)
+                    .and_then(|m| m.get("phase_rmse_pct"))
+                    .and_then(|v| v.as_f64())
+            })))
+        };
         let cols: Vec<ArrayRef> = vec![
             Arc::new(UInt64Array::from_iter_values(all.iter().map(|r| r.t_ms))),
             s(|r| r.fleet.clone()),
@@ -205,6 +220,20 @@ impl Registry {
                 all.iter().map(|r| Some(r.decision == "deployed")),
             )),
             s(|r| r.reason.clone()),
+            Arc::new(StringArray::from_iter(all.iter().map(|r| {
+                r.details.get("start").and_then(|v| v.as_str()).map(|v| {
+                    if v == "reference" {
+                        "fleet base"
+                    } else {
+                        "running model"
+                    }
+                })
+            }))),
+            fig("before"),
+            fig("after"),
+            fig("reference"),
+            fig("anchor_before"),
+            fig("anchor_after"),
             s(|r| r.details.to_string()),
         ];
         let batch = RecordBatch::try_new(schema, cols)

@@ -353,6 +353,58 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
         .sql("SELECT device, version, decision FROM models WHERE deployed")
         .unwrap();
     assert_eq!(m.height(), 1, "{m}");
+    // The round's figures are columns of the table: held out, before and after, and its start
+    // (the fleet base was the device's running model).
+    let r = t
+        .sql("SELECT start, heldout_before_pct, heldout_after_pct FROM models WHERE deployed")
+        .unwrap();
+    let fig = |df: &polars::prelude::DataFrame, c: &str, i: usize| {
+        df.column(c)
+            .unwrap()
+            .cast(&polars::prelude::DataType::Float64)
+            .unwrap()
+            .f64()
+            .unwrap()
+            .get(i)
+    };
+    assert_eq!(
+        r.column("start").unwrap().str().unwrap().get(0),
+        Some("running model"),
+        "{r}"
+    );
+    let (b, a) = (
+        fig(&r, "heldout_before_pct", 0).unwrap(),
+        fig(&r, "heldout_after_pct", 0).unwrap(),
+    );
+    assert!(a < b, "{r}");
+    // The wearer's curve across versions: the base's live estimates on the labelled walking,
+    // and, when the walking v2 ran on is labelled already, v2's beside its round.
+    let curve = t
+        .builtin(
+            "wearer-curve",
+            &exo_cloud::analytics::QueryParams {
+                device: Some("exo-c".into()),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+    let versions = curve
+        .column("model_version")
+        .unwrap()
+        .cast(&polars::prelude::DataType::UInt64)
+        .unwrap();
+    let versions: Vec<u64> = versions.u64().unwrap().into_no_null_iter().collect();
+    assert_eq!(versions.first(), Some(&1), "{curve}");
+    let v1 = fig(&curve, "phase_rmse_pct", 0).unwrap();
+    assert!(v1.is_finite() && v1 > 0.0 && v1 < 50.0, "{curve}");
+    if let Some(i) = versions.iter().position(|v| *v == 2) {
+        assert_eq!(
+            curve.column("decision").unwrap().str().unwrap().get(i),
+            Some("deployed"),
+            "{curve}"
+        );
+        assert_eq!(fig(&curve, "heldout_after_pct", i), Some(a), "{curve}");
+    }
     assert!(exo_cloud::rollout::Registry::of(&st)
         .model_dir("clinic", "exo-c", 2)
         .join("model.onnx")

@@ -46,6 +46,10 @@ pub struct WearerSummary {
     pub live_phase_rmse_after_update_pct: Option<f64>,
     /// Model versions behind the live after figure.
     pub model_versions_after: Vec<u64>,
+    /// Live, on the device, per model version it ran: its estimates against the labels over
+    /// the walking that version ran on (which it was never trained on), % (`exo-cloud query
+    /// wearer-curve`).
+    pub live_phase_rmse_by_version_pct: BTreeMap<u64, f64>,
     /// The policy's held-out figures (the same held-out walking, base vs candidate).
     pub holdout_rmse_base_pct: Option<f64>,
     /// Candidate on the held-out walking.
@@ -243,6 +247,21 @@ pub fn build(
             Some(at) => live_rmse(&t, &w.device, &session(1), *at)?,
             None => None,
         };
+        let by_version = {
+            let q = QueryParams {
+                fleet: Some(FLEET.into()),
+                device: Some(w.device.clone()),
+                ..Default::default()
+            };
+            match t.builtin("wearer-curve", &q) {
+                Ok(df) => col_u64(&df, "model_version")?
+                    .into_iter()
+                    .zip(col_f64(&df, "phase_rmse_pct")?)
+                    .filter(|(v, _)| *v > 0)
+                    .collect(),
+                Err(_) => BTreeMap::new(),
+            }
+        };
         // The attempt that decided what the device runs: the deployed one, else the latest.
         let mine = || {
             models
@@ -307,6 +326,7 @@ pub fn build(
             live_phase_rmse_walk1_pct: before.as_ref().map(|x| x.0),
             live_phase_rmse_after_update_pct: after.as_ref().map(|x| x.0),
             model_versions_after: after.map(|x| x.2).unwrap_or_default(),
+            live_phase_rmse_by_version_pct: by_version,
             holdout_rmse_base_pct: hold("before"),
             holdout_rmse_personal_pct: hold("after"),
             decision: rec
@@ -552,6 +572,7 @@ pub fn markdown(
         ("fleet-overview", "per device"),
         ("session-summary", "per session"),
         ("estimator-quality", "per model version and terrain"),
+        ("wearer-curve", "per wearer and model version"),
     ] {
         match t.builtin(name, &fleet) {
             Ok(df) => {
