@@ -81,9 +81,13 @@ pub struct Heartbeats {
     inner: RwLock<BTreeMap<(String, String), Beat>>,
 }
 
+/// Online/offline and the ages are decided on the monotonic clock (`seen`), so a step of the
+/// wall clock neither takes the fleet offline nor keeps a silent device online; the wall-clock
+/// stamps are what the page shows.
 #[derive(Debug, Clone)]
 struct Beat {
     status: DeviceStatus,
+    seen: std::time::Instant,
     seen_ms: u64,
     online_since_ms: u64,
 }
@@ -103,15 +107,14 @@ impl Heartbeats {
             return;
         };
         let since = match m.get(&key) {
-            Some(b) if (now.saturating_sub(b.seen_ms) as f64) <= online_s * 1e3 => {
-                b.online_since_ms
-            }
+            Some(b) if b.seen.elapsed().as_secs_f64() <= online_s => b.online_since_ms,
             _ => now,
         };
         m.insert(
             key,
             Beat {
                 status: status.clone(),
+                seen: std::time::Instant::now(),
                 seen_ms: now,
                 online_since_ms: since,
             },
@@ -120,14 +123,13 @@ impl Heartbeats {
 
     /// One row per device, as `/api/devices` serves them.
     pub fn devices(&self, online_s: f64) -> Vec<DeviceRow> {
-        let now = now_ms();
         let Ok(m) = self.inner.read() else {
             return Vec::new();
         };
         m.values()
             .map(|b| {
                 let s = &b.status;
-                let age_s = now.saturating_sub(b.seen_ms) as f64 / 1e3;
+                let age_s = b.seen.elapsed().as_secs_f64();
                 let online = age_s <= online_s;
                 let rejected = s
                     .counters

@@ -116,6 +116,56 @@ impl Default for WorkerConfig {
     }
 }
 
+/// When each wearer's last fine-tuning attempt was, on the process's monotonic clock: the
+/// policy's `min_interval_s` is measured on it, so a step of the wall clock neither starts a
+/// round early nor holds one back. The registry's wall-clock stamps only serve after a restart.
+#[derive(Debug, Default)]
+pub struct Attempts(
+    std::sync::Mutex<std::collections::HashMap<(String, String), std::time::Instant>>,
+);
+
+impl Attempts {
+    /// Time since the wearer's last attempt in this process.
+    pub fn since(&self, fleet: &str, device: &str) -> Option<std::time::Duration> {
+        let m = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        m.get(&(fleet.to_string(), device.to_string()))
+            .map(|t| t.elapsed())
+    }
+
+    /// Marks an attempt now.
+    pub fn mark(&self, fleet: &str, device: &str) {
+        let mut m = self.0.lock().unwrap_or_else(|p| p.into_inner());
+        m.insert(
+            (fleet.to_string(), device.to_string()),
+            std::time::Instant::now(),
+        );
+    }
+}
+
+/// Whether `min_interval_s` has passed since a wearer's last attempt: on the monotonic clock
+/// when this process made it (`since`), else from the registry's stamp of it (`last_ms`, wall
+/// clock) against `now_ms`. A stamp in the future says the wall clock stepped back since: the
+/// interval is then taken as passed (a round early, not a round held back by the step).
+pub fn interval_passed(
+    policy: &Policy,
+    since: Option<std::time::Duration>,
+    last_ms: Option<u64>,
+    now_ms: u64,
+) -> bool {
+    match (since, last_ms) {
+        (Some(d), _) => d.as_secs_f64() >= policy.min_interval_s,
+        (None, Some(last)) if last > now_ms => {
+            tracing::warn!(
+                ahead_s = (last - now_ms) as f64 / 1000.0,
+                "the last fine-tune's stamp is in the future: the wall clock stepped back"
+            );
+            true
+        }
+        (None, Some(last)) => (now_ms - last) as f64 / 1000.0 >= policy.min_interval_s,
+        (None, None) => true,
+    }
+}
+
 /// The model a wearer's fine-tune starts from.
 pub struct BaseModel {
     /// Torch checkpoint.
@@ -200,8 +250,9 @@ pub fn decide(
 /// to push on; none: record only). `base` is the wearer's deployed model (or the fleet base
 /// when they have none); `fleet_base`, when `base` is the wearer's own, is the fleet base the
 /// round starts from instead when it scores better on the inner validation walking; `anchor`
-/// are other wearers' labelled recordings the thinly covered terrains are checked on. Returns
-/// the record, or `None` when there were too few new strides.
+/// are other wearers' labelled recordings the thinly covered terrains are checked on;
+/// `attempts` when this process last tried each wearer. Returns the record, or `None` when
+/// there were too few new strides or the last attempt is too recent.
 #[cfg(feature = "trainer")]
 #[allow(clippy::too_many_arguments)]
 pub fn run_policy(
@@ -216,6 +267,7 @@ pub fn run_policy(
     fleet_base: Option<&BaseModel>,
     anchor: &[std::path::PathBuf],
     policy: &Policy,
+    attempts: &Attempts,
 ) -> Result<Option<ModelRecord>, CloudError> {
     let reg = Registry::of(store);
     let mine: Vec<ModelRecord> = reg
@@ -223,12 +275,11 @@ pub fn run_policy(
         .into_iter()
         .filter(|r| r.fleet == fleet && r.device == device)
         .collect();
-    if let Some(last) = mine.iter().map(|r| r.t_ms).max() {
-        let ago_s = now_ms().saturating_sub(last) as f64 / 1000.0;
-        if ago_s < policy.min_interval_s {
-            tracing::debug!(device, ago_s, "fine-tuned recently");
-            return Ok(None);
-        }
+    let since = attempts.since(fleet, device);
+    let last_ms = mine.iter().map(|r| r.t_ms).max();
+    if !interval_passed(policy, since, last_ms, now_ms()) {
+        tracing::debug!(device, ?since, "fine-tuned recently");
+        return Ok(None);
     }
     let used: u64 = mine
         .iter()
@@ -240,6 +291,7 @@ pub fn run_policy(
         tracing::info!(device, new, "too few new labelled strides to fine-tune");
         return Ok(None);
     }
+    attempts.mark(fleet, device);
     let version = reg.last_version(fleet, device)?.max(base.version) + 1;
     let req = FineTuneRequest {
         base_checkpoint: base.checkpoint.clone(),
@@ -342,6 +394,43 @@ mod tests {
         assert!(!ok && why.contains("less than the required"), "{why}");
         // No metrics.
         assert!(!decide(&p, &json!({}), &json!({}), None).0);
+    }
+
+    #[test]
+    fn the_interval_runs_on_the_monotonic_clock_and_a_backward_step_does_not_hold_a_round() {
+        let p = Policy {
+            min_interval_s: 3600.0,
+            ..Default::default()
+        };
+        let h = |s: u64| std::time::Duration::from_secs(s);
+        let now = 1_800_000_000_000u64;
+        // This process tried 10 min ago: held, whatever the wall clock says.
+        assert!(!interval_passed(
+            &p,
+            Some(h(600)),
+            Some(now - 7_200_000),
+            now
+        ));
+        assert!(!interval_passed(
+            &p,
+            Some(h(600)),
+            Some(now + 3_600_000),
+            now
+        ));
+        assert!(interval_passed(&p, Some(h(3600)), Some(now), now));
+        // After a restart: the registry's stamp, 10 min and 2 h ago.
+        assert!(!interval_passed(&p, None, Some(now - 600_000), now));
+        assert!(interval_passed(&p, None, Some(now - 7_200_000), now));
+        // The wall clock stepped back 1 h since the stamp: not held for the hour of the step.
+        assert!(interval_passed(&p, None, Some(now + 3_600_000), now));
+        // Never tried.
+        assert!(interval_passed(&p, None, None, now));
+        // `Attempts` remembers per wearer.
+        let a = Attempts::default();
+        assert!(a.since("f", "d").is_none());
+        a.mark("f", "d");
+        assert!(a.since("f", "d").is_some_and(|d| d < h(5)));
+        assert!(a.since("f", "other").is_none());
     }
 
     #[test]

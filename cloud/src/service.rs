@@ -498,7 +498,8 @@ fn finetune_worker(
     cfg: CloudConfig,
     counters: Arc<Counters>,
 ) {
-    use crate::finetune::{run_policy, BaseModel};
+    use crate::finetune::{run_policy, Attempts, BaseModel};
+    let attempts = Attempts::default();
     let w = &cfg.finetune;
     let key = match cfg
         .signing_key
@@ -622,6 +623,7 @@ fn finetune_worker(
                     reference.as_ref(),
                     &w.anchor,
                     &w.policy,
+                    &attempts,
                 )
             }) {
                 Ok(Some(r)) => {
