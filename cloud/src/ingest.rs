@@ -249,6 +249,8 @@ pub struct Counters {
     pub syncs: AtomicU64,
     /// WAL write or sync failures (nothing of that group was acknowledged).
     pub wal_errors: AtomicU64,
+    /// Messages of failed groups forgotten again (the devices re-send them).
+    pub wal_rolled_back: AtomicU64,
     /// Segments compacted into Parquet.
     pub compacted_segments: AtomicU64,
     /// Compaction failures (the segment stays in the WAL and is retried).
@@ -291,6 +293,7 @@ impl Counters {
             ("acks", g(&self.acks)),
             ("syncs", g(&self.syncs)),
             ("wal_errors", g(&self.wal_errors)),
+            ("wal_rolled_back", g(&self.wal_rolled_back)),
             ("compacted_segments", g(&self.compacted_segments)),
             ("compaction_errors", g(&self.compaction_errors)),
             ("gaps_skipped", g(&self.gaps_skipped)),
@@ -369,6 +372,13 @@ pub struct Ingestor {
     clock: Instant,
     /// Monotonic ms of each session's last stored message in this run.
     last_data: HashMap<SessionKey, u64>,
+    /// The sessions the current group (what the next commit makes durable) changed, as they
+    /// were before it (`None`: the group opened them), and its stored counts: a failed write
+    /// or sync puts them back, so the devices' re-sends are taken as new, not as duplicates.
+    group: HashMap<SessionKey, Option<SessionMeta>>,
+    group_counts: [u64; 3],
+    /// Set when the ingestor closes: the compactor stops retrying a failing segment soon.
+    closing: Arc<std::sync::atomic::AtomicBool>,
 }
 
 impl Ingestor {
@@ -422,15 +432,17 @@ impl Ingestor {
         }
         let (tx, rx) = std::sync::mpsc::channel::<Job>();
         let pending = Arc::new(Mutex::new(0u64));
+        let closing = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let compactor = {
             let store = store.clone();
             let counters = counters.clone();
             let pending = pending.clone();
+            let closing = closing.clone();
             std::thread::Builder::new()
                 .name("compactor".into())
                 .spawn({
                     let cal = cfg.label_calibration.clone();
-                    move || compactor_loop(store, rx, counters, pending, cal)
+                    move || compactor_loop(store, rx, counters, pending, cal, closing)
                 })
                 .map_err(|e| CloudError::Thread(e.to_string()))?
         };
@@ -452,6 +464,9 @@ impl Ingestor {
             clock: Instant::now(),
             last_data: HashMap::new(),
             last_label_check: Instant::now(),
+            group: HashMap::new(),
+            group_counts: [0; 3],
+            closing,
         };
         for id in replay {
             ing.queue_compaction(id);
@@ -540,11 +555,16 @@ impl Ingestor {
             Incoming::Event(_, bytes) => (RecordKind::Event, bytes, None),
             Incoming::Status(_, bytes) => (RecordKind::Status, bytes, None),
         };
+        if !self.group.contains_key(&key) {
+            let before = (!fresh).then(|| self.sessions.get(&key).cloned()).flatten();
+            self.group.insert(key.clone(), before);
+        }
         if let Err(e) = self
             .segment()
             .and_then(|w| w.append(kind, received_ms, &bytes))
         {
             bump(&self.counters.wal_errors, 1);
+            self.fail_group();
             return Err(e);
         }
         let mono = self.mono_ms();
@@ -555,11 +575,14 @@ impl Ingestor {
                 meta.add_batch(&b, received_ms);
                 bump(&self.counters.stored_batches, 1);
                 bump(&self.counters.stored_samples, b.n_samples() as u64);
+                self.group_counts[0] += 1;
+                self.group_counts[1] += b.n_samples() as u64;
                 self.touched.entry(key).or_insert(false);
             }
             None => {
                 meta.last_received_ms = meta.last_received_ms.max(received_ms);
                 bump(&self.counters.stored_other, 1);
+                self.group_counts[2] += 1;
             }
         }
         Ok(Accepted::Stored)
@@ -581,11 +604,13 @@ impl Ingestor {
             if let Err(e) = w.sync() {
                 bump(&self.counters.wal_errors, 1);
                 // Nothing of this group is acknowledged; the devices re-send it.
-                self.touched.clear();
+                self.fail_group();
                 return Err(e);
             }
             bump(&self.counters.syncs, 1);
         }
+        self.group.clear();
+        self.group_counts = [0; 3];
         let now = self.mono_ms();
         let timeout_ms = (self.cfg.gap_timeout_s * 1000.0) as u64;
         let mut acks = Vec::new();
@@ -605,6 +630,62 @@ impl Ingestor {
         }
         bump(&self.counters.acks, acks.len() as u64);
         Ok(acks)
+    }
+
+    /// After a failed write or sync: the group is forgotten (its sessions as they were before
+    /// it, its counts taken back, nothing acknowledged), and the segment is given up, cut back
+    /// to what is durable and queued for compaction; the next message opens a new one. So a
+    /// full disk costs the devices re-sends, never an acknowledged batch, and the store takes
+    /// batches again as soon as space returns.
+    fn fail_group(&mut self) {
+        let n = self.group.len();
+        for (key, before) in self.group.drain() {
+            match before {
+                Some(m) => {
+                    self.sessions.insert(key, m);
+                }
+                None => {
+                    self.sessions.remove(&key);
+                }
+            }
+        }
+        self.touched.clear();
+        let [b, smp, o] = std::mem::take(&mut self.group_counts);
+        use std::sync::atomic::Ordering::Relaxed;
+        self.counters.stored_batches.fetch_sub(b, Relaxed);
+        self.counters.stored_samples.fetch_sub(smp, Relaxed);
+        self.counters.stored_other.fetch_sub(o, Relaxed);
+        bump(&self.counters.wal_rolled_back, b + o);
+        if let Some(w) = self.segment.take() {
+            let id = w.id();
+            match w.abandon() {
+                Ok(0) => {
+                    let p = wal::segment_path(&self.store.wal_dir(), id);
+                    if std::fs::remove_file(&p).is_ok() && id + 1 == self.next_segment {
+                        self.next_segment -= 1;
+                    }
+                }
+                Ok(kept) => {
+                    tracing::warn!(
+                        segment = id,
+                        kept,
+                        "WAL segment given up after a failed write"
+                    );
+                    self.queue_compaction(id);
+                }
+                Err(e) => {
+                    // The unsynced tail may stay: replay cuts a torn one, and an intact record
+                    // of the group comes back as what it is, a stored batch never acknowledged.
+                    tracing::error!(error = %e, segment = id, "could not cut the WAL segment back");
+                    self.queue_compaction(id);
+                }
+            }
+        }
+        tracing::warn!(
+            sessions = n,
+            batches = b,
+            "group not made durable: forgotten"
+        );
     }
 
     /// Milliseconds on the monotonic clock since this ingestor opened.
@@ -698,6 +779,8 @@ impl Ingestor {
     pub fn close(mut self) -> Result<(), CloudError> {
         self.commit()?;
         self.roll()?;
+        self.closing
+            .store(true, std::sync::atomic::Ordering::SeqCst);
         self.jobs = None;
         if let Some(h) = self.compactor.take() {
             h.join()
@@ -709,6 +792,8 @@ impl Ingestor {
 
 impl Drop for Ingestor {
     fn drop(&mut self) {
+        self.closing
+            .store(true, std::sync::atomic::Ordering::SeqCst);
         self.jobs = None;
         if let Some(h) = self.compactor.take() {
             let _ = h.join();
@@ -759,20 +844,24 @@ fn compactor_loop(
     counters: Arc<Counters>,
     pending: Arc<Mutex<u64>>,
     calibration: Option<std::path::PathBuf>,
+    closing: Arc<std::sync::atomic::AtomicBool>,
 ) {
     // Once a segment cannot be compacted, later ones are left in the WAL too: the state's
     // compacted-through mark must never pass a segment that is not in Parquet.
     let mut stuck = false;
+    let closing_now = || closing.load(std::sync::atomic::Ordering::SeqCst);
     let mut cals: std::collections::BTreeMap<String, crate::labels::calibration::Calibration> =
         Default::default();
     for job in rx {
         match job {
             Job::Compact { segment, state } => {
                 let _span = tracing::info_span!("compact", segment).entered();
-                for attempt in 1..=3 {
-                    if stuck {
-                        break;
-                    }
+                // A failing segment (a full disk) is retried with a growing pause, up to 30 s,
+                // for as long as the ingestor runs (later segments wait behind it), so the
+                // store catches up by itself once space returns; at close, three attempts.
+                let mut attempt = 0u32;
+                while !stuck {
+                    attempt += 1;
                     match catch_panic("compaction", &counters, || {
                         store.compact_segment(segment, &state)
                     }) {
@@ -786,13 +875,17 @@ fn compactor_loop(
                             // The segment stays in the WAL: compacted again at the next start.
                             tracing::error!(error = %e, attempt, "compaction failed");
                             bump(&counters.compaction_errors, 1);
-                            if attempt < 3 {
-                                std::thread::sleep(Duration::from_secs(2));
-                            } else {
+                            if closing_now() && attempt >= 3 {
                                 tracing::error!(
                                     "compaction stopped; the WAL keeps the data until a restart"
                                 );
                                 stuck = true;
+                            } else {
+                                let pause = Duration::from_secs((1u64 << attempt.min(5)).min(30));
+                                let t = Instant::now();
+                                while t.elapsed() < pause && !(closing_now() && attempt >= 3) {
+                                    std::thread::sleep(Duration::from_millis(100));
+                                }
                             }
                         }
                     }

@@ -103,6 +103,9 @@ pub struct SegmentWriter {
     bytes: u64,
     records: u64,
     dirty: bool,
+    /// Bytes and records up to the last successful sync (what is durable).
+    synced_bytes: u64,
+    synced_records: u64,
 }
 
 impl SegmentWriter {
@@ -123,6 +126,8 @@ impl SegmentWriter {
             bytes: 0,
             records: 0,
             dirty: false,
+            synced_bytes: 0,
+            synced_records: 0,
         })
     }
 
@@ -181,7 +186,27 @@ impl SegmentWriter {
             .sync_data()
             .map_err(CloudError::io(&self.path))?;
         self.dirty = false;
+        self.synced_bytes = self.bytes;
+        self.synced_records = self.records;
         Ok(())
+    }
+
+    /// Records durable at the last successful sync.
+    pub fn synced_records(&self) -> u64 {
+        self.synced_records
+    }
+
+    /// Gives the segment up after a failed write or sync (a full disk, an I/O error): what was
+    /// not yet written is dropped unwritten, and the file is cut back to what the last
+    /// successful sync made durable, so that no record of the failed group (acknowledged to
+    /// no one) is read back, and nothing torn sits before records a later segment holds.
+    /// Cutting a file needs no free space. Returns the records kept.
+    pub fn abandon(self) -> Result<u64, CloudError> {
+        let (file, _unwritten) = self.out.into_parts();
+        file.set_len(self.synced_bytes)
+            .and_then(|_| file.sync_data())
+            .map_err(CloudError::io(&self.path))?;
+        Ok(self.synced_records)
     }
 
     /// Syncs and closes the segment.

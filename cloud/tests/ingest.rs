@@ -137,6 +137,119 @@ fn the_writer_deduplicates_acks_the_contiguous_prefix_and_recovers_its_wal() {
     ));
 }
 
+/// A tmpfs of `mb` MiB mounted on a fresh folder, unmounted on drop (`None` where mounting
+/// is not permitted: the test then says so and skips).
+struct SmallDisk(tempfile::TempDir);
+
+impl SmallDisk {
+    fn mount(mb: u32) -> Option<SmallDisk> {
+        let d = tempfile::tempdir().ok()?;
+        let ok = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={mb}m"), "tmpfs"])
+            .arg(d.path())
+            .stderr(std::process::Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+        ok.then_some(SmallDisk(d))
+    }
+
+    /// Fills the disk with a file of zeros until a write fails; returns its path.
+    fn fill(&self) -> std::path::PathBuf {
+        use std::io::Write;
+        let p = self.0.path().join("filler");
+        let mut f = std::fs::File::create(&p).unwrap();
+        let chunk = vec![0u8; 4096];
+        while f.write_all(&chunk).and_then(|_| f.flush()).is_ok() {}
+        p
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg("-l")
+            .arg(self.0.path())
+            .status();
+    }
+}
+
+#[test]
+fn a_full_store_disk_acknowledges_nothing_undurable_and_takes_the_resends_once_space_returns() {
+    let Some(disk) = SmallDisk::mount(4) else {
+        eprintln!("skipped: mounting a tmpfs needs CAP_SYS_ADMIN (root), which this run has not");
+        return;
+    };
+    let root = disk.0.path().join("store");
+    let store = Store::open(&root).unwrap();
+    let counters = Arc::new(Counters::default());
+    let cfg = IngestConfig {
+        label: false,
+        ..Default::default()
+    };
+    let mut ing = Ingestor::open(store.clone(), cfg.clone(), counters.clone()).unwrap();
+    let send = |ing: &mut Ingestor, seqs: std::ops::Range<u64>| -> Vec<Accepted> {
+        seqs.map(|q| ing.accept(incoming(batch("d1", "s1", q)), 1))
+            .filter_map(Result::ok)
+            .collect()
+    };
+    assert!(send(&mut ing, 0..20).iter().all(|a| *a == Accepted::Stored));
+    assert_eq!(ing.commit().unwrap()[0].seq, 19);
+
+    let filler = disk.fill();
+    // The disk is full: the group is not made durable, and nothing past 19 is acknowledged.
+    send(&mut ing, 20..40);
+    assert!(ing.commit().is_err(), "a commit on a full disk succeeded");
+    assert!(counters.wal_errors.load(Ordering::Relaxed) >= 1);
+    // The devices re-send (nothing acked them): taken as new, not as duplicates of what was
+    // never made durable; still full, so still not acknowledged.
+    let again = send(&mut ing, 20..40);
+    assert!(
+        again.iter().all(|a| *a == Accepted::Stored),
+        "a re-send of a batch that was never durable was taken as a duplicate: {again:?}"
+    );
+    match ing.commit() {
+        Err(_) => {}
+        Ok(acks) => assert!(acks.iter().all(|a| a.seq <= 19), "{acks:?}"),
+    }
+    assert!(counters.wal_rolled_back.load(Ordering::Relaxed) >= 20);
+    // The given-up segment (0..=19, durable) cannot be compacted into Parquet on a full disk:
+    // it stays in the WAL, and the compactor tries again.
+    wait_for("a compaction failing on the full disk", 20.0, || {
+        counters.compaction_errors.load(Ordering::Relaxed) >= 1
+    });
+    // A duplicate of an acknowledged batch is still answered with the watermark it had.
+    assert_eq!(
+        ing.accept(incoming(batch("d1", "s1", 5)), 1).unwrap(),
+        Accepted::Duplicate
+    );
+
+    // Space returns: the next re-send is stored and acknowledged through 39.
+    std::fs::remove_file(filler).unwrap();
+    assert!(send(&mut ing, 20..40)
+        .iter()
+        .all(|a| *a == Accepted::Stored));
+    assert_eq!(ing.commit().unwrap()[0].seq, 39);
+    // ... and the compactor catches up by itself, without a restart.
+    wait_for(
+        "the compactor to catch up once space returned",
+        60.0,
+        || counters.compacted_segments.load(Ordering::Relaxed) >= 1,
+    );
+    ing.close().unwrap();
+    let got = stored(&root);
+    let want: BTreeMap<(String, u64), u32> =
+        (0..40).map(|q| (("s1".to_string(), q), N as u32)).collect();
+    assert_eq!(
+        got, want,
+        "every batch exactly once, nothing of the failed groups twice"
+    );
+    // The store reopens to the same state (the WAL replays nothing twice either).
+    let mut ing = Ingestor::open(store, cfg, Arc::default()).unwrap();
+    assert_eq!(ing.all_acks()[0].seq, 39);
+    ing.close().unwrap();
+    assert_eq!(stored(&root), want);
+}
+
 #[test]
 fn a_gap_older_than_the_timeout_is_given_up_and_a_late_batch_is_still_stored() {
     let dir = tempfile::tempdir().unwrap();
