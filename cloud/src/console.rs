@@ -332,6 +332,8 @@ fn label(s: &str) -> String {
 }
 
 const PAGE: &str = include_str!("console.html");
+/// A wearer's page (`/wearer?fleet=F&device=D`): charts drawn from the built-in queries.
+const WEARER_PAGE: &str = include_str!("console-wearer.html");
 
 /// A running console.
 pub struct Console {
@@ -379,6 +381,16 @@ impl Console {
                 get(|State(s): State<AppState>| async move {
                     count(&s);
                     ([(header::CONTENT_TYPE, "text/html; charset=utf-8")], PAGE)
+                }),
+            )
+            .route(
+                "/wearer",
+                get(|State(s): State<AppState>| async move {
+                    count(&s);
+                    (
+                        [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
+                        WEARER_PAGE,
+                    )
                 }),
             )
             .route(

@@ -162,6 +162,14 @@ fn the_console_shows_the_devices_heartbeats_and_the_ingest_counters() {
     let ingest: BTreeMap<String, u64> = serde_json::from_str(&ingest).unwrap();
     assert_eq!(ingest["received"], snap["received"]);
 
+    // The overview links each device to its wearer's page, which draws from the built-in
+    // queries.
+    assert!(page.contains("/wearer?fleet="), "no link to the wearer pages");
+    let (code, wearer) = get(addr, "/wearer?fleet=clinic&device=exo-1");
+    assert_eq!(code, 200);
+    for q in ["wearer-curve", "user-trends", "session-summary"] {
+        assert!(wearer.contains(q), "the wearer page does not read {q}");
+    }
     // A built-in query, the same JSON as `exo-cloud query`; an unknown one is a 400, not a crash.
     let (code, body) = get(addr, "/api/query/tables-that-do-not-exist");
     assert_eq!(code, 400, "{body}");
