@@ -164,7 +164,10 @@ fn the_console_shows_the_devices_heartbeats_and_the_ingest_counters() {
 
     // The overview links each device to its wearer's page, which draws from the built-in
     // queries.
-    assert!(page.contains("/wearer?fleet="), "no link to the wearer pages");
+    assert!(
+        page.contains("/wearer?fleet="),
+        "no link to the wearer pages"
+    );
     let (code, wearer) = get(addr, "/wearer?fleet=clinic&device=exo-1");
     assert_eq!(code, 200);
     for q in ["wearer-curve", "user-trends", "session-summary"] {
