@@ -120,22 +120,19 @@ impl Default for WorkerConfig {
 /// policy's `min_interval_s` is measured on it, so a step of the wall clock neither starts a
 /// round early nor holds one back. The registry's wall-clock stamps only serve after a restart.
 #[derive(Debug, Default)]
-pub struct Attempts(
-    std::sync::Mutex<std::collections::HashMap<(String, String), std::time::Instant>>,
-);
+pub struct Attempts(std::collections::HashMap<(String, String), std::time::Instant>);
 
 impl Attempts {
     /// Time since the wearer's last attempt in this process.
     pub fn since(&self, fleet: &str, device: &str) -> Option<std::time::Duration> {
-        let m = self.0.lock().unwrap_or_else(|p| p.into_inner());
-        m.get(&(fleet.to_string(), device.to_string()))
+        self.0
+            .get(&(fleet.to_string(), device.to_string()))
             .map(|t| t.elapsed())
     }
 
     /// Marks an attempt now.
-    pub fn mark(&self, fleet: &str, device: &str) {
-        let mut m = self.0.lock().unwrap_or_else(|p| p.into_inner());
-        m.insert(
+    pub fn mark(&mut self, fleet: &str, device: &str) {
+        self.0.insert(
             (fleet.to_string(), device.to_string()),
             std::time::Instant::now(),
         );
@@ -267,7 +264,7 @@ pub fn run_policy(
     fleet_base: Option<&BaseModel>,
     anchor: &[std::path::PathBuf],
     policy: &Policy,
-    attempts: &Attempts,
+    attempts: &mut Attempts,
 ) -> Result<Option<ModelRecord>, CloudError> {
     let reg = Registry::of(store);
     let mine: Vec<ModelRecord> = reg
@@ -426,7 +423,7 @@ mod tests {
         // Never tried.
         assert!(interval_passed(&p, None, None, now));
         // `Attempts` remembers per wearer.
-        let a = Attempts::default();
+        let mut a = Attempts::default();
         assert!(a.since("f", "d").is_none());
         a.mark("f", "d");
         assert!(a.since("f", "d").is_some_and(|d| d < h(5)));

@@ -499,7 +499,7 @@ fn finetune_worker(
     counters: Arc<Counters>,
 ) {
     use crate::finetune::{run_policy, Attempts, BaseModel};
-    let attempts = Attempts::default();
+    let mut attempts = Attempts::default();
     let w = &cfg.finetune;
     let key = match cfg
         .signing_key
@@ -623,7 +623,7 @@ fn finetune_worker(
                     reference.as_ref(),
                     &w.anchor,
                     &w.policy,
-                    &attempts,
+                    &mut attempts,
                 )
             }) {
                 Ok(Some(r)) => {
