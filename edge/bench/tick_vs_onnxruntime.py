@@ -3,7 +3,7 @@ per-inference time on the same ONNX file, one core, several runs, medians.
 
     .venv/bin/python edge/bench/tick_vs_onnxruntime.py MODEL [MODEL ...] [--runs 5] [--iters 2000]
         [--exo-edge target/debug/exo-edge] [--out out/bench/edge.json] [--full-graph-too]
-        [--tract-matmul-too]
+        [--tract-matmul-too] [--peak-as-exported-too]
 
 MODEL: an ONNX file or a folder with model.onnx (+ manifest.json). Both engines are pinned to
 one core (`taskset -c 0` when available; onnxruntime with one intra-op thread). Results per
@@ -75,6 +75,9 @@ def main(argv=None) -> int:
     p.add_argument("--tract-matmul-too", action="store_true",
                    help="also time the tick with tract's own matrix kernels for the linear layers "
                         "(`exo-edge bench --linear-kernels tract`) instead of the edge's packed tiles")
+    p.add_argument("--peak-as-exported-too", action="store_true",
+                   help="also time the tick with a peak-channel model's sliding maximum as exported "
+                        "(`exo-edge bench --peak-as-exported`) instead of the edge's one op")
     a = p.parse_args(argv)
     if shutil.which("taskset"):
         os.sched_setaffinity(0, {0})
@@ -90,6 +93,8 @@ def main(argv=None) -> int:
             variants.append(("tract_full", ("--full-graph",)))
         if a.tract_matmul_too:
             variants.append(("tract_own_matmul", ("--linear-kernels", "tract")))
+        if a.peak_as_exported_too:
+            variants.append(("tract_peak_as_exported", ("--peak-as-exported",)))
         for name, _ in variants:
             r.setdefault(name, [])
         todo = lambda: [v for v in variants if len(r[v[0]]) < a.runs] + (
@@ -112,17 +117,22 @@ def main(argv=None) -> int:
         own = ""
         if a.tract_matmul_too:
             own = f"{med('tract_own_matmul', 'p50_us'):.0f} / {med('tract_own_matmul', 'p99_us'):.0f}"
+        peak = ""
+        if a.peak_as_exported_too:
+            peak = f"{med('tract_peak_as_exported', 'p50_us'):.0f} / {med('tract_peak_as_exported', 'p99_us'):.0f}"
         rows.append((m, r["tract"][0].get("input"), med("tract", "p50_us"), med("tract", "p99_us"),
                      med("tract", "max_us"), med("onnxruntime", "p50_us"), med("onnxruntime", "p99_us"),
                      statistics.median(ratios), r["tract"][0].get("engine"), r["onnxruntime"][0]["engine"],
-                     r["tract"][0].get("streaming_embedding"), full, best, own))
-    print("| model | input | streaming embedding | tract tick p50 / p99 / max µs | tract full graph p50 / p99 µs "
-          "| tract's own matmul p50 / p99 µs | onnxruntime inference p50 / p99 µs "
+                     r["tract"][0].get("streaming_embedding"), full, best, own, peak,
+                     r["tract"][0].get("sliding_max_ops", 0)))
+    print("| model | input | streaming embedding | sliding maxima as one op | tract tick p50 / p99 / max µs "
+          "| tract full graph p50 / p99 µs | tract's own matmul p50 / p99 µs "
+          "| peak channels as exported p50 / p99 µs | onnxruntime inference p50 / p99 µs "
           "| tract ÷ ort (median of per-run p50 ratios) | tract ÷ ort (fastest run's p50 each) |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for m, inp, tp50, tp99, tmax, op50, op99, ratio, te, oe, st, full, best, own in rows:
-        print(f"| {m} | {inp} | {'yes' if st else 'no'} | {tp50:.0f} / {tp99:.0f} / {tmax:.0f} | {full or '–'} "
-              f"| {own or '–'} | {op50:.0f} / {op99:.0f} | {ratio:.2f} | {best:.2f} |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for m, inp, tp50, tp99, tmax, op50, op99, ratio, te, oe, st, full, best, own, peak, smax in rows:
+        print(f"| {m} | {inp} | {'yes' if st else 'no'} | {smax} | {tp50:.0f} / {tp99:.0f} / {tmax:.0f} "
+              f"| {full or '–'} | {own or '–'} | {peak or '–'} | {op50:.0f} / {op99:.0f} | {ratio:.2f} | {best:.2f} |")
     print(f"\n{rows[0][8]}, {rows[0][9]}, linear layers {r['tract'][0].get('linear_kernels', '?')}; "
           f"{a.runs} runs × {a.iters} iterations, one core.")
     return 0

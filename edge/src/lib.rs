@@ -17,6 +17,8 @@
 //! * [`linear`]: the Transformer's linear layers as packed-weight tile kernels (AVX-512/AVX2).
 //! * `stream` (internal): the TCTST embedding's convolutions one new column per sample, with
 //!   the rest of the graph in tract.
+//! * `slidingmax` (internal): the peak channels' sliding maximum as one tract op in place of
+//!   the export's gather of every window position.
 
 #![warn(missing_docs)]
 
@@ -27,6 +29,7 @@ pub mod linear;
 pub mod model;
 mod rowsoftmax;
 pub mod rtalloc;
+mod slidingmax;
 pub mod source;
 pub mod spool;
 pub mod stepwise;

@@ -106,6 +106,10 @@ enum Cmd {
         /// (tract's own matrix kernels), for comparison.
         #[arg(long, value_enum, default_value = "auto")]
         linear_kernels: LinearKernels,
+        /// Run a peak-channel model's sliding maximum as the export's gather of every window
+        /// position, without the edge's one-op rewrite (for comparison; the agent rewrites).
+        #[arg(long)]
+        peak_as_exported: bool,
         /// Also write every timed tick's duration (µs, one per line, in order) to this file.
         #[arg(long, value_name = "FILE")]
         times: Option<PathBuf>,
@@ -520,9 +524,11 @@ fn main() -> Result<()> {
             profile,
             full_graph,
             linear_kernels,
+            peak_as_exported,
             times,
             system_allocator,
         } => {
+            exo_edge::model::set_sliding_max_op(!peak_as_exported);
             exo_edge::linear::set_kernels(match linear_kernels {
                 LinearKernels::Auto => exo_edge::linear::Kernels::Auto,
                 LinearKernels::Avx2 => exo_edge::linear::Kernels::Avx2,

@@ -87,6 +87,13 @@ struct Streaming {
     window: Option<Arc<Tensor>>,
 }
 
+/// Whether models loaded from now on run a peak-channel graph's sliding maximum as one op
+/// (the default, as the agent does) or as exported (`exo-edge bench --peak-as-exported`, for
+/// comparison).
+pub fn set_sliding_max_op(on: bool) {
+    crate::slidingmax::set_enabled(on);
+}
+
 /// Largest difference between the streamed and the full graph's outputs accepted at load.
 pub const STREAM_TOLERANCE: f64 = 1e-4;
 
@@ -97,6 +104,9 @@ pub struct PhaseModel {
     stream: Option<Streaming>,
     stream_on: bool,
     stream_note: String,
+    /// Sliding maxima of peak channels run as one op ([`crate::slidingmax`]).
+    sliding_max: usize,
+    rewrite_note: String,
     channels: usize,
     window: usize,
     has_terrain: bool,
@@ -146,23 +156,33 @@ impl PhaseModel {
         let proto = tract_onnx::onnx()
             .proto_model_for_read(&mut reader)
             .map_err(tract_err)?;
-        let mut model = tract_onnx::onnx()
-            .model_for_proto_model(&proto)
-            .map_err(tract_err)?
-            .with_input_fact(0, f32::fact([1, c, l]).into())
-            .map_err(tract_err)?
-            .into_typed()
-            .map_err(tract_err)?;
-        optimise(&mut model).map_err(tract_err)?;
-        let n_out = model.output_outlets().map_err(tract_err)?.len();
+        let mut state = full_graph(&proto, c, l).map_err(tract_err)?;
+        let n_out = state.model().output_outlets().map_err(tract_err)?.len();
         if n_out != manifest.outputs.len() {
             return Err(ModelError::Contract(format!(
                 "graph has {n_out} outputs, manifest lists {}",
                 manifest.outputs.len()
             )));
         }
-        let plan = model.into_runnable().map_err(tract_err)?;
-        let state = plan.spawn().map_err(tract_err)?;
+        // Peak channels: their sliding maximum as one op, if the rewritten graph computes
+        // what the original does.
+        let mut sliding_max = 0;
+        let mut rewrite_note = String::new();
+        if let Some((rewritten, n)) = crate::slidingmax::rewrite(&proto) {
+            match full_graph(&rewritten, c, l)
+                .map_err(|e| format!("{e:#}"))
+                .and_then(|mut r| same_outputs(&mut state, &mut r, c, l).map(|d| (r, d)))
+            {
+                Ok((r, worst)) => {
+                    state = r;
+                    sliding_max = n;
+                    rewrite_note = format!(
+                        "{n} sliding maximum(s) as one op: largest difference to the graph as exported {worst:.1e}"
+                    );
+                }
+                Err(why) => rewrite_note = format!("sliding maximum not rewritten: {why}"),
+            }
+        }
         let input = Arc::new(Tensor::zero::<f32>(&[1, c, l]).map_err(tract_err)?);
         let (stream, note) = match streamed(&proto, c, l, n_out) {
             Ok(s) => (Some(s), String::new()),
@@ -174,6 +194,8 @@ impl PhaseModel {
             stream,
             stream_on: false,
             stream_note: note,
+            sliding_max,
+            rewrite_note,
             channels: c,
             window: l,
             has_terrain: n_out > 1,
@@ -194,7 +216,13 @@ impl PhaseModel {
                 }
             }
         }
-        tracing::info!(streaming = m.stream_on, note = %m.stream_note, "model loaded");
+        tracing::info!(
+            streaming = m.stream_on,
+            note = %m.stream_note,
+            sliding_max = m.sliding_max,
+            rewrite = %m.rewrite_note,
+            "model loaded"
+        );
         Ok(m)
     }
 
@@ -245,6 +273,18 @@ impl PhaseModel {
             worst = worst.max(d);
         }
         Ok(worst)
+    }
+
+    /// How many sliding maxima of peak channels the full graph runs as one op each
+    /// ([`crate::slidingmax`]); 0 for models without peak channels or when the rewritten graph
+    /// did not match the original (see [`rewrite_note`](Self::rewrite_note)).
+    pub fn sliding_max_ops(&self) -> usize {
+        self.sliding_max
+    }
+
+    /// What the load did with the graph's sliding maxima (empty when it has none).
+    pub fn rewrite_note(&self) -> &str {
+        &self.rewrite_note
     }
 
     /// Whether ticks use the streaming embedding.
@@ -489,6 +529,77 @@ fn optimise(model: &mut TypedModel) -> TractResult<()> {
     Ok(())
 }
 
+/// The whole graph for input `[1, c, l]`, loaded (with [`crate::slidingmax`]'s op known),
+/// optimised and ready to run.
+fn full_graph(
+    proto: &tract_onnx::pb::ModelProto,
+    c: usize,
+    l: usize,
+) -> TractResult<TypedSimpleState> {
+    let mut model = crate::slidingmax::onnx()
+        .model_for_proto_model(proto)?
+        .with_input_fact(0, f32::fact([1, c, l]).into())?
+        .into_typed()?;
+    optimise(&mut model)?;
+    model.into_runnable()?.spawn()
+}
+
+/// Runs two forms of one graph on the same synthetic windows (smooth signals with maxima
+/// inside the window, and a window of stuck channels, whose maxima tie) and returns the
+/// largest difference of any output, or why it is above [`STREAM_TOLERANCE`].
+fn same_outputs(
+    a: &mut TypedSimpleState,
+    b: &mut TypedSimpleState,
+    c: usize,
+    l: usize,
+) -> Result<f64, String> {
+    let mut worst = 0f64;
+    for case in 0..4 {
+        let mut x = vec![0f32; c * l];
+        for (j, row) in x.chunks_mut(l).enumerate() {
+            for (n, v) in row.iter_mut().enumerate() {
+                let t = n as f64 * 0.01 + 0.37 * case as f64;
+                *v = if case == 3 {
+                    0.2 * j as f32 - 0.5
+                } else {
+                    ((std::f64::consts::TAU * (0.9 * t + 0.13 * j as f64)).sin()
+                        + 0.4 * (std::f64::consts::TAU * (2.7 * t + 0.31 * j as f64)).cos())
+                        as f32
+                };
+            }
+        }
+        let input = Tensor::from_shape(&[1, c, l], &x).map_err(|e| format!("{e:#}"))?;
+        let run = |s: &mut TypedSimpleState| -> Result<Vec<Vec<f32>>, String> {
+            let out = s
+                .run(tvec![input.clone().into_tvalue()])
+                .map_err(|e| format!("{e:#}"))?;
+            out.iter()
+                .map(|t| {
+                    t.to_plain_array_view::<f32>()
+                        .map(|v| v.iter().copied().collect())
+                        .map_err(|e| format!("{e:#}"))
+                })
+                .collect()
+        };
+        let (oa, ob) = (run(a)?, run(b)?);
+        if oa.len() != ob.len() {
+            return Err(format!("{} outputs against {}", ob.len(), oa.len()));
+        }
+        for (p, q) in oa.iter().zip(&ob) {
+            for (u, v) in p.iter().zip(q) {
+                let d = (*u as f64 - *v as f64).abs();
+                if d.is_nan() || d > STREAM_TOLERANCE {
+                    return Err(format!(
+                        "outputs differ from the graph as exported by {d:.2e} (> {STREAM_TOLERANCE:e})"
+                    ));
+                }
+                worst = worst.max(d);
+            }
+        }
+    }
+    Ok(worst)
+}
+
 /// The graph after the streaming embedding, loaded and optimised, or why it cannot be.
 fn streamed(
     proto: &tract_onnx::pb::ModelProto,
@@ -498,8 +609,9 @@ fn streamed(
 ) -> Result<Streaming, String> {
     let sp = crate::stream::split(proto, c, l)?;
     let err = |e: TractError| format!("the graph after the embedding: {e:#}");
-    let mut model = tract_onnx::onnx()
-        .model_for_proto_model(&sp.tail)
+    let tail = crate::slidingmax::rewrite(&sp.tail).map(|(p, _)| p);
+    let mut model = crate::slidingmax::onnx()
+        .model_for_proto_model(tail.as_ref().unwrap_or(&sp.tail))
         .map_err(err)?
         .with_input_fact(0, f32::fact(sp.tail_shape).into())
         .map_err(err)?;

@@ -110,14 +110,16 @@ pub(crate) struct Split {
     pub(crate) reads_window: bool,
 }
 
-struct Graph<'a> {
-    g: &'a pb::GraphProto,
-    consumers: HashMap<&'a str, Vec<usize>>,
+/// An ONNX graph indexed for pattern matching: who consumes each tensor, and the constants
+/// (initializers and `Constant` nodes) by name. Also used by [`crate::slidingmax`].
+pub(crate) struct Graph<'a> {
+    pub(crate) g: &'a pb::GraphProto,
+    pub(crate) consumers: HashMap<&'a str, Vec<usize>>,
     consts: HashMap<&'a str, &'a pb::TensorProto>,
 }
 
 impl<'a> Graph<'a> {
-    fn new(g: &'a pb::GraphProto) -> Self {
+    pub(crate) fn new(g: &'a pb::GraphProto) -> Self {
         let mut consumers: HashMap<&str, Vec<usize>> = HashMap::new();
         let mut consts: HashMap<&str, &pb::TensorProto> = HashMap::new();
         for t in &g.initializer {
@@ -146,7 +148,7 @@ impl<'a> Graph<'a> {
     }
 
     /// The single node consuming `name`, which must be of op `op`.
-    fn only_consumer(&self, name: &str, op: &str) -> Result<usize, NotStreamable> {
+    pub(crate) fn only_consumer(&self, name: &str, op: &str) -> Result<usize, NotStreamable> {
         match self.consumers.get(name).map(|v| v.as_slice()) {
             Some([i]) if self.g.node[*i].op_type == op => Ok(*i),
             Some([i]) => Err(format!(
@@ -162,6 +164,18 @@ impl<'a> Graph<'a> {
     }
 
     fn consts_f32(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>), NotStreamable> {
+        self.consts_as::<f32>(name)
+    }
+
+    /// An integer constant's shape and values.
+    pub(crate) fn consts_i64(&self, name: &str) -> Result<(Vec<usize>, Vec<i64>), NotStreamable> {
+        self.consts_as::<i64>(name)
+    }
+
+    fn consts_as<T: tract_onnx::prelude::Datum + Copy>(
+        &self,
+        name: &str,
+    ) -> Result<(Vec<usize>, Vec<T>), NotStreamable> {
         let t = self
             .consts
             .get(name)
@@ -170,13 +184,13 @@ impl<'a> Graph<'a> {
             tract_onnx::tensor::load_tensor(&tract_onnx::data_resolver::MmapDataResolver, t, None)
                 .map_err(|e| format!("constant `{name}`: {e}"))?;
         let t = t
-            .cast_to::<f32>()
+            .cast_to::<T>()
             .map_err(|e| format!("constant `{name}`: {e}"))?;
         let view = t
             .try_as_plain_ram()
             .map_err(|e| format!("constant `{name}`: {e}"))?;
         let v = view
-            .as_slice::<f32>()
+            .as_slice::<T>()
             .map_err(|e| format!("constant `{name}`: {e}"))?;
         Ok((t.shape().to_vec(), v.to_vec()))
     }

@@ -540,3 +540,33 @@ fn the_edge_binary_has_no_signing_commands() {
         .unwrap();
     assert!(!sign.status.success());
 }
+
+fn peak_fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/tiny-peak-tcn-hipexo10")
+}
+
+/// A TCN with peak channels of the hip angle (made by
+/// `edge/tests/fixtures/make-peak-tcn-model.sh`): its sliding maximum runs as one op in place
+/// of the export's gather (checked against the graph as exported at load), its convolutions do
+/// not stream (the peak channels of a window's first samples depend on where it starts), and
+/// tract still reproduces torch's outputs.
+#[test]
+fn a_peak_channel_model_runs_its_sliding_maximum_as_one_op_and_reproduces_torch() {
+    let dir = peak_fixture();
+    let man = ModelManifest::decode(&std::fs::read(dir.join("manifest.json")).unwrap()).unwrap();
+    let onnx = std::fs::read(dir.join("model.onnx")).unwrap();
+    let m = PhaseModel::load(&man, &onnx).unwrap();
+    assert_eq!(m.sliding_max_ops(), 1, "{}", m.rewrite_note());
+    assert!(
+        m.rewrite_note().contains("largest difference"),
+        "{}",
+        m.rewrite_note()
+    );
+    assert!(!m.streaming(), "{}", m.streaming_note());
+    check_parity(&dir);
+    // Models without peak channels are loaded as exported.
+    let (man, onnx) = load();
+    let plain = PhaseModel::load(&man, &onnx).unwrap();
+    assert_eq!(plain.sliding_max_ops(), 0);
+    assert!(plain.rewrite_note().is_empty());
+}

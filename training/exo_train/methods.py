@@ -134,6 +134,15 @@ METHODS: dict[str, tuple[str, dict]] = {
     "nested-v6-tick": ("nested", {"candidates": [("tcn-warp-shift", None), ("tcn-warp-shift-dead", None)]}),
     "nested-v6-tick-s1": ("nested", {"candidates": [("tcn-warp-shift-s1", None), ("tcn-warp-shift-dead-s1", None)]}),
     "nested-v6-tick-s2": ("nested", {"candidates": [("tcn-warp-shift-s2", None), ("tcn-warp-shift-dead-s2", None)]}),
+    # What ships as v7: `nested-v6-tick` and TCN with peak channels. The edge runs the peak
+    # channels' sliding maximum as one op (`edge/src/slidingmax.rs`), so the peak-channel TCN's
+    # whole graph fits the tick budget although its convolutions do not stream. Three seeds.
+    "nested-v7-tick": ("nested", {"candidates": [("tcn-warp-shift", None), ("tcn-warp-shift-dead", None),
+                                                 ("tcn-warp-peak50-shift-dead", None)]}),
+    "nested-v7-tick-s1": ("nested", {"candidates": [("tcn-warp-shift-s1", None), ("tcn-warp-shift-dead-s1", None),
+                                                    ("tcn-warp-peak50-shift-dead-s1", None)]}),
+    "nested-v7-tick-s2": ("nested", {"candidates": [("tcn-warp-shift-s2", None), ("tcn-warp-shift-dead-s2", None),
+                                                    ("tcn-warp-peak50-shift-dead-s2", None)]}),
     # The small set the `ci` tests use (TCN and TCTST at the benchmark's look-back).
     "nested-ci": ("nested", {"candidates": [("tcn", None), ("tctst", None)]}),
     "tctst-rnn": ("learned", {"arch": "tctst", "embedding": "rnn"}),
@@ -160,7 +169,8 @@ SEED_FAMILIES = {"tctst-pre-vpos-avg-warp": ["tctst-pre-vpos-avg-warp", "tctst-p
                                                 "tcn-warp-peak50-shift-dead-s2"],
                  "tctst-pre-vpos-avg-warp-shift": ["tctst-pre-vpos-avg-warp-shift", "tctst-pre-vpos-avg-warp-shift-s1",
                                                    "tctst-pre-vpos-avg-warp-shift-s2"],
-                 "nested-v6-tick": ["nested-v6-tick", "nested-v6-tick-s1", "nested-v6-tick-s2"]}
+                 "nested-v6-tick": ["nested-v6-tick", "nested-v6-tick-s1", "nested-v6-tick-s2"],
+                 "nested-v7-tick": ["nested-v7-tick", "nested-v7-tick-s1", "nested-v7-tick-s2"]}
 """A recipe → its runs with other seeds (the report's spread over seeds)."""
 DEFAULT_METHODS = ["tctst-pre", "tctst", "bilstm", "tcn", "patchtst", "tbe", "tbe-oracle", "ao"]
 LABELS = {
@@ -244,6 +254,10 @@ LABELS = {
                       "augmentation, chosen per fold on its validation subject",
     "nested-v6-tick-s1": "nested, the shipped recipe, initialisation seed + 1",
     "nested-v6-tick-s2": "nested, the shipped recipe, initialisation seed + 2",
+    "nested-v7-tick": "nested: TCN with wearer-shift augmentation, with or without dead-channel augmentation, with "
+                      "or without peak channels, chosen per fold on its validation subject",
+    "nested-v7-tick-s1": "nested, the v7 set, initialisation seed + 1",
+    "nested-v7-tick-s2": "nested, the v7 set, initialisation seed + 2",
     "nested-ci": "nested: TCN or TCTST, chosen per fold on its validation subject",
     "tctst-rnn": "TCTST, RNN embedding", "tctst-mlp": "TCTST, MLP embedding",
     "tctst-patch": "TCTST, Patch embedding", "bilstm": "biLSTM", "tcn": "TCN", "patchtst": "PatchTST",

@@ -52,6 +52,7 @@ pub fn run(path: &Path, o: &BenchOptions) -> Result<()> {
     model.set_streaming(!full_graph);
     let streaming = model.streaming();
     let streaming_note = model.streaming_note().to_string();
+    let (sliding_max, rewrite_note) = (model.sliding_max_ops(), model.rewrite_note().to_string());
     let (c, l) = (model.channels(), model.window());
     let known = exo_schemas::layout(&model.manifest().layout).ok();
     // Without a known layout, a synthetic one of C generic channels (no unit checks).
@@ -164,6 +165,8 @@ pub fn run(path: &Path, o: &BenchOptions) -> Result<()> {
         "streaming_embedding": streaming,
         "linear_kernels": exo_edge::linear::kernels(),
         "streaming_note": streaming_note,
+        "sliding_max_ops": sliding_max,
+        "rewrite_note": rewrite_note,
         "load_ms": load_ms,
         "fresh_window_inference_us": cold_us,
         "allocator": if recycle { "recycled (loop thread)" } else { "system" },
@@ -205,6 +208,9 @@ pub fn run(path: &Path, o: &BenchOptions) -> Result<()> {
             if streaming { "streaming embedding" } else { "full graph every tick" },
             exo_edge::linear::kernels()
         );
+        if !rewrite_note.is_empty() {
+            println!("peak channels: {rewrite_note}");
+        }
         if recycle {
             println!(
                 "allocations in the {iters} timed ticks: {} recycled from the loop thread's free lists, {} from the system allocator",
