@@ -23,7 +23,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The built-in queries and what they answer.
-pub const BUILTIN: [(&str, &str); 6] = [
+pub const BUILTIN: [(&str, &str); 7] = [
     ("sessions", "every stored session: source, layout, rate, samples, batches"),
     (
         "session-summary",
@@ -40,6 +40,10 @@ pub const BUILTIN: [(&str, &str); 6] = [
     (
         "fleet-overview",
         "per device: last seen, sessions, stored samples and hours, deadline misses, fallback time, tick p99",
+    ),
+    (
+        "model-registry",
+        "per device (wearer) and model version, newest first: parent, decision and reason, where the round started, held-out and anchor figures, training data (strides, new strides, seconds), sha256 and signing key id",
     ),
     (
         "wearer-curve",
@@ -421,6 +425,7 @@ impl Tables {
             "estimator-quality" => self.estimator_quality(p)?,
             "fleet-overview" => self.fleet_overview(p)?,
             "wearer-curve" => self.wearer_curve(p)?,
+            "model-registry" => self.model_registry(p)?,
             _ => {
                 return Err(CloudError::query(
                     name,
@@ -823,6 +828,47 @@ impl Tables {
         Ok(j.sort(
             ["fleet", "device", "model_version"],
             SortMultipleOptions::default(),
+        ))
+    }
+
+    /// The models table as the registry page shows it: one row per device and version, the
+    /// newest first, without the raw details (columns a store written before them lacks are
+    /// left out).
+    fn model_registry(&self, p: &QueryParams) -> Result<LazyFrame, CloudError> {
+        let by_device = QueryParams {
+            session: None,
+            ..p.clone()
+        };
+        let m = filtered(self.table("models")?, &by_device);
+        let have = m.clone().collect_schema().map_err(pe("models"))?;
+        let cols: Vec<Expr> = [
+            "fleet",
+            "device",
+            "model_id",
+            "version",
+            "parent_version",
+            "decision",
+            "reason",
+            "start",
+            "heldout_before_pct",
+            "heldout_after_pct",
+            "heldout_base_pct",
+            "anchor_before_pct",
+            "anchor_after_pct",
+            "strides",
+            "new_strides",
+            "train_seconds",
+            "sha256",
+            "key_id",
+            "t_ms",
+        ]
+        .iter()
+        .filter(|c| have.contains(c))
+        .map(|c| col(*c))
+        .collect();
+        Ok(m.select(cols).sort(
+            ["fleet", "device", "version"],
+            SortMultipleOptions::default().with_order_descending_multi([false, false, true]),
         ))
     }
 

@@ -334,6 +334,7 @@ fn label(s: &str) -> String {
 const PAGE: &str = include_str!("console.html");
 /// A wearer's page (`/wearer?fleet=F&device=D`): charts drawn from the built-in queries.
 const WEARER_PAGE: &str = include_str!("console-wearer.html");
+const REGISTRY_PAGE: &str = include_str!("console-registry.html");
 
 /// A running console.
 pub struct Console {
@@ -390,6 +391,16 @@ impl Console {
                     (
                         [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
                         WEARER_PAGE,
+                    )
+                }),
+            )
+            .route(
+                "/registry",
+                get(|State(s): State<AppState>| async move {
+                    count(&s);
+                    (
+                        [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
+                        REGISTRY_PAGE,
                     )
                 }),
             )

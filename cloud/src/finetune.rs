@@ -353,6 +353,8 @@ pub fn run_policy(
             if ok {
                 if let Some(s) = session {
                     push_model(s, key, fleet, device, &mut manifest, r.onnx)?;
+                    // The key that signed what the device received.
+                    record.details["key_id"] = manifest.key_id.clone().into();
                 }
             }
         }

@@ -196,6 +196,10 @@ impl Registry {
             Field::new("heldout_base_pct", DataType::Float64, true),
             Field::new("anchor_before_pct", DataType::Float64, true),
             Field::new("anchor_after_pct", DataType::Float64, true),
+            Field::new("strides", DataType::UInt64, true),
+            Field::new("new_strides", DataType::UInt64, true),
+            Field::new("train_seconds", DataType::Float64, true),
+            Field::new("key_id", DataType::Utf8, true),
             Field::new("details", DataType::Utf8, false),
         ]));
         // The round's figures out of its details, as columns the queries can use.
@@ -234,6 +238,22 @@ impl Registry {
             fig("reference"),
             fig("anchor_before"),
             fig("anchor_after"),
+            // The training data and the signature, for the registry.
+            Arc::new(UInt64Array::from_iter(
+                all.iter()
+                    .map(|r| r.details.get("strides").and_then(|v| v.as_u64())),
+            )),
+            Arc::new(UInt64Array::from_iter(
+                all.iter()
+                    .map(|r| r.details.get("new_strides").and_then(|v| v.as_u64())),
+            )),
+            Arc::new(Float64Array::from_iter(all.iter().map(|r| {
+                r.details.get("train_seconds").and_then(|v| v.as_f64())
+            }))),
+            Arc::new(StringArray::from_iter(
+                all.iter()
+                    .map(|r| r.details.get("key_id").and_then(|v| v.as_str())),
+            )),
             s(|r| r.details.to_string()),
         ];
         let batch = RecordBatch::try_new(schema, cols)

@@ -173,6 +173,22 @@ fn the_console_shows_the_devices_heartbeats_and_the_ingest_counters() {
     for q in ["wearer-curve", "user-trends", "session-summary"] {
         assert!(wearer.contains(q), "the wearer page does not read {q}");
     }
+    assert!(
+        wearer.contains("/registry?fleet="),
+        "the wearer page does not link to its registry"
+    );
+    // The registry page reads the `model-registry` query; with no round recorded yet the
+    // query is a clear 400 that the page shows, not a crash.
+    assert!(
+        page.contains("href=\"/registry\""),
+        "no link to the registry"
+    );
+    let (code, registry) = get(addr, "/registry?fleet=clinic&device=exo-1");
+    assert_eq!(code, 200);
+    assert!(registry.contains("/api/query/model-registry"), "{registry}");
+    let (code, body) = get(addr, "/api/query/model-registry?fleet=clinic");
+    assert_eq!(code, 400, "{body}");
+    assert!(body.contains("models"), "{body}");
     // A built-in query, the same JSON as `exo-cloud query`; an unknown one is a 400, not a crash.
     let (code, body) = get(addr, "/api/query/tables-that-do-not-exist");
     assert_eq!(code, 400, "{body}");

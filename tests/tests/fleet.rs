@@ -405,6 +405,40 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
         );
         assert_eq!(fig(&curve, "heldout_after_pct", i), Some(a), "{curve}");
     }
+    // The registry: newest first, v2 trained from v1, deployed, its training data and the
+    // key that signed what the device received.
+    let reg = t
+        .builtin(
+            "model-registry",
+            &exo_cloud::analytics::QueryParams {
+                device: Some("exo-c".into()),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+    let col_u64 = |name: &str| -> Vec<Option<u64>> {
+        let c = reg
+            .column(name)
+            .unwrap()
+            .cast(&polars::prelude::DataType::UInt64)
+            .unwrap();
+        let c = c.u64().unwrap();
+        (0..c.len()).map(|i| c.get(i)).collect()
+    };
+    assert_eq!(col_u64("version").first(), Some(&Some(2)), "{reg}");
+    assert_eq!(col_u64("parent_version").first(), Some(&Some(1)), "{reg}");
+    assert_eq!(
+        reg.column("decision").unwrap().str().unwrap().get(0),
+        Some("deployed"),
+        "{reg}"
+    );
+    assert!(col_u64("strides")[0].is_some_and(|n| n > 0), "{reg}");
+    assert!(
+        fig(&reg, "train_seconds", 0).is_some_and(|s| s > 0.0),
+        "{reg}"
+    );
+    let key = reg.column("key_id").unwrap().str().unwrap().get(0);
+    assert!(key.is_some_and(|k| !k.is_empty()), "{reg}");
     assert!(exo_cloud::rollout::Registry::of(&st)
         .model_dir("clinic", "exo-c", 2)
         .join("model.onnx")
