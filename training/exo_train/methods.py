@@ -126,11 +126,12 @@ METHODS: dict[str, tuple[str, dict]] = {
     "nested-v6": ("nested", {"candidates": [("tcn-warp-shift", None), ("tcn-warp-shift-dead", None),
                                             ("tcn-warp-peak50-shift-dead", None),
                                             ("tctst-pre-vpos-avg-warp-shift", None)]}),
-    # What ships as v6: the candidates of `nested-v6` whose tick fits the edge's budget (p50 no
+    # What shipped as v6: the candidates of `nested-v6` whose tick fitted the edge's budget (p50 no
     # slower than onnxruntime on the same file). Peak channels depend on where the window
-    # starts, so their convolutions cannot stream and the whole graph runs every tick (1.17× onnxruntime's
-    # time in release); the TCTST recipe was last on validation in every fold of `nested-v6`. Three
-    # seeds: each seed's candidates chosen among on their own validation figures.
+    # starts, so their convolutions cannot stream and the whole graph runs every tick (then 1.17×
+    # onnxruntime's time in release, before the edge's sliding-maximum op); the TCTST recipe was
+    # last on validation in every fold of `nested-v6`. Three seeds: each seed's candidates chosen
+    # among on their own validation figures.
     "nested-v6-tick": ("nested", {"candidates": [("tcn-warp-shift", None), ("tcn-warp-shift-dead", None)]}),
     "nested-v6-tick-s1": ("nested", {"candidates": [("tcn-warp-shift-s1", None), ("tcn-warp-shift-dead-s1", None)]}),
     "nested-v6-tick-s2": ("nested", {"candidates": [("tcn-warp-shift-s2", None), ("tcn-warp-shift-dead-s2", None)]}),
@@ -250,10 +251,10 @@ LABELS = {
                  "fold on its validation subject",
     "nested-v6": "nested: TCN (with or without dead-channel augmentation, with or without peak channels) or the TCTST "
                  "recipe, all with wearer-shift augmentation, chosen per fold on its validation subject",
-    "nested-v6-tick": "nested, the shipped recipe: TCN with wearer-shift augmentation, with or without dead-channel "
+    "nested-v6-tick": "nested, the v6 set: TCN with wearer-shift augmentation, with or without dead-channel "
                       "augmentation, chosen per fold on its validation subject",
-    "nested-v6-tick-s1": "nested, the shipped recipe, initialisation seed + 1",
-    "nested-v6-tick-s2": "nested, the shipped recipe, initialisation seed + 2",
+    "nested-v6-tick-s1": "nested, the v6 set, initialisation seed + 1",
+    "nested-v6-tick-s2": "nested, the v6 set, initialisation seed + 2",
     "nested-v7-tick": "nested: TCN with wearer-shift augmentation, with or without dead-channel augmentation, with "
                       "or without peak channels, chosen per fold on its validation subject",
     "nested-v7-tick-s1": "nested, the v7 set, initialisation seed + 1",
