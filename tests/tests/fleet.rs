@@ -379,15 +379,17 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
     assert!(a < b, "{r}");
     // The wearer's curve across versions: the base's live estimates on the labelled walking,
     // and, when the walking v2 ran on is labelled already, v2's beside its round.
-    let curve = t
-        .builtin(
-            "wearer-curve",
+    let of_exo_c = |name: &str| {
+        t.builtin(
+            name,
             &exo_cloud::analytics::QueryParams {
                 device: Some("exo-c".into()),
                 ..Default::default()
             },
         )
-        .unwrap();
+        .unwrap()
+    };
+    let curve = of_exo_c("wearer-curve");
     let versions = curve
         .column("model_version")
         .unwrap()
@@ -407,15 +409,7 @@ fn the_cloud_fine_tunes_a_wearer_and_the_agent_hot_swaps_the_signed_model() {
     }
     // The registry: newest first, v2 trained from v1, deployed, its training data and the
     // key that signed what the device received.
-    let reg = t
-        .builtin(
-            "model-registry",
-            &exo_cloud::analytics::QueryParams {
-                device: Some("exo-c".into()),
-                ..Default::default()
-            },
-        )
-        .unwrap();
+    let reg = of_exo_c("model-registry");
     let col_u64 = |name: &str| -> Vec<Option<u64>> {
         let c = reg
             .column(name)
