@@ -36,7 +36,7 @@ edge-bin:
 	cargo test --workspace --all-targets --locked --no-run
 
 test-python: venv edge-bin
-	EXO_EDGE=$(CARGO_TARGET_DIR)/debug/exo-edge $(VENV)/bin/python -m pytest -q training/tests deploy/fleet/tests
+	EXO_EDGE=$(CARGO_TARGET_DIR)/debug/exo-edge EXO_DATA=$(CARGO_TARGET_DIR)/debug/exo-data $(VENV)/bin/python -m pytest -q training/tests deploy/fleet/tests
 
 # The Python environment is installed while the Rust tests compile (neither needs the other);
 # the tests themselves then run one suite at a time (the real-time tests want the cores).

@@ -5,7 +5,7 @@
 //! ticks (no call into the system allocator).
 
 use crate::checks::{check_output, CheckConfig, SampleChecker, SampleFault};
-use crate::model::PhaseModel;
+use crate::engine::model::PhaseModel;
 use crate::stepwise::{EventRule, StepPlan, StepRequest, StrideHistory};
 use crate::tbe::{GaitEventRule, TimeBased};
 use crate::window::RingWindow;

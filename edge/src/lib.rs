@@ -11,29 +11,23 @@
 //! * [`tbe`]: time-based phase estimation from a causal peak detector (the fallback) and the
 //!   paper's gait-event rule.
 //! * [`template`]: the fleet's prior templates θ(φ) (the builders are `exo_gait::templates`).
-//! * [`model`]: the ONNX phase model run by tract on one reusable state.
+//! * [`engine`]: the inference engine, the only part that knows tract: the phase model on one
+//!   reusable state, its streamed convolutions, the linear-layer tile kernels, the softmax and
+//!   sliding-maximum ops, the step-wise predictor.
+//! * [`stepwise`]: the step-wise planner's stride history (loop thread) and its plans.
 //! * [`rtalloc`]: the global allocator that recycles the loop thread's blocks (tract's tensors),
 //!   so that a tick makes no call into the system allocator after warm-up.
-//! * [`linear`]: the Transformer's linear layers as packed-weight tile kernels (AVX-512/AVX2).
-//! * `stream` (internal): the TCTST embedding's convolutions one new column per sample, with
-//!   the rest of the graph in tract.
-//! * `slidingmax` (internal): the peak channels' sliding maximum as one tract op in place of
-//!   the export's gather of every window position.
 
 #![warn(missing_docs)]
 
 pub mod agent;
 pub mod checks;
 pub mod core;
-pub mod linear;
-pub mod model;
-mod rowsoftmax;
+pub mod engine;
 pub mod rtalloc;
-mod slidingmax;
 pub mod source;
 pub mod spool;
 pub mod stepwise;
-mod stream;
 pub mod tbe;
 pub mod template;
 pub mod update;

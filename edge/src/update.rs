@@ -7,7 +7,7 @@
 
 use crate::checks::{check_output, CheckConfig, OutputFault};
 use crate::core::Joints;
-use crate::model::{ModelError, PhaseModel};
+use crate::engine::model::{ModelError, PhaseModel};
 use crate::window::RingWindow;
 use ed25519_dalek::VerifyingKey;
 use exo_schemas::messages::JsonMessage;
@@ -266,7 +266,7 @@ pub struct CanaryReport {
     /// Walking windows compared.
     pub compared: usize,
     /// Windows where the candidate's streaming embedding differed from its full graph by more
-    /// than [`crate::model::STREAM_TOLERANCE`] (the full graph's output is the one checked;
+    /// than [`crate::engine::model::STREAM_TOLERANCE`] (the full graph's output is the one checked;
     /// any such window turns streaming off for this model).
     pub stream_mismatch: usize,
 }
@@ -311,7 +311,7 @@ pub fn canary(
             let d = (0..3)
                 .map(|k| (c.g[k] as f64 - full.g[k] as f64).abs())
                 .fold(0.0, f64::max);
-            if d.is_nan() || d > crate::model::STREAM_TOLERANCE {
+            if d.is_nan() || d > crate::engine::model::STREAM_TOLERANCE {
                 stream_mismatch += 1;
             }
             c = full;

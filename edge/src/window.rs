@@ -9,7 +9,7 @@
 /// at once.
 ///
 /// Every window also carries a lineage for readers that follow it sample by sample (the
-/// streaming embedding, [`crate::stream`]): [`seq`](Self::seq) counts the samples pushed, and
+/// streaming embedding, [`crate::engine::stream`]): [`seq`](Self::seq) counts the samples pushed, and
 /// [`epoch`](Self::epoch) is unique to this window and changes on [`clear`](Self::clear) (a
 /// clone gets its own), so that equal `(epoch, seq)` always means the same samples (the last
 /// `len` of them for a reader of window length `len`).

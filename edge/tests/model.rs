@@ -3,7 +3,7 @@
 //! torch's outputs from `parity.json` to the export tolerance, and tampered bytes are refused.
 
 use exo_edge::core::{CoreConfig, LoopCore, TemplateSet};
-use exo_edge::model::{ModelError, PhaseModel};
+use exo_edge::engine::model::{ModelError, PhaseModel};
 use exo_edge::rtalloc;
 use exo_edge::window::RingWindow;
 use exo_schemas::messages::JsonMessage;
@@ -524,9 +524,9 @@ fn a_model_of_another_look_back_runs_from_the_next_tick() {
 }
 
 /// The device never signs: `exo-edge` has no key commands (the fleet's secret key and the
-/// signing commands are `exo-cloud keys`).
+/// signing commands are `exo-cloud keys`); nor does it carry the data tools (`exo-data`).
 #[test]
-fn the_edge_binary_has_no_signing_commands() {
+fn the_edge_binary_has_no_signing_commands_and_no_data_tools() {
     let help = std::process::Command::new(env!("CARGO_BIN_EXE_exo-edge"))
         .arg("--help")
         .output()
@@ -534,6 +534,14 @@ fn the_edge_binary_has_no_signing_commands() {
     let text = String::from_utf8_lossy(&help.stdout);
     assert!(help.status.success() && text.contains("run"), "{text}");
     assert!(!text.contains("keys"), "{text}");
+    let commands: Vec<&str> = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("  ")?.split_whitespace().next())
+        .collect();
+    assert!(commands.contains(&"bench"), "{commands:?}");
+    for tool in ["simulate", "import", "sim-report"] {
+        assert!(!commands.contains(&tool), "{tool} in {commands:?}");
+    }
     let sign = std::process::Command::new(env!("CARGO_BIN_EXE_exo-edge"))
         .args(["keys", "sign-model"])
         .output()

@@ -5,8 +5,9 @@
 
 use exo_edge::agent::{Agent, AgentConfig, Strategy};
 use exo_edge::core::{CoreConfig, LoopCore};
+use exo_edge::engine::stride::StridePredictor;
 use exo_edge::source::SourceConfig;
-use exo_edge::stepwise::{StepRequest, StepwiseError, StridePredictor, MAX_HISTORY};
+use exo_edge::stepwise::{StepRequest, StepwiseError, MAX_HISTORY};
 use exo_gait::templates::GRID;
 use std::path::PathBuf;
 

@@ -81,37 +81,57 @@ fn the_edge_links_no_python_no_analytics_engine_and_no_solver() {
     assert!(bad.is_empty(), "exo-edge links {bad:?}");
 }
 
+fn rust_files(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+    for e in std::fs::read_dir(dir).expect("reading a source folder") {
+        let p = e.expect("a directory entry").path();
+        if p.is_dir() {
+            rust_files(&p, out);
+        } else if p.extension().is_some_and(|x| x == "rs") {
+            out.push(p);
+        }
+    }
+}
+
+/// Every line of code (comments cut) of the Rust files under `dir` (relative to the
+/// workspace) that names `needle`, except in the files `allowed` says may.
+fn code_naming(dir: &str, needle: &str, allowed: impl Fn(&std::path::Path) -> bool) -> Vec<String> {
+    let src = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join(dir);
+    let mut files = vec![];
+    rust_files(&src, &mut files);
+    assert!(files.len() > 10, "{files:?}");
+    let mut bad = vec![];
+    for f in files.iter().filter(|f| !allowed(f)) {
+        let text = std::fs::read_to_string(f).expect("reading a source file");
+        for (i, line) in text.lines().enumerate() {
+            let code = line.split("//").next().unwrap_or("");
+            if code.contains(needle) {
+                bad.push(format!("{}:{}: {}", f.display(), i + 1, line.trim()));
+            }
+        }
+    }
+    bad
+}
+
 /// The cloud's library never runs the simulator (ARCHITECTURE.md, `cloud` invariant): only the
 /// binary's `bench` commands (`cloud/src/main.rs`) may name `exo_sim` in code; the library
 /// labels with the calibrations shipped per layout.
 #[test]
 fn the_cloud_library_never_runs_the_simulator() {
-    fn rust_files(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
-        for e in std::fs::read_dir(dir).expect("reading cloud/src") {
-            let p = e.expect("a directory entry").path();
-            if p.is_dir() {
-                rust_files(&p, out);
-            } else if p.extension().is_some_and(|x| x == "rs") {
-                out.push(p);
-            }
-        }
-    }
-    let src = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../cloud/src");
-    let mut files = vec![];
-    rust_files(&src, &mut files);
-    assert!(files.len() > 10, "{files:?}");
-    let mut bad = vec![];
-    for f in files.iter().filter(|f| !f.ends_with("main.rs")) {
-        let text = std::fs::read_to_string(f).expect("reading a source file");
-        for (i, line) in text.lines().enumerate() {
-            let code = line.split("//").next().unwrap_or("");
-            if code.contains("exo_sim") {
-                bad.push(format!("{}:{}: {}", f.display(), i + 1, line.trim()));
-            }
-        }
-    }
+    let bad = code_naming("cloud/src", "exo_sim", |f| f.ends_with("main.rs"));
     assert!(
         bad.is_empty(),
         "the cloud library uses the simulator: {bad:#?}"
     );
+}
+
+/// The edge's inference engine (`edge/src/engine/`) is the only part of the agent that knows
+/// tract (ARCHITECTURE.md, `edge`).
+#[test]
+fn only_the_edges_engine_knows_tract() {
+    let bad = code_naming("edge/src", "tract_", |f| {
+        f.to_string_lossy().contains("/edge/src/engine/")
+    });
+    assert!(bad.is_empty(), "tract outside the engine: {bad:#?}");
 }

@@ -14,8 +14,22 @@ def exo_edge() -> Path:
     return p
 
 
+def exo_data() -> Path:
+    """The data tools' binary (`exo-data`, `sim/`): next to `$EXO_EDGE` when that is set."""
+    default = ROOT / "target" / "debug" / "exo-data"
+    if "EXO_DATA" in os.environ:
+        p = Path(os.environ["EXO_DATA"])
+    elif "EXO_EDGE" in os.environ:
+        p = Path(os.environ["EXO_EDGE"]).with_name("exo-data")
+    else:
+        p = default
+    if not p.exists():
+        pytest.skip(f"{p} not built (make test builds it; or set EXO_DATA)")
+    return p
+
+
 def simulate(out: Path, layout: str, subjects: int, minutes: float, seed: int, rate: int = 100) -> Path:
-    subprocess.run([str(exo_edge()), "simulate", "--layout", layout, "--subjects", str(subjects),
+    subprocess.run([str(exo_data()), "simulate", "--layout", layout, "--subjects", str(subjects),
                     "--minutes", str(minutes), "--seed", str(seed), "--rate", str(rate),
                     "--session-minutes", str(minutes), "--out", str(out)],
                    check=True, capture_output=True)

@@ -1,4 +1,4 @@
-"""A dataset written by the Rust simulator (`exo-edge simulate`) reads with pyarrow and polars
+"""A dataset written by the Rust simulator (`exo-data simulate`) reads with pyarrow and polars
 and has the documented columns."""
 import json
 import os
@@ -9,7 +9,7 @@ import numpy as np
 import polars as pl
 import pyarrow.dataset as ds
 import pytest
-from conftest import exo_edge
+from conftest import exo_data
 
 ROOT = Path(__file__).resolve().parents[2]
 HIPEXO10 = [
@@ -24,7 +24,7 @@ LABELS = ["phase", "phase_rate", "phase_other", "terrain", "transition", "heel_s
 def simulated(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim")
     subprocess.run(
-        [str(exo_edge()), "simulate", "--layout", "hipexo10", "--subjects", "2",
+        [str(exo_data()), "simulate", "--layout", "hipexo10", "--subjects", "2",
          "--minutes", "0.5", "--seed", "7", "--rate", "100", "--out", str(out)],
         check=True, capture_output=True,
     )

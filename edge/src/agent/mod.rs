@@ -38,11 +38,12 @@ use updater::*;
 
 use crate::checks::CheckConfig;
 use crate::core::{CoreConfig, Counters, Joints, LoopCore, TemplateSet, Tick};
-use crate::model::PhaseModel;
+use crate::engine::model::PhaseModel;
+use crate::engine::stride::StridePredictor;
 use crate::rtalloc::{self, AllocStats};
 use crate::source::{SampleSource, SourceConfig};
 use crate::spool::{Spool, SpoolConfig, SpoolCounters};
-use crate::stepwise::{StepPlan, StepRequest, StridePredictor};
+use crate::stepwise::{StepPlan, StepRequest};
 use crate::update::{
     canary, check_contract, verify_model_update, verify_template_update, CanaryConfig, Contract,
     History, TemplateLimits, UpdateError,

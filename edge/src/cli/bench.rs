@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use exo_edge::core::{CoreConfig, LoopCore, TemplateSet};
-use exo_edge::model::PhaseModel;
+use exo_edge::engine::model::PhaseModel;
 use exo_gait::metrics::percentile;
 use exo_schemas::{Channel, SensorLayout};
 use std::path::Path;
@@ -163,7 +163,7 @@ pub fn run(path: &Path, o: &BenchOptions) -> Result<()> {
         "engine": format!("tract-onnx {}", TRACT_VERSION),
         "threads": 1,
         "streaming_embedding": streaming,
-        "linear_kernels": exo_edge::linear::kernels(),
+        "linear_kernels": exo_edge::engine::linear::kernels(),
         "streaming_note": streaming_note,
         "sliding_max_ops": sliding_max,
         "rewrite_note": rewrite_note,
@@ -206,7 +206,7 @@ pub fn run(path: &Path, o: &BenchOptions) -> Result<()> {
             path.display(),
             TRACT_VERSION,
             if streaming { "streaming embedding" } else { "full graph every tick" },
-            exo_edge::linear::kernels()
+            exo_edge::engine::linear::kernels()
         );
         if !rewrite_note.is_empty() {
             println!("peak channels: {rewrite_note}");
@@ -254,7 +254,8 @@ pub const TRACT_VERSION: &str = "0.23.10";
 /// stride bookkeeping ([`exo_edge::stepwise::StrideHistory::push`]) and the planner thread's
 /// prediction at an event ([`StridePredictor::predict`]) — on a synthetic steady walk.
 pub fn run_stride(dir: &Path, iters: usize, warmup: usize, json: bool) -> Result<()> {
-    use exo_edge::stepwise::{StrideHistory, StridePredictor};
+    use exo_edge::engine::stride::StridePredictor;
+    use exo_edge::stepwise::StrideHistory;
     use std::time::Instant;
     let p = StridePredictor::load_dir(dir).with_context(|| format!("{}", dir.display()))?;
     let m = p.manifest();

@@ -8,7 +8,7 @@
 //! phase come from a separate simulated population, never from the wearer.
 
 use exo_edge::core::{CoreConfig, LoopCore};
-use exo_edge::model::PhaseModel;
+use exo_edge::engine::model::PhaseModel;
 use exo_edge::template::FleetPrior;
 use exo_gait::metrics::{match_events, percentile, phase_rmse_pct, EventMatch};
 use exo_gait::recording::Recording;

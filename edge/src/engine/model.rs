@@ -6,7 +6,7 @@
 //! the cycle per sample); optional output `terrain` `[1, 6]` of probabilities in
 //! [`Terrain::ALL`] order.
 //!
-//! When the graph starts with the TCTST channel embedding (recognised by [`crate::stream`]),
+//! When the graph starts with the TCTST channel embedding (recognised by [`crate::engine::stream`]),
 //! the embedding's convolutions are computed one new column per sample outside tract and only
 //! the graph after them runs in tract; the result is checked against the full graph on
 //! synthetic windows at load, and the full graph is used when it differs or does not apply.
@@ -79,7 +79,7 @@ pub struct NodeTime {
 
 /// The streamed form of a model: the embedding's front and the graph after it.
 struct Streaming {
-    front: crate::stream::Front,
+    front: crate::engine::stream::Front,
     state: TypedSimpleState,
     input: Arc<Tensor>,
     /// The window `[1, C, L]` as the remainder's second input, when nodes left in it read the
@@ -91,7 +91,7 @@ struct Streaming {
 /// (the default, as the agent does) or as exported (`exo-edge bench --peak-as-exported`, for
 /// comparison).
 pub fn set_sliding_max_op(on: bool) {
-    crate::slidingmax::set_enabled(on);
+    crate::engine::slidingmax::set_enabled(on);
 }
 
 /// Largest difference between the streamed and the full graph's outputs accepted at load.
@@ -104,7 +104,7 @@ pub struct PhaseModel {
     stream: Option<Streaming>,
     stream_on: bool,
     stream_note: String,
-    /// Sliding maxima of peak channels run as one op ([`crate::slidingmax`]).
+    /// Sliding maxima of peak channels run as one op ([`crate::engine::slidingmax`]).
     sliding_max: usize,
     rewrite_note: String,
     channels: usize,
@@ -168,7 +168,7 @@ impl PhaseModel {
         // what the original does.
         let mut sliding_max = 0;
         let mut rewrite_note = String::new();
-        if let Some((rewritten, n)) = crate::slidingmax::rewrite(&proto) {
+        if let Some((rewritten, n)) = crate::engine::slidingmax::rewrite(&proto) {
             match full_graph(&rewritten, c, l)
                 .map_err(|e| format!("{e:#}"))
                 .and_then(|mut r| same_outputs(&mut state, &mut r, c, l).map(|d| (r, d)))
@@ -276,7 +276,7 @@ impl PhaseModel {
     }
 
     /// How many sliding maxima of peak channels the full graph runs as one op each
-    /// ([`crate::slidingmax`]); 0 for models without peak channels or when the rewritten graph
+    /// ([`crate::engine::slidingmax`]); 0 for models without peak channels or when the rewritten graph
     /// did not match the original (see [`rewrite_note`](Self::rewrite_note)).
     pub fn sliding_max_ops(&self) -> usize {
         self.sliding_max
@@ -518,25 +518,25 @@ impl PhaseModel {
 }
 
 /// tract's declutter passes, the edge's own linear layers in place of tract's products
-/// ([`crate::linear`]), tract's code generation, then the edge's row softmax
-/// ([`crate::rowsoftmax`]).
+/// ([`crate::engine::linear`]), tract's code generation, then the edge's row softmax
+/// ([`crate::engine::rowsoftmax`]).
 fn optimise(model: &mut TypedModel) -> TractResult<()> {
     model.declutter()?;
-    let linear = crate::linear::replace(model)?;
+    let linear = crate::engine::linear::rewrite::replace(model)?;
     model.optimize()?;
-    let softmax = crate::rowsoftmax::replace(model)?;
+    let softmax = crate::engine::rowsoftmax::replace(model)?;
     tracing::debug!(linear, softmax, "edge ops in the plan");
     Ok(())
 }
 
-/// The whole graph for input `[1, c, l]`, loaded (with [`crate::slidingmax`]'s op known),
+/// The whole graph for input `[1, c, l]`, loaded (with [`crate::engine::slidingmax`]'s op known),
 /// optimised and ready to run.
 fn full_graph(
     proto: &tract_onnx::pb::ModelProto,
     c: usize,
     l: usize,
 ) -> TractResult<TypedSimpleState> {
-    let mut model = crate::slidingmax::onnx()
+    let mut model = crate::engine::slidingmax::onnx()
         .model_for_proto_model(proto)?
         .with_input_fact(0, f32::fact([1, c, l]).into())?
         .into_typed()?;
@@ -607,10 +607,10 @@ fn streamed(
     l: usize,
     n_out: usize,
 ) -> Result<Streaming, String> {
-    let sp = crate::stream::split(proto, c, l)?;
+    let sp = crate::engine::stream::split(proto, c, l)?;
     let err = |e: TractError| format!("the graph after the embedding: {e:#}");
-    let tail = crate::slidingmax::rewrite(&sp.tail).map(|(p, _)| p);
-    let mut model = crate::slidingmax::onnx()
+    let tail = crate::engine::slidingmax::rewrite(&sp.tail).map(|(p, _)| p);
+    let mut model = crate::engine::slidingmax::onnx()
         .model_for_proto_model(tail.as_ref().unwrap_or(&sp.tail))
         .map_err(err)?
         .with_input_fact(0, f32::fact(sp.tail_shape).into())

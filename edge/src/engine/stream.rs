@@ -24,7 +24,7 @@
 //!
 //! [`split`] recognises the embedding in the exported ONNX graph (the export's own form and the
 //! form its edge rewrite produces, `onnx_rewrite.py`) and returns the front's weights and the
-//! graph's remainder. [`crate::model::PhaseModel`] checks the streamed outputs against the full
+//! graph's remainder. [`crate::engine::model::PhaseModel`] checks the streamed outputs against the full
 //! graph on synthetic windows before it uses them, and falls back to the full graph otherwise.
 //! Nothing here allocates after construction.
 
@@ -111,7 +111,7 @@ pub(crate) struct Split {
 }
 
 /// An ONNX graph indexed for pattern matching: who consumes each tensor, and the constants
-/// (initializers and `Constant` nodes) by name. Also used by [`crate::slidingmax`].
+/// (initializers and `Constant` nodes) by name. Also used by [`crate::engine::slidingmax`].
 pub(crate) struct Graph<'a> {
     pub(crate) g: &'a pb::GraphProto,
     pub(crate) consumers: HashMap<&'a str, Vec<usize>>,

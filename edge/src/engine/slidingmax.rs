@@ -13,11 +13,11 @@
 //! graph (with the gather's indices checked to be exactly the sliding windows) and puts one
 //! `ExoSlidingMax` node in its place, which [`onnx`] registers: the same two outputs from one
 //! pass of `W` comparisons per sample, no `[L, W]` matrix. Ties go to the newest sample, as
-//! the export's `ArgMax` (first index, index 0 the newest) does. [`crate::model::PhaseModel`]
+//! the export's `ArgMax` (first index, index 0 the newest) does. [`crate::engine::model::PhaseModel`]
 //! checks the rewritten graph against the original on synthetic windows at load and keeps the
 //! original when they differ.
 
-use crate::stream::Graph;
+use crate::engine::stream::Graph;
 use std::sync::atomic::{AtomicBool, Ordering};
 use tract_onnx::model::ParsingContext;
 use tract_onnx::pb;
@@ -25,7 +25,7 @@ use tract_onnx::tract_hir::internal::*;
 
 static ENABLED: AtomicBool = AtomicBool::new(true);
 
-/// Whether models loaded from now on get the rewrite (see [`crate::model::set_sliding_max_op`]).
+/// Whether models loaded from now on get the rewrite (see [`crate::engine::model::set_sliding_max_op`]).
 pub(crate) fn set_enabled(on: bool) {
     ENABLED.store(on, Ordering::Relaxed);
 }
