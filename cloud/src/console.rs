@@ -8,6 +8,10 @@
 //! - `/api/ingest`: the ingest counters;
 //! - `/api/query/{name}`: a built-in analytics query (`fleet`, `device`, `session` parameters),
 //!   the same code and JSON as `exo-cloud query` and the Zenoh queryable;
+//! - `/live?fleet=F&device=D`: one wearer live — phase, phase rate, gait events, terrain
+//!   estimate, planned against measured joint angles — drawn from `/api/live`, server-sent
+//!   events of [`crate::live::LiveFrame`]s (at most [`LIVE_FPS`] a second, each with the points
+//!   since the last);
 //! - `/metrics`: the Prometheus text format — ingest counters, devices online, per-device gauges
 //!   from the heartbeats.
 //!
@@ -234,6 +238,10 @@ pub struct ConsoleCounters {
     pub requests: AtomicU64,
     /// Queries that failed.
     pub query_errors: AtomicU64,
+    /// Live views open now.
+    pub live_views: AtomicU64,
+    /// Live frames sent.
+    pub live_frames: AtomicU64,
 }
 
 #[derive(Clone)]
@@ -241,9 +249,13 @@ struct AppState {
     store: PathBuf,
     counters: Arc<Counters>,
     beats: Arc<Heartbeats>,
+    live: Arc<crate::live::LiveHub>,
     online_s: f64,
     own: Arc<ConsoleCounters>,
 }
+
+/// Most live frames a second per page (each carries every point since the last).
+pub const LIVE_FPS: f64 = 10.0;
 
 /// A per-device gauge: (name, help, value of a row).
 type Gauge = (&'static str, &'static str, fn(&DeviceRow) -> f64);
@@ -317,9 +329,15 @@ pub fn metrics_text(counters: &Counters, rows: &[DeviceRow], own: &ConsoleCounte
         "# HELP exo_console_requests_total HTTP requests the console answered.\n\
          # TYPE exo_console_requests_total counter\nexo_console_requests_total {}\n\
          # HELP exo_console_query_errors_total Console queries that failed.\n\
-         # TYPE exo_console_query_errors_total counter\nexo_console_query_errors_total {}",
+         # TYPE exo_console_query_errors_total counter\nexo_console_query_errors_total {}\n\
+         # HELP exo_console_live_views Live views open.\n\
+         # TYPE exo_console_live_views gauge\nexo_console_live_views {}\n\
+         # HELP exo_console_live_frames_total Live frames sent.\n\
+         # TYPE exo_console_live_frames_total counter\nexo_console_live_frames_total {}",
         own.requests.load(Ordering::Relaxed),
-        own.query_errors.load(Ordering::Relaxed)
+        own.query_errors.load(Ordering::Relaxed),
+        own.live_views.load(Ordering::Relaxed),
+        own.live_frames.load(Ordering::Relaxed)
     );
     out
 }
@@ -335,6 +353,17 @@ const PAGE: &str = include_str!("console.html");
 /// A wearer's page (`/wearer?fleet=F&device=D`): charts drawn from the built-in queries.
 const WEARER_PAGE: &str = include_str!("console-wearer.html");
 const REGISTRY_PAGE: &str = include_str!("console-registry.html");
+/// One wearer live (`/live?fleet=F&device=D`), drawn from `/api/live`.
+const LIVE_PAGE: &str = include_str!("console-live.html");
+
+/// Counts a live view open for as long as it lives.
+struct ViewGuard(Arc<ConsoleCounters>);
+
+impl Drop for ViewGuard {
+    fn drop(&mut self) {
+        self.0.live_views.fetch_sub(1, Ordering::Relaxed);
+    }
+}
 
 /// A running console.
 pub struct Console {
@@ -351,6 +380,7 @@ impl Console {
         store: PathBuf,
         counters: Arc<Counters>,
         beats: Arc<Heartbeats>,
+        live: Arc<crate::live::LiveHub>,
     ) -> Result<Console, CloudError> {
         use axum::extract::{Path, Query, State};
         use axum::http::{header, StatusCode};
@@ -373,6 +403,7 @@ impl Console {
             store,
             counters,
             beats,
+            live,
             online_s: cfg.online_s,
             own: Arc::new(ConsoleCounters::default()),
         };
@@ -403,6 +434,38 @@ impl Console {
                         REGISTRY_PAGE,
                     )
                 }),
+            )
+            .route(
+                "/live",
+                get(|State(s): State<AppState>| async move {
+                    count(&s);
+                    (
+                        [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
+                        LIVE_PAGE,
+                    )
+                }),
+            )
+            .route(
+                "/api/live",
+                get(
+                    |State(s): State<AppState>,
+                     headers: axum::http::HeaderMap,
+                     Query(q): Query<BTreeMap<String, String>>| async move {
+                        count(&s);
+                        let (Some(fleet), Some(device)) = (q.get("fleet"), q.get("device")) else {
+                            return (StatusCode::BAD_REQUEST, "fleet and device are required")
+                                .into_response();
+                        };
+                        // A browser that reconnects says where it was (`Last-Event-ID`).
+                        let after = headers
+                            .get("last-event-id")
+                            .and_then(|v| v.to_str().ok())
+                            .or(q.get("after").map(String::as_str))
+                            .and_then(|a| a.parse().ok())
+                            .unwrap_or(0u64);
+                        live_events(s, fleet.clone(), device.clone(), after).into_response()
+                    },
+                ),
             )
             .route(
                 "/api/devices",
@@ -532,6 +595,50 @@ impl Drop for Console {
             let _ = h.join();
         }
     }
+}
+
+/// The server-sent events of one live view: every `1 / LIVE_FPS` s, a frame with the device's
+/// points since the last one sent (none when nothing arrived); a comment line every 15 s keeps
+/// proxies from closing a quiet view.
+fn live_events(
+    s: AppState,
+    fleet: String,
+    device: String,
+    after: u64,
+) -> axum::response::sse::Sse<
+    impl futures_util::Stream<Item = Result<axum::response::sse::Event, std::convert::Infallible>>,
+> {
+    use axum::response::sse::{Event, KeepAlive, Sse};
+    s.own.live_views.fetch_add(1, Ordering::Relaxed);
+    let guard = ViewGuard(s.own.clone());
+    let mut tick = tokio::time::interval(std::time::Duration::from_secs_f64(1.0 / LIVE_FPS));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let stream = futures_util::stream::unfold(
+        (s, fleet, device, after, tick, guard),
+        |(s, fleet, device, mut after, mut tick, guard)| async move {
+            loop {
+                tick.tick().await;
+                let Some(frame) = s.live.frame(&fleet, &device, after) else {
+                    continue;
+                };
+                let empty = frame.phase.is_empty()
+                    && frame.events.is_empty()
+                    && frame.planned.is_empty()
+                    && frame.measured.is_empty();
+                if empty {
+                    continue;
+                }
+                after = frame.seq;
+                let ev = match serde_json::to_string(&frame) {
+                    Ok(data) => Event::default().id(frame.seq.to_string()).data(data),
+                    Err(_) => Event::default().comment("unencodable frame"),
+                };
+                s.own.live_frames.fetch_add(1, Ordering::Relaxed);
+                return Some((Ok(ev), (s, fleet, device, after, tick, guard)));
+            }
+        },
+    );
+    Sse::new(stream).keep_alive(KeepAlive::new().interval(std::time::Duration::from_secs(15)))
 }
 
 /// Counts a request.

@@ -1,21 +1,10 @@
-//! The continuous fine-tuning policy: when a wearer has enough new labelled strides,
-//! fine-tune from their current model (or the fleet base), evaluate on their most recent
-//! held-out walking against the retrospective labels, and deploy only if the phase RMSE
-//! improves by at least `min_improvement_pct` with no terrain worse by more than
-//! `max_terrain_worse_pct`. Every attempt goes into the registry with its reason.
+//! The continuous fine-tuning policy, as rules over data: when a wearer has enough new labelled
+//! strides and the last attempt is old enough ([`interval_passed`]), fine-tune from their
+//! current model (or the fleet base), evaluate on their most recent held-out walking against
+//! the retrospective labels, and deploy only if the phase RMSE improves by at least
+//! `min_improvement_pct` with no terrain worse by more than `max_terrain_worse_pct`
+//! ([`decide`], a typed [`Verdict`]). [`crate::improve`] runs a round with these rules.
 
-#[cfg(feature = "trainer")]
-use crate::rollout::{push_model, ModelRecord, Registry};
-#[cfg(feature = "trainer")]
-use crate::store::{now_ms, Store};
-#[cfg(feature = "trainer")]
-use crate::trainer::{FineTuneRequest, Trainer};
-#[cfg(feature = "trainer")]
-use crate::CloudError;
-#[cfg(feature = "trainer")]
-use ed25519_dalek::SigningKey;
-#[cfg(feature = "trainer")]
-use exo_schemas::signing;
 use exo_schemas::Terrain;
 use serde::{Deserialize, Serialize};
 
@@ -171,6 +160,129 @@ pub struct BaseModel {
     pub version: u64,
 }
 
+/// What the decision rule says of a fine-tuned model ([`decide`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Verdict {
+    /// Deploy it: held-out phase RMSE `before` → `after` %, a `gain_pct` % improvement.
+    Deploy {
+        /// Held-out phase RMSE of the starting model, %.
+        before: f64,
+        /// Held-out phase RMSE of the fine-tuned model, %.
+        after: f64,
+        /// Relative improvement, %.
+        gain_pct: f64,
+    },
+    /// Keep the running model.
+    Reject(Rejection),
+}
+
+/// Why the rule rejected a fine-tuned model.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Rejection {
+    /// The trainer's metrics have no phase RMSE.
+    NoMetrics,
+    /// Better by less than the policy's `min_improvement_pct`.
+    TooLittleGain {
+        /// Held-out phase RMSE before, %.
+        before: f64,
+        /// After, %.
+        after: f64,
+        /// Relative improvement, %.
+        gain_pct: f64,
+        /// The policy's `min_improvement_pct`.
+        required_pct: f64,
+    },
+    /// A terrain the held-out walking covers well got worse by more than
+    /// `max_terrain_worse_pct`.
+    TerrainWorse {
+        /// The terrain.
+        terrain: Terrain,
+        /// Its phase RMSE before, %.
+        before: f64,
+        /// After, %.
+        after: f64,
+        /// The policy's `max_terrain_worse_pct`.
+        max_pct: f64,
+    },
+    /// A terrain the held-out walking covers thinly got worse on other wearers' walking (the
+    /// anchor) than the fleet base by more than `max_terrain_worse_pct`.
+    TerrainWorseElsewhere {
+        /// The terrain.
+        terrain: Terrain,
+        /// Its phase RMSE on the anchor with the fleet base, %.
+        before: f64,
+        /// With the fine-tuned model, %.
+        after: f64,
+        /// The policy's `max_terrain_worse_pct`.
+        max_pct: f64,
+        /// The wearer's held-out samples of the terrain.
+        held_samples: f64,
+    },
+}
+
+impl Verdict {
+    /// Whether the model is to be deployed.
+    pub fn deploys(&self) -> bool {
+        matches!(self, Verdict::Deploy { .. })
+    }
+}
+
+impl std::fmt::Display for Verdict {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Verdict::Deploy {
+                before,
+                after,
+                gain_pct,
+            } => write!(
+                f,
+                "phase RMSE {before:.2} → {after:.2} % ({gain_pct:+.1} %)"
+            ),
+            Verdict::Reject(r) => r.fmt(f),
+        }
+    }
+}
+
+impl std::fmt::Display for Rejection {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Rejection::NoMetrics => f.write_str("no phase RMSE in the metrics"),
+            Rejection::TooLittleGain {
+                before,
+                after,
+                gain_pct,
+                required_pct,
+            } => write!(
+                f,
+                "phase RMSE {before:.2} → {after:.2} % ({gain_pct:+.1} %): less than the required \
+                 {required_pct:.1} % improvement"
+            ),
+            Rejection::TerrainWorse {
+                terrain,
+                before,
+                after,
+                max_pct,
+            } => write!(
+                f,
+                "{} worse: {before:.2} → {after:.2} % (more than {max_pct:.1} %)",
+                terrain.code()
+            ),
+            Rejection::TerrainWorseElsewhere {
+                terrain,
+                before,
+                after,
+                max_pct,
+                held_samples,
+            } => write!(
+                f,
+                "{} worse on other wearers' walking: {before:.2} → {after:.2} % (more than \
+                 {max_pct:.1} %; the wearer's held-out walking has {held_samples:.0} samples of it)",
+                terrain.code()
+            ),
+        }
+    }
+}
+
 /// The decision rule on the metrics before and after (`exo_train` metric names) on the
 /// wearer's held-out walking, and, when given, on other wearers' walking (`anchor`: before,
 /// after): a terrain the held-out walking covers with fewer than `min_terrain_samples` samples
@@ -180,23 +292,23 @@ pub fn decide(
     before: &serde_json::Value,
     after: &serde_json::Value,
     anchor: Option<(&serde_json::Value, &serde_json::Value)>,
-) -> (bool, String) {
+) -> Verdict {
     let get = |m: &serde_json::Value, k: &str| m.get(k).and_then(|v| v.as_f64());
     let (Some(b), Some(a)) = (get(before, "phase_rmse_pct"), get(after, "phase_rmse_pct")) else {
-        return (false, "no phase RMSE in the metrics".into());
+        return Verdict::Reject(Rejection::NoMetrics);
     };
     let gain = 100.0 * (b - a) / b;
     if gain < policy.min_improvement_pct {
-        return (
-            false,
-            format!(
-                "phase RMSE {b:.2} → {a:.2} % ({gain:+.1} %): less than the required {:.1} % improvement",
-                policy.min_improvement_pct
-            ),
-        );
+        return Verdict::Reject(Rejection::TooLittleGain {
+            before: b,
+            after: a,
+            gain_pct: gain,
+            required_pct: policy.min_improvement_pct,
+        });
     }
     let min_n = policy.min_terrain_samples as f64;
-    let worse = |tb: f64, ta: f64| ta > tb * (1.0 + policy.max_terrain_worse_pct / 100.0);
+    let max_pct = policy.max_terrain_worse_pct;
+    let worse = |tb: f64, ta: f64| ta > tb * (1.0 + max_pct / 100.0);
     for t in Terrain::ALL {
         let k = format!("{}_phase_rmse_pct", t.code());
         let n = format!("{}_samples", t.code());
@@ -209,14 +321,12 @@ pub fn decide(
         if held >= min_n {
             if let (Some(tb), Some(ta)) = (get(before, &k), get(after, &k)) {
                 if worse(tb, ta) {
-                    return (
-                        false,
-                        format!(
-                            "{} worse: {tb:.2} → {ta:.2} % (more than {:.1} %)",
-                            t.code(),
-                            policy.max_terrain_worse_pct
-                        ),
-                    );
+                    return Verdict::Reject(Rejection::TerrainWorse {
+                        terrain: t,
+                        before: tb,
+                        after: ta,
+                        max_pct,
+                    });
                 }
             }
         } else if let Some((ab, aa)) = anchor {
@@ -225,144 +335,22 @@ pub fn decide(
             }
             if let (Some(tb), Some(ta)) = (get(ab, &k), get(aa, &k)) {
                 if worse(tb, ta) {
-                    return (
-                        false,
-                        format!(
-                            "{} worse on other wearers' walking: {tb:.2} → {ta:.2} % (more than \
-                             {:.1} %; the wearer's held-out walking has {held:.0} samples of it)",
-                            t.code(),
-                            policy.max_terrain_worse_pct
-                        ),
-                    );
+                    return Verdict::Reject(Rejection::TerrainWorseElsewhere {
+                        terrain: t,
+                        before: tb,
+                        after: ta,
+                        max_pct,
+                        held_samples: held,
+                    });
                 }
             }
         }
     }
-    (true, format!("phase RMSE {b:.2} → {a:.2} % ({gain:+.1} %)"))
-}
-
-/// One round of the policy for one wearer (`data`: their labelled samples, from
-/// [`wearer_data`](crate::wearer::wearer_data)): decides whether to fine-tune, fine-tunes,
-/// records the attempt, and pushes the model when it is deployed (`session`: the Zenoh session
-/// to push on; none: record only). `base` is the wearer's deployed model (or the fleet base
-/// when they have none); `fleet_base`, when `base` is the wearer's own, is the fleet base the
-/// round starts from instead when it scores better on the inner validation walking; `anchor`
-/// are other wearers' labelled recordings the thinly covered terrains are checked on;
-/// `attempts` when this process last tried each wearer. Returns the record, or `None` when
-/// there were too few new strides or the last attempt is too recent.
-#[cfg(feature = "trainer")]
-#[allow(clippy::too_many_arguments)]
-pub fn run_policy(
-    store: &Store,
-    trainer: &Trainer,
-    key: &SigningKey,
-    session: Option<&zenoh::Session>,
-    fleet: &str,
-    device: &str,
-    data: &crate::wearer::WearerData,
-    base: &BaseModel,
-    fleet_base: Option<&BaseModel>,
-    anchor: &[std::path::PathBuf],
-    policy: &Policy,
-    attempts: &mut Attempts,
-) -> Result<Option<ModelRecord>, CloudError> {
-    let reg = Registry::of(store);
-    let mine: Vec<ModelRecord> = reg
-        .models()?
-        .into_iter()
-        .filter(|r| r.fleet == fleet && r.device == device)
-        .collect();
-    let since = attempts.since(fleet, device);
-    let last_ms = mine.iter().map(|r| r.t_ms).max();
-    if !interval_passed(policy, since, last_ms, now_ms()) {
-        tracing::debug!(device, ?since, "fine-tuned recently");
-        return Ok(None);
+    Verdict::Deploy {
+        before: b,
+        after: a,
+        gain_pct: gain,
     }
-    let used: u64 = mine
-        .iter()
-        .filter_map(|r| r.details.get("strides").and_then(|v| v.as_u64()))
-        .max()
-        .unwrap_or(0);
-    let new = data.strides.saturating_sub(used);
-    if new < policy.min_new_strides {
-        tracing::info!(device, new, "too few new labelled strides to fine-tune");
-        return Ok(None);
-    }
-    attempts.mark(fleet, device);
-    let version = reg.last_version(fleet, device)?.max(base.version) + 1;
-    let req = FineTuneRequest {
-        base_checkpoint: base.checkpoint.clone(),
-        samples: data.batch.clone(),
-        layout: data.layout.clone(),
-        rate_hz: data.rate_hz,
-        seconds: policy.seconds,
-        holdout: policy.holdout,
-        model_id: format!("{device}-personal"),
-        version,
-        parent_version: Some(base.version),
-        threads: policy.threads,
-        adapt: policy.adapt.clone(),
-        label_gate: policy.label_gate,
-        wise: policy.wise,
-        reference_checkpoint: fleet_base.map(|b| b.checkpoint.clone()),
-        reference_version: fleet_base.map(|b| b.version),
-        anchor: anchor.to_vec(),
-    };
-    let mut record = ModelRecord {
-        t_ms: now_ms(),
-        fleet: fleet.into(),
-        device: device.into(),
-        model_id: req.model_id.clone(),
-        version,
-        parent_version: Some(base.version),
-        sha256: String::new(),
-        decision: "failed".into(),
-        reason: String::new(),
-        details: serde_json::json!({"strides": data.strides, "new_strides": new, "adapt": policy.adapt,
-                                    "label_gate": policy.label_gate, "wise": policy.wise}),
-    };
-    match trainer.fine_tune(req) {
-        Err(e) => {
-            record.reason = e.to_string();
-        }
-        Ok(r) => {
-            record.sha256 = signing::sha256_hex(&r.onnx);
-            let anchor = (!r.anchor_before.is_null() && !r.anchor_after.is_null())
-                .then_some((&r.anchor_before, &r.anchor_after));
-            let (ok, reason) = decide(policy, &r.before, &r.after, anchor);
-            record.details["before"] = r.before.clone();
-            record.details["after"] = r.after.clone();
-            record.details["start"] = r.start.clone().into();
-            for (k, v) in [
-                ("reference", &r.reference),
-                ("anchor_before", &r.anchor_before),
-                ("anchor_after", &r.anchor_after),
-            ] {
-                if !v.is_null() {
-                    record.details[k] = v.clone();
-                }
-            }
-            if r.parent_version.is_some() {
-                record.parent_version = r.parent_version;
-            }
-            record.details["train_seconds"] = r.seconds.into();
-            let mut manifest = r.manifest.clone();
-            reg.keep_files(fleet, device, &manifest, &r.onnx, Some(&r.checkpoint))?;
-            record.reason = reason;
-            record.decision = if ok { "deployed" } else { "rejected" }.into();
-            if ok {
-                if let Some(s) = session {
-                    push_model(s, key, fleet, device, &mut manifest, r.onnx)?;
-                    // The key that signed what the device received.
-                    record.details["key_id"] = manifest.key_id.clone().into();
-                }
-            }
-        }
-    }
-    // The record's time is when it was decided (and pushed), not when training began.
-    record.t_ms = now_ms();
-    reg.record(&record)?;
-    Ok(Some(record))
 }
 
 #[cfg(test)]
@@ -379,20 +367,42 @@ mod tests {
         let after =
             json!({"phase_rmse_pct": 3.6, "LW_phase_rmse_pct": 2.9, "SD_phase_rmse_pct": 13.0});
         assert!(
-            decide(&p, &before, &after, None).0,
+            decide(&p, &before, &after, None).deploys(),
             "{:?}",
             decide(&p, &before, &after, None)
         );
         // Level walking (well sampled) 20 % worse: rejected, and the reason names it.
         let after = json!({"phase_rmse_pct": 3.6, "LW_phase_rmse_pct": 3.6});
-        let (ok, why) = decide(&p, &before, &after, None);
-        assert!(!ok && why.starts_with("LW worse"), "{why}");
+        let v = decide(&p, &before, &after, None);
+        let why = v.to_string();
+        assert!(!v.deploys() && why.starts_with("LW worse"), "{why}");
+        assert!(
+            matches!(
+                v,
+                Verdict::Reject(Rejection::TerrainWorse {
+                    terrain: Terrain::LW,
+                    ..
+                })
+            ),
+            "{v:?}"
+        );
         // Too little gain.
         let after = json!({"phase_rmse_pct": 3.9});
-        let (ok, why) = decide(&p, &before, &after, None);
-        assert!(!ok && why.contains("less than the required"), "{why}");
+        let v = decide(&p, &before, &after, None);
+        let why = v.to_string();
+        assert!(
+            !v.deploys() && why.contains("less than the required"),
+            "{why}"
+        );
+        assert!(
+            matches!(v, Verdict::Reject(Rejection::TooLittleGain { .. })),
+            "{v:?}"
+        );
         // No metrics.
-        assert!(!decide(&p, &json!({}), &json!({}), None).0);
+        assert_eq!(
+            decide(&p, &json!({}), &json!({}), None),
+            Verdict::Reject(Rejection::NoMetrics)
+        );
     }
 
     #[test]
@@ -444,18 +454,19 @@ mod tests {
                         "LW_phase_rmse_pct": 3.0, "LW_samples": 9000});
         let aa = json!({"phase_rmse_pct": 5.5, "SD_phase_rmse_pct": 15.0, "SD_samples": 3000,
                         "LW_phase_rmse_pct": 4.0, "LW_samples": 9000});
-        let (ok, why) = decide(&p, &before, &after, Some((&ab, &aa)));
+        let v = decide(&p, &before, &after, Some((&ab, &aa)));
+        let why = v.to_string();
         assert!(
-            !ok && why.starts_with("SD worse on other wearers' walking"),
+            !v.deploys() && why.starts_with("SD worse on other wearers' walking"),
             "{why}"
         );
         // LW is well held out, so its anchor figure (worse too) does not decide: with SD kept,
         // the round is deployed.
         let aa = json!({"SD_phase_rmse_pct": 12.5, "SD_samples": 3000, "LW_phase_rmse_pct": 4.0});
-        assert!(decide(&p, &before, &after, Some((&ab, &aa))).0);
+        assert!(decide(&p, &before, &after, Some((&ab, &aa))).deploys());
         // An anchor with too few samples of the terrain says nothing.
         let ab = json!({"SD_phase_rmse_pct": 12.0, "SD_samples": 100});
         let aa = json!({"SD_phase_rmse_pct": 30.0, "SD_samples": 100});
-        assert!(decide(&p, &before, &after, Some((&ab, &aa))).0);
+        assert!(decide(&p, &before, &after, Some((&ab, &aa))).deploys());
     }
 }

@@ -345,9 +345,80 @@ pub enum Accepted {
     Refused,
 }
 
+/// A Parquet write another part of the cloud hands to the compactor thread.
+type TableJob = Box<dyn FnOnce() -> Result<(), CloudError> + Send>;
+
 enum Job {
-    Compact { segment: u64, state: StoreState },
-    Label { sessions: Vec<SessionMeta> },
+    Compact {
+        segment: u64,
+        state: StoreState,
+    },
+    Label {
+        sessions: Vec<SessionMeta>,
+    },
+    /// A table written from records kept outside the WAL (the registry's `models` and
+    /// `templates`), with where to say it is done.
+    Table {
+        what: &'static str,
+        write: TableJob,
+        done: std::sync::mpsc::SyncSender<Result<(), CloudError>>,
+    },
+}
+
+/// The compactor's job queue, shared by the [`Ingestor`] and its [`TableWriter`]s: `None`
+/// once the ingestor closes, so the compactor ends when its queue is drained.
+type Jobs = Arc<Mutex<Option<Sender<Job>>>>;
+
+fn send(jobs: &Jobs, job: Job) -> bool {
+    match jobs.lock() {
+        Ok(g) => g.as_ref().is_some_and(|tx| tx.send(job).is_ok()),
+        Err(_) => false,
+    }
+}
+
+/// Runs Parquet writes on the store's compactor thread, so that while an [`Ingestor`] holds a
+/// store every Parquet file of it has one writer (the registry's tables go through it in the
+/// service: [`crate::rollout::Registry::routed`]). Cloned freely; it does not keep the
+/// compactor alive after the ingestor closes.
+#[derive(Clone)]
+pub struct TableWriter {
+    jobs: Jobs,
+    pending: Arc<Mutex<u64>>,
+}
+
+impl TableWriter {
+    /// How long [`TableWriter::write`] waits for the compactor (which may be retrying a
+    /// segment on a full disk).
+    pub const WAIT: Duration = Duration::from_secs(120);
+
+    /// Runs `write` (which writes the table `what`) on the compactor thread after the jobs
+    /// queued before it, and returns its result.
+    pub fn write(
+        &self,
+        what: &'static str,
+        write: impl FnOnce() -> Result<(), CloudError> + Send + 'static,
+    ) -> Result<(), CloudError> {
+        let (done, rx) = std::sync::mpsc::sync_channel(1);
+        *self.pending.lock().expect("pending") += 1;
+        let job = Job::Table {
+            what,
+            write: Box::new(write),
+            done,
+        };
+        if !send(&self.jobs, job) {
+            *self.pending.lock().expect("pending") -= 1;
+            return Err(CloudError::Thread(format!(
+                "table {what}: the store's compactor has stopped"
+            )));
+        }
+        match rx.recv_timeout(Self::WAIT) {
+            Ok(r) => r,
+            Err(_) => Err(CloudError::Thread(format!(
+                "table {what}: the compactor did not write it within {} s",
+                Self::WAIT.as_secs()
+            ))),
+        }
+    }
 }
 
 /// The single writer of a store.
@@ -362,7 +433,7 @@ pub struct Ingestor {
     touched: HashMap<SessionKey, bool>,
     last_acked: HashMap<SessionKey, u64>,
     counters: Arc<Counters>,
-    jobs: Option<Sender<Job>>,
+    jobs: Jobs,
     compactor: Option<std::thread::JoinHandle<()>>,
     pending: Arc<Mutex<u64>>,
     sent_for_labels: std::collections::HashSet<SessionKey>,
@@ -457,7 +528,7 @@ impl Ingestor {
             touched: HashMap::new(),
             last_acked: HashMap::new(),
             counters,
-            jobs: Some(tx),
+            jobs: Arc::new(Mutex::new(Some(tx))),
             compactor: Some(compactor),
             pending,
             sent_for_labels: Default::default(),
@@ -737,9 +808,7 @@ impl Ingestor {
                 .insert((m.fleet.clone(), m.device.clone(), m.session.clone()));
         }
         *self.pending.lock().expect("pending") += 1;
-        if let Some(tx) = &self.jobs {
-            let _ = tx.send(Job::Label { sessions: ready });
-        }
+        send(&self.jobs, Job::Label { sessions: ready });
         Ok(())
     }
 
@@ -765,12 +834,18 @@ impl Ingestor {
             sessions: self.sessions.values().cloned().collect(),
         };
         *self.pending.lock().expect("pending") += 1;
-        if let Some(tx) = &self.jobs {
-            let _ = tx.send(Job::Compact { segment, state });
+        send(&self.jobs, Job::Compact { segment, state });
+    }
+
+    /// A handle that runs Parquet writes on this store's compactor thread.
+    pub fn table_writer(&self) -> TableWriter {
+        TableWriter {
+            jobs: self.jobs.clone(),
+            pending: self.pending.clone(),
         }
     }
 
-    /// Segments waiting for compaction.
+    /// Jobs waiting for the compactor thread (segments, labelling, table writes).
     pub fn pending_compactions(&self) -> u64 {
         *self.pending.lock().expect("pending")
     }
@@ -781,7 +856,7 @@ impl Ingestor {
         self.roll()?;
         self.closing
             .store(true, std::sync::atomic::Ordering::SeqCst);
-        self.jobs = None;
+        self.jobs.lock().map(|mut j| j.take()).ok();
         if let Some(h) = self.compactor.take() {
             h.join()
                 .map_err(|_| CloudError::Thread("compactor panicked".into()))?;
@@ -794,7 +869,7 @@ impl Drop for Ingestor {
     fn drop(&mut self) {
         self.closing
             .store(true, std::sync::atomic::Ordering::SeqCst);
-        self.jobs = None;
+        self.jobs.lock().map(|mut j| j.take()).ok();
         if let Some(h) = self.compactor.take() {
             let _ = h.join();
         }
@@ -924,6 +999,14 @@ fn compactor_loop(
                 }
             }
             Job::Label { .. } => {}
+            Job::Table { what, write, done } => {
+                let _span = tracing::info_span!("table", what).entered();
+                let r = catch_panic("table write", &counters, write);
+                if let Err(e) = &r {
+                    tracing::error!(error = %e, "table write failed");
+                }
+                let _ = done.send(r);
+            }
         }
         *pending.lock().expect("pending") -= 1;
     }

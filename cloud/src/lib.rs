@@ -10,9 +10,13 @@
 //! * [`labels`]: retrospective labels (offline heel strikes, φ, φ', terrain) and their quality.
 //! * [`refit`]: per-wearer trajectory templates as a QP solved with Clarabel.
 //! * `trainer` (feature `trainer`): per-wearer fine-tuning through the embedded CPython.
-//! * [`finetune`]: the continuous per-wearer fine-tuning policy (runs with feature `trainer`).
+//! * [`finetune`]: the continuous per-wearer fine-tuning policy: its rules and typed verdict.
+//! * [`improve`]: the improvement loop, one round per wearer (refit, fine-tune, decision, push)
+//!   as functions over data; the service's worker thread only schedules it.
 //! * [`rollout`]: fleet-key signing, model and template pushes, the model registry.
 //! * [`analytics`]: built-in Polars queries and SQL over the tables.
+//! * [`console`]: the HTTP console (pages, JSON API, Prometheus metrics); [`live`]: the live
+//!   series of each device its live view reads.
 //! * [`bench`]: the ingest benchmark against plain Zenoh.
 //! * [`wearer`]: a wearer's labelled samples from the store.
 //! * [`doctor`]: environment checks (Zenoh, Polars, Clarabel, embedded Python).
@@ -27,8 +31,10 @@ mod error;
 pub mod finetune;
 pub mod fsck;
 pub mod import;
+pub mod improve;
 pub mod ingest;
 pub mod labels;
+pub mod live;
 pub mod refit;
 pub mod rollout;
 pub mod service;

@@ -44,12 +44,92 @@ pub struct ModelRecord {
     pub parent_version: Option<u64>,
     /// sha256 of the ONNX file.
     pub sha256: String,
-    /// `deployed`, `rejected` (the policy) or `failed` (training or export).
-    pub decision: String,
+    /// What became of it.
+    pub decision: Decision,
     /// Why.
     pub reason: String,
     /// Metrics before and after, training data, …
     pub details: serde_json::Value,
+}
+
+/// What became of a model the cloud made for a device (a registry record's `decision`, written
+/// as `deployed`, `rejected` or `failed`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Decision {
+    /// Better on the wearer's held-out walking by the policy's rule: signed and pushed.
+    Deployed,
+    /// Trained, but the policy's rule said no (the record's reason says which part).
+    Rejected,
+    /// Training or export failed (the reason is the error).
+    Failed,
+}
+
+impl Decision {
+    /// The name the registry and the `models` table use.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Decision::Deployed => "deployed",
+            Decision::Rejected => "rejected",
+            Decision::Failed => "failed",
+        }
+    }
+}
+
+impl std::fmt::Display for Decision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Where the improvement loop's results go to the device: a signed model or template put on
+/// its key. [`ZenohPush`] is the service's; the loop itself ([`crate::improve`]) never holds a
+/// Zenoh session.
+pub trait Push {
+    /// Signs `manifest` (its `key_id` and signature are set) and sends the model.
+    fn model(
+        &self,
+        fleet: &str,
+        device: &str,
+        manifest: &mut ModelManifest,
+        onnx: Vec<u8>,
+    ) -> Result<(), CloudError>;
+    /// Signs `template` and sends it.
+    fn template(
+        &self,
+        fleet: &str,
+        device: &str,
+        template: &mut TrajectoryTemplate,
+    ) -> Result<(), CloudError>;
+}
+
+/// [`Push`] over a Zenoh session, signing with the fleet key.
+pub struct ZenohPush<'a> {
+    /// The session to put on.
+    pub session: &'a zenoh::Session,
+    /// The fleet's signing key.
+    pub key: &'a SigningKey,
+}
+
+impl Push for ZenohPush<'_> {
+    fn model(
+        &self,
+        fleet: &str,
+        device: &str,
+        manifest: &mut ModelManifest,
+        onnx: Vec<u8>,
+    ) -> Result<(), CloudError> {
+        push_model(self.session, self.key, fleet, device, manifest, onnx)
+    }
+
+    fn template(
+        &self,
+        fleet: &str,
+        device: &str,
+        template: &mut TrajectoryTemplate,
+    ) -> Result<(), CloudError> {
+        push_template(self.session, self.key, fleet, device, template)
+    }
 }
 
 /// A template pushed to a device.
@@ -73,10 +153,16 @@ pub struct TemplateRecord {
     pub provenance: serde_json::Value,
 }
 
-/// The registry of a store.
+/// The registry of a store. Its records (`state/*.jsonl`) are the truth; its tables
+/// (`models`, `templates`) are rewritten from them after every record, directly
+/// ([`Registry::of`]: a tool that holds the store, or reads only) or on the store's compactor
+/// thread ([`Registry::routed`]: the service, whose ingestor holds the store), so that a store
+/// has one Parquet writer at a time.
+#[derive(Clone)]
 pub struct Registry {
     root: PathBuf,
     tables: PathBuf,
+    writer: Option<crate::ingest::TableWriter>,
 }
 
 fn append_jsonl(path: &Path, value: &impl Serialize) -> Result<(), CloudError> {
@@ -106,11 +192,39 @@ fn read_jsonl<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<Vec<T>, Cloud
 }
 
 impl Registry {
-    /// The registry of `store`.
+    /// The registry of `store`, writing its tables itself.
     pub fn of(store: &Store) -> Registry {
         Registry {
             root: store.root().to_path_buf(),
             tables: store.tables_dir(),
+            writer: None,
+        }
+    }
+
+    /// The registry of `store`, its tables written by the store's compactor thread (`writer`:
+    /// [`crate::ingest::Ingestor::table_writer`]).
+    pub fn routed(store: &Store, writer: crate::ingest::TableWriter) -> Registry {
+        Registry {
+            writer: Some(writer),
+            ..Registry::of(store)
+        }
+    }
+
+    /// Rewrites one of the tables: on the compactor thread when routed, else here.
+    fn refresh(
+        &self,
+        what: &'static str,
+        write: fn(&Registry) -> Result<(), CloudError>,
+    ) -> Result<(), CloudError> {
+        match &self.writer {
+            Some(w) => {
+                let direct = Registry {
+                    writer: None,
+                    ..self.clone()
+                };
+                w.write(what, move || write(&direct))
+            }
+            None => write(self),
         }
     }
 
@@ -125,7 +239,7 @@ impl Registry {
             .models()?
             .into_iter()
             .rev()
-            .find(|r| r.fleet == fleet && r.device == device && r.decision == "deployed"))
+            .find(|r| r.fleet == fleet && r.device == device && r.decision == Decision::Deployed))
     }
 
     /// The highest version ever made for a device (deployed or not).
@@ -169,7 +283,7 @@ impl Registry {
     /// Appends a model record and refreshes the `models` table.
     pub fn record(&self, r: &ModelRecord) -> Result<(), CloudError> {
         append_jsonl(&self.root.join("state").join("registry.jsonl"), r)?;
-        self.write_models_table()
+        self.refresh("models", Registry::write_models_table)
     }
 
     /// Writes the `models` table from the registry's records (also how `exo-cloud fsck`
@@ -219,9 +333,9 @@ impl Registry {
             Arc::new(UInt64Array::from_iter_values(all.iter().map(|r| r.version))),
             Arc::new(UInt64Array::from_iter(all.iter().map(|r| r.parent_version))),
             s(|r| r.sha256.clone()),
-            s(|r| r.decision.clone()),
+            s(|r| r.decision.as_str().to_string()),
             Arc::new(BooleanArray::from_iter(
-                all.iter().map(|r| Some(r.decision == "deployed")),
+                all.iter().map(|r| Some(r.decision == Decision::Deployed)),
             )),
             s(|r| r.reason.clone()),
             Arc::new(StringArray::from_iter(all.iter().map(|r| {
@@ -293,7 +407,7 @@ impl Registry {
     /// Appends a template record and refreshes the `templates` table.
     pub fn record_template(&self, r: &TemplateRecord) -> Result<(), CloudError> {
         append_jsonl(&self.root.join("state").join("templates.jsonl"), r)?;
-        self.write_templates_table()
+        self.refresh("templates", Registry::write_templates_table)
     }
 
     /// Writes the `templates` table from the template records (also how `exo-cloud fsck`
@@ -460,7 +574,7 @@ impl Reconciler {
             .get(&p)?
             .iter()
             .rev()
-            .find(|r| r.fleet == fleet && r.device == device && r.decision == "deployed")
+            .find(|r| r.fleet == fleet && r.device == device && r.decision == Decision::Deployed)
             .cloned())
     }
 

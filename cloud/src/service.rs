@@ -279,9 +279,38 @@ impl Service {
         };
         let status_tx = reconciler.as_ref().map(|_| status_tx);
         let beats = Arc::new(crate::console::Heartbeats::default());
+        // The console's live view reads the same validated messages (and the planned targets,
+        // which are not stored).
+        let live = cfg
+            .console
+            .enabled
+            .then(|| Arc::new(crate::live::LiveHub::default()));
         let admission = Arc::new(crate::ingest::Admission::new(&cfg.ingest));
         let online_s = cfg.console.online_s;
         for prefix in &cfg.subscribe {
+            if let Some(hub) = &live {
+                let hub = hub.clone();
+                let sub = session
+                    .declare_subscriber(format!("{prefix}/{}", Stream::Target.suffix()))
+                    .callback(move |sample| {
+                        let key = sample.key_expr().as_str();
+                        let bytes = sample.payload().to_bytes();
+                        match (
+                            parse_device_key(key),
+                            exo_schemas::JointTarget::decode(&bytes),
+                        ) {
+                            (Ok((f, d, _)), Ok(t)) if t.fleet == f && t.device == d => {
+                                hub.on_target(&t)
+                            }
+                            _ => {
+                                hub.refused.fetch_add(1, Ordering::Relaxed);
+                            }
+                        }
+                    })
+                    .wait()
+                    .map_err(zerr)?;
+                subscribers.push(sub);
+            }
             for s in &streams {
                 let key = format!("{prefix}/{}", s.suffix());
                 let tx: SyncSender<Incoming> = tx.clone();
@@ -289,6 +318,7 @@ impl Service {
                 let stx = status_tx.clone();
                 let hb = beats.clone();
                 let adm = admission.clone();
+                let lv = live.clone();
                 let sub = session
                     .declare_subscriber(key.clone())
                     .callback(move |sample| {
@@ -297,6 +327,14 @@ impl Service {
                         }
                         let bytes = sample.payload().to_bytes();
                         if let Some(m) = decode_message(sample.key_expr().as_str(), &bytes, &c) {
+                            if let Some(hub) = &lv {
+                                match &m {
+                                    Incoming::Phase(p, _) => hub.on_phase(p),
+                                    Incoming::Event(e, _) => hub.on_event(e),
+                                    Incoming::Imu(b, _) => hub.on_imu(b),
+                                    Incoming::Status(..) => {}
+                                }
+                            }
                             if let Incoming::Status(st, _) = &m {
                                 hb.record(st, online_s);
                                 if let Some(stx) = &stx {
@@ -320,6 +358,9 @@ impl Service {
             put_ack(&session, &a);
         }
         let stop = Arc::new(AtomicBool::new(false));
+        // The worker's registry tables are written by the ingestor's compactor thread.
+        #[cfg(feature = "trainer")]
+        let tables = ingestor.table_writer();
         let writer = {
             let stop = stop.clone();
             let session = session.clone();
@@ -357,6 +398,7 @@ impl Service {
                 cfg.store.clone(),
                 counters.clone(),
                 beats,
+                live.clone().unwrap_or_default(),
             )?)
         } else {
             None
@@ -368,7 +410,7 @@ impl Service {
             Some(
                 std::thread::Builder::new()
                     .name("finetune".into())
-                    .spawn(move || finetune_worker(st, s, stop, c, counters))
+                    .spawn(move || finetune_worker(st, s, stop, c, counters, tables))
                     .map_err(|e| CloudError::Thread(e.to_string()))?,
             )
         } else {
@@ -434,62 +476,10 @@ impl Service {
     }
 }
 
-/// Refits a wearer's templates (those whose data changed), signs, pushes and records them.
-#[cfg(feature = "trainer")]
-fn refit_and_push(
-    store: &Store,
-    session: &zenoh::Session,
-    key: &ed25519_dalek::SigningKey,
-    fleet: &str,
-    device: &str,
-    data: &crate::wearer::WearerData,
-    priors: &std::collections::BTreeMap<
-        String,
-        std::collections::BTreeMap<exo_schemas::Terrain, exo_schemas::TrajectoryTemplate>,
-    >,
-) {
-    let reg = crate::rollout::Registry::of(store);
-    let Ok(done) = reg.templates() else {
-        return;
-    };
-    let mine: Vec<_> = done
-        .iter()
-        .filter(|r| r.fleet == fleet && r.device == device)
-        .collect();
-    let last_version = |id: &str| {
-        mine.iter()
-            .filter(|r| r.id == id)
-            .map(|r| r.version)
-            .max()
-            .unwrap_or(0)
-    };
-    let last_strides = |id: &str| {
-        mine.iter()
-            .rev()
-            .find(|r| r.id == id)
-            .and_then(|r| r.provenance.get("strides").and_then(|v| v.as_u64()))
-    };
-    let cfg = crate::refit::RefitConfig::default();
-    match crate::refit::refit_wearer(data, device, priors, &cfg, last_version, last_strides) {
-        Ok(ts) => {
-            for mut t in ts {
-                match crate::rollout::push_template(session, key, fleet, device, &mut t) {
-                    Ok(()) => {
-                        if let Err(e) = reg.keep_template(fleet, device, &t) {
-                            tracing::warn!(device, error = %e, "template not recorded");
-                        }
-                        tracing::info!(device, id = %t.id, version = t.version, "template refit pushed");
-                    }
-                    Err(e) => tracing::warn!(device, error = %e, "template push failed"),
-                }
-            }
-        }
-        Err(e) => tracing::warn!(device, error = %e, "template refit failed"),
-    }
-}
-
-/// Every `period_s`: each labelled live wearer goes through the fine-tuning policy (from their
-/// deployed personal model, else the fleet base), and a deployed model is signed and pushed.
+/// Every `period_s`: each labelled live wearer's templates are refitted against the fleet's,
+/// and the wearer goes through the fine-tuning policy (from their deployed personal model, or
+/// the fleet base); what is deployed is signed and pushed. The round itself is
+/// [`crate::improve`]'s; this thread only schedules it.
 #[cfg(feature = "trainer")]
 fn finetune_worker(
     store: Store,
@@ -497,9 +487,10 @@ fn finetune_worker(
     stop: Arc<AtomicBool>,
     cfg: CloudConfig,
     counters: Arc<Counters>,
+    tables: crate::ingest::TableWriter,
 ) {
-    use crate::finetune::{run_policy, Attempts, BaseModel};
-    let mut attempts = Attempts::default();
+    use crate::improve;
+    let mut attempts = crate::finetune::Attempts::default();
     let w = &cfg.finetune;
     let key = match cfg
         .signing_key
@@ -511,6 +502,10 @@ fn finetune_worker(
             tracing::error!(?other, "fine-tuning worker: no signing key; not running");
             return;
         }
+    };
+    let push = crate::rollout::ZenohPush {
+        session: &session,
+        key: &key,
     };
     let venv = w
         .venv
@@ -548,7 +543,7 @@ fn finetune_worker(
             .collect();
         wearers.sort();
         wearers.dedup();
-        let reg = crate::rollout::Registry::of(&store);
+        let reg = crate::rollout::Registry::routed(&store, tables.clone());
         // Each wearer's labelled samples, read once per round: the fleet templates come from
         // all of them, the refit and the fine-tune from each.
         let datas: Vec<((String, String), crate::wearer::WearerData)> = wearers
@@ -559,51 +554,19 @@ fn finetune_worker(
             })
             .collect();
         let all: Vec<&crate::wearer::WearerData> = datas.iter().map(|x| &x.1).collect();
-        let mut priors: std::collections::BTreeMap<String, _> = Default::default();
-        if let Some(first) = all.first() {
-            for (channel, joint, other) in crate::refit::joints_of(&first.layout) {
-                if let Ok(t) = crate::refit::fleet_templates(&all, channel, other, joint) {
-                    priors.insert(joint.to_string(), t);
-                }
-            }
-        }
+        let priors = improve::fleet_priors(&all);
         for ((fleet, device), data) in &datas {
             let (fleet, device) = (fleet.as_str(), device.as_str());
-            let _ = catch_panic("template refit", &counters, || {
-                refit_and_push(&store, &session, &key, fleet, device, data, &priors);
-                Ok(())
-            });
+            if let Err(e) = catch_panic("template refit", &counters, || {
+                improve::refit_round(&reg, &push, fleet, device, data, &priors)
+            }) {
+                tracing::warn!(device, error = %e, "template refit failed");
+            }
             if stop.load(Ordering::SeqCst) {
                 break;
             }
-            let fleet_base = || {
-                w.base_checkpoint
-                    .as_ref()
-                    .and_then(|p| std::fs::read(p).ok())
-                    .map(|c| BaseModel {
-                        checkpoint: c,
-                        version: w.base_version,
-                    })
-            };
-            let personal = match reg.deployed(fleet, device) {
-                Ok(Some(r)) => std::fs::read(
-                    reg.model_dir(fleet, device, r.version)
-                        .join("checkpoint.pt"),
-                )
-                .ok()
-                .map(|c| BaseModel {
-                    checkpoint: c,
-                    version: r.version,
-                }),
-                _ => None,
-            };
-            // A wearer with a model of their own starts from it, or from the fleet base when
-            // that scores better on their inner validation walking.
-            let (base, reference) = match personal {
-                Some(p) => (Some(p), fleet_base()),
-                None => (fleet_base(), None),
-            };
-            let Some(base) = base else {
+            let (personal, fleet_base) = improve::bases(&reg, w, fleet, device);
+            let Some((base, reference)) = improve::starting_point(personal, fleet_base) else {
                 tracing::warn!(
                     device,
                     "no base model to fine-tune from (set finetune.base_checkpoint)"
@@ -611,11 +574,10 @@ fn finetune_worker(
                 continue;
             };
             match catch_panic("fine-tune", &counters, || {
-                run_policy(
-                    &store,
+                improve::finetune_round(
+                    &reg,
                     t,
-                    &key,
-                    Some(&session),
+                    &push,
                     fleet,
                     device,
                     data,
@@ -626,10 +588,13 @@ fn finetune_worker(
                     &mut attempts,
                 )
             }) {
-                Ok(Some(r)) => {
+                Ok(Ok(r)) => {
                     tracing::info!(device, version = r.version, decision = %r.decision, reason = %r.reason, "fine-tune")
                 }
-                Ok(None) => {}
+                Ok(Err(improve::Skip::TooFewStrides { new, .. })) => {
+                    tracing::info!(device, new, "too few new labelled strides to fine-tune")
+                }
+                Ok(Err(improve::Skip::TooRecent)) => {}
                 Err(e) => tracing::warn!(device, error = %e, "fine-tune round failed"),
             }
         }

@@ -222,3 +222,243 @@ fn a_config_with_the_console_round_trips_through_its_file() {
     assert_eq!(back, cfg);
     back.validate().unwrap();
 }
+
+/// One wearer live: estimates, an event, planned targets and sample batches published by a
+/// device over a real Zenoh session reach `/api/live` as server-sent events, decimated, with
+/// the points' values as sent; the page that draws them is served and linked from the overview.
+#[test]
+fn the_live_view_streams_a_wearers_phase_events_and_planned_against_measured_angles() {
+    use exo_schemas::{
+        GaitEvent, GaitEventKind, ImuBatch, JointTarget, Leg, PhaseEstimate, PhaseFlags, Terrain,
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let mut cfg = CloudConfig {
+        store: dir.path().join("store"),
+        ..Default::default()
+    };
+    cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
+    cfg.console.enabled = true;
+    cfg.console.listen = "127.0.0.1:0".parse().unwrap();
+    let svc = Service::start(cfg).unwrap();
+    let addr = svc.console_addr().expect("the console serves");
+    let dev = peer(port);
+    std::thread::sleep(Duration::from_millis(500));
+    let (code, page) = get(addr, "/live?fleet=clinic&device=exo-1");
+    assert_eq!(code, 200);
+    assert!(page.contains("/api/live") && page.contains("EventSource"));
+    let (_, overview) = get(addr, "/");
+    assert!(
+        overview.contains("/live?fleet="),
+        "no link to the live view"
+    );
+    let (code, _) = get(addr, "/api/live?fleet=clinic");
+    assert_eq!(code, 400, "a live view needs the device");
+
+    // The view opens before the device walks: the frames carry what arrives after.
+    let mut sse = std::net::TcpStream::connect(addr).unwrap();
+    sse.set_read_timeout(Some(Duration::from_secs(1))).unwrap();
+    write!(
+        sse,
+        "GET /api/live?fleet=clinic&device=exo-1 HTTP/1.1\r\nHost: {addr}\r\n\r\n"
+    )
+    .unwrap();
+    let put = |stream: Stream, bytes: Vec<u8>| {
+        let key = keys::device_key("clinic", "exo-1", stream).unwrap();
+        dev.put(key, bytes).wait().unwrap();
+    };
+    let walker = {
+        let dev = dev.clone();
+        std::thread::spawn(move || {
+            let put = |stream: Stream, bytes: Vec<u8>| {
+                let key = keys::device_key("clinic", "exo-1", stream).unwrap();
+                dev.put(key, bytes).wait().unwrap();
+            };
+            // 3 s at 100 Hz: φ ramps once a second; a heel strike at each wrap; the planned hip
+            // angle 10° ahead of the measured one; a batch of samples every second.
+            let layout = exo_schemas::layout("hipexo10").unwrap();
+            let [l, r] = layout.joint_channels().unwrap();
+            let c = layout.n_channels();
+            for n in 0..300u64 {
+                let t = n as f64 * 0.01;
+                let phase = (t % 1.0) as f32;
+                put(
+                    Stream::Phase,
+                    PhaseEstimate {
+                        fleet: "clinic".into(),
+                        device: "exo-1".into(),
+                        session: "s1".into(),
+                        t_s: t,
+                        phase,
+                        phase_rate_hz: 1.0,
+                        phase_rate_pct_per_sample: 1.0,
+                        g: [
+                            (std::f32::consts::TAU * phase).cos(),
+                            (std::f32::consts::TAU * phase).sin(),
+                            1.0,
+                        ],
+                        phase_other: (phase + 0.5) % 1.0,
+                        terrain: Some(Terrain::LW),
+                        terrain_confidence: 0.9,
+                        model_version: 7,
+                        flags: PhaseFlags::default(),
+                    }
+                    .encode()
+                    .unwrap(),
+                );
+                put(
+                    Stream::Target,
+                    JointTarget {
+                        fleet: "clinic".into(),
+                        device: "exo-1".into(),
+                        session: "s1".into(),
+                        t_s: t,
+                        phase_next: phase,
+                        joints: ["hip_l".into(), "hip_r".into()],
+                        target_deg: [Some(20.0), Some(-5.0)],
+                        terrain: Some(Terrain::LW),
+                        template_versions: [1, 1],
+                        stride_predictor_version: 0,
+                        flags: PhaseFlags::default(),
+                    }
+                    .encode()
+                    .unwrap(),
+                );
+                if n % 100 == 0 && n > 0 {
+                    put(
+                        Stream::Event,
+                        GaitEvent {
+                            fleet: "clinic".into(),
+                            device: "exo-1".into(),
+                            session: "s1".into(),
+                            t_s: t,
+                            leg: Leg::Left,
+                            event: GaitEventKind::HeelStrike,
+                            stride_s: 1.0,
+                            terrain: Some(Terrain::LW),
+                            model_version: 7,
+                        }
+                        .encode()
+                        .unwrap(),
+                    );
+                }
+                if n % 100 == 99 {
+                    let seq = n / 100;
+                    let mut samples = vec![0f32; 100 * c];
+                    for i in 0..100 {
+                        samples[i * c + l] = 10f32.to_radians();
+                        samples[i * c + r] = (-15f32).to_radians();
+                    }
+                    put(
+                        Stream::Imu,
+                        ImuBatch {
+                            fleet: "clinic".into(),
+                            device: "exo-1".into(),
+                            session: "s1".into(),
+                            seq,
+                            sample_rate_hz: 100.0,
+                            layout: "hipexo10".into(),
+                            t_s: (0..100).map(|i| (seq * 100 + i) as f64 * 0.01).collect(),
+                            samples,
+                        }
+                        .encode()
+                        .unwrap(),
+                    );
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        })
+    };
+    // A forged target (ids that differ from its key) is refused, never shown.
+    let forged = JointTarget {
+        fleet: "clinic".into(),
+        device: "exo-2".into(),
+        session: "s1".into(),
+        t_s: 0.0,
+        phase_next: 0.0,
+        joints: ["hip_l".into(), "hip_r".into()],
+        target_deg: [Some(99.0), Some(99.0)],
+        terrain: None,
+        template_versions: [1, 1],
+        stride_predictor_version: 0,
+        flags: PhaseFlags::default(),
+    };
+    put(Stream::Target, forged.encode().unwrap());
+
+    // Read frames for up to 20 s, until the walk is over and its last batch has arrived.
+    let mut raw = String::new();
+    let mut frames: Vec<serde_json::Value> = Vec::new();
+    let t0 = Instant::now();
+    let mut buf = [0u8; 65536];
+    while t0.elapsed() < Duration::from_secs(20) {
+        match sse.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => raw.push_str(&String::from_utf8_lossy(&buf[..n])),
+            Err(_) => {}
+        }
+        frames = raw
+            .lines()
+            .filter_map(|l| l.strip_prefix("data: "))
+            .filter_map(|d| serde_json::from_str(d).ok())
+            .collect();
+        let last_measured = frames
+            .iter()
+            .filter_map(|f| f["measured"].as_array()?.last()?["t_s"].as_f64())
+            .fold(0.0, f64::max);
+        if walker.is_finished() && last_measured > 2.9 {
+            break;
+        }
+    }
+    walker.join().unwrap();
+    assert!(
+        raw.contains("content-type: text/event-stream"),
+        "{}",
+        &raw[..raw.len().min(400)]
+    );
+    assert!(frames.len() >= 5, "{} frames", frames.len());
+    let all = |k: &str| -> Vec<serde_json::Value> {
+        frames
+            .iter()
+            .flat_map(|f| f[k].as_array().cloned().unwrap_or_default())
+            .collect()
+    };
+    let (phase, events, planned, measured) =
+        (all("phase"), all("events"), all("planned"), all("measured"));
+    // 3 s at 100 Hz, at most 25 points a second: about 75 phase points, none sent twice.
+    assert!(
+        (60..=80).contains(&phase.len()),
+        "{} phase points",
+        phase.len()
+    );
+    let seqs: Vec<u64> = phase.iter().map(|p| p["seq"].as_u64().unwrap()).collect();
+    assert!(
+        seqs.windows(2).all(|w| w[0] < w[1]),
+        "a point was sent twice: {seqs:?}"
+    );
+    let p = &phase[phase.len() / 2];
+    assert_eq!(p["model_version"], 7);
+    assert_eq!(p["terrain"], "LW");
+    assert_eq!(p["phase_rate_hz"], 1.0);
+    let t = p["t_s"].as_f64().unwrap();
+    assert!((p["phase"].as_f64().unwrap() - t % 1.0).abs() < 1e-3, "{p}");
+    assert_eq!(events.len(), 2, "{events:?}");
+    assert_eq!(events[0]["event"], "heel_strike");
+    assert_eq!(events[0]["leg"], "left");
+    assert!((60..=80).contains(&planned.len()), "{}", planned.len());
+    assert!(planned
+        .iter()
+        .all(|p| p["deg"][0] == 20.0 && p["deg"][1] == -5.0));
+    // Planned for the next sample: 10 ms after the target's time.
+    assert!((planned[0]["t_s"].as_f64().unwrap() - 0.01).abs() < 1e-9);
+    assert!((55..=80).contains(&measured.len()), "{}", measured.len());
+    for m in &measured {
+        assert!((m["deg"][0].as_f64().unwrap() - 10.0).abs() < 1e-3, "{m}");
+        assert!((m["deg"][1].as_f64().unwrap() + 15.0).abs() < 1e-3, "{m}");
+    }
+    assert_eq!(frames.last().unwrap()["joints"][0], "hip_l");
+    // The view is counted while open.
+    let (_, metrics) = get(addr, "/metrics");
+    assert!(metrics.contains("exo_console_live_views 1"), "{metrics}");
+    drop(sse);
+    svc.stop().unwrap();
+}

@@ -972,6 +972,69 @@ fn retrospective_labels_time_simulated_heel_strikes() {
     assert!((rmse - q.phase_rmse_pct).abs() < 1e-6, "{rmse} vs {q:?}");
 }
 
+/// While an ingestor holds a store, the registry's tables are written by its compactor
+/// thread (one Parquet writer per store); once it has closed, a routed write fails with an
+/// error that says so, the record itself is kept, and the next writer rebuilds the table
+/// with it.
+#[test]
+fn the_registry_tables_go_through_the_compactor_while_an_ingestor_holds_the_store() {
+    use exo_cloud::rollout::{Decision, ModelRecord, Registry};
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(dir.path()).unwrap();
+    let ing = Ingestor::open(
+        store.clone(),
+        IngestConfig::default(),
+        Arc::new(Counters::default()),
+    )
+    .unwrap();
+    let reg = Registry::routed(&store, ing.table_writer());
+    let record = |version: u64| ModelRecord {
+        t_ms: version,
+        fleet: "f1".into(),
+        device: "d1".into(),
+        model_id: "d1-personal".into(),
+        version,
+        parent_version: Some(version - 1),
+        sha256: String::new(),
+        decision: if version == 2 {
+            Decision::Deployed
+        } else {
+            Decision::Rejected
+        },
+        reason: "test".into(),
+        details: serde_json::json!({"strides": 250}),
+    };
+    reg.record(&record(2)).unwrap();
+    let versions = |store: &Store| -> Vec<(u64, String, bool)> {
+        let df = Tables::open(store.root())
+            .unwrap()
+            .sql("SELECT version, decision, deployed FROM models ORDER BY version")
+            .unwrap();
+        let v = df.column("version").unwrap().u64().unwrap().clone();
+        let d = df.column("decision").unwrap().str().unwrap().clone();
+        let b = df.column("deployed").unwrap().bool().unwrap().clone();
+        (0..df.height())
+            .map(|i| {
+                (
+                    v.get(i).unwrap(),
+                    d.get(i).unwrap().to_string(),
+                    b.get(i).unwrap(),
+                )
+            })
+            .collect()
+    };
+    assert_eq!(versions(&store), vec![(2, "deployed".into(), true)]);
+    ing.close().unwrap();
+    let err = reg.record(&record(3)).unwrap_err().to_string();
+    assert!(err.contains("compactor has stopped"), "{err}");
+    assert_eq!(Registry::of(&store).models().unwrap().len(), 2);
+    Registry::of(&store).write_models_table().unwrap();
+    assert_eq!(
+        versions(&store),
+        vec![(2, "deployed".into(), true), (3, "rejected".into(), false)]
+    );
+}
+
 #[test]
 fn a_device_behind_the_registry_gets_the_deployed_model_again() {
     use exo_cloud::rollout::{ModelRecord, Registry};
@@ -994,7 +1057,7 @@ fn a_device_behind_the_registry_gets_the_deployed_model_again() {
         version: 2,
         parent_version: Some(1),
         sha256: man.onnx_sha256.clone(),
-        decision: "deployed".into(),
+        decision: exo_cloud::rollout::Decision::Deployed,
         reason: "test".into(),
         details: serde_json::json!({}),
     })

@@ -401,7 +401,7 @@ pub fn run(o: &DemoOpts, say: &dyn Fn(&str)) -> Result<DemoSummary> {
             .map(|ms| {
                 ms.into_iter()
                     .filter(|m| m.fleet == FLEET)
-                    .map(|m| (m.device, m.decision))
+                    .map(|m| (m.device, m.decision.to_string()))
                     .collect()
             })
             .unwrap_or_default()

@@ -5,6 +5,7 @@
 use crate::plan::{DemoOpts, Wearer, FLEET};
 use anyhow::{Context, Result};
 use exo_cloud::analytics::{to_markdown, QueryParams, Tables};
+use exo_cloud::rollout::Decision;
 use exo_edge::agent::AgentReport;
 use polars::prelude::*;
 use serde::Serialize;
@@ -270,7 +271,7 @@ pub fn build(
                 .filter(|m| m.fleet == FLEET && m.device == w.device)
         };
         let rec = mine()
-            .find(|m| m.decision == "deployed")
+            .find(|m| m.decision == Decision::Deployed)
             .or_else(|| mine().next());
         let hold = |k: &str| {
             rec.and_then(|r| r.details.get(k))
@@ -300,7 +301,7 @@ pub fn build(
         let (_, n_distinct) = stored.get(&w.device).copied().unwrap_or_default();
         // Same-data comparison: walk 2 replayed through the base and the candidate.
         let candidate = rec
-            .filter(|r| r.decision != "failed")
+            .filter(|r| r.decision != Decision::Failed)
             .map(|r| reg.model_dir(FLEET, &w.device, r.version))
             .filter(|d| d.join("model.onnx").exists());
         let mut dirs = vec![o.out.join("models/base-v1")];
@@ -330,7 +331,7 @@ pub fn build(
             holdout_rmse_base_pct: hold("before"),
             holdout_rmse_personal_pct: hold("after"),
             decision: rec
-                .map(|r| r.decision.clone())
+                .map(|r| r.decision.to_string())
                 .unwrap_or_else(|| "none".into()),
             reason: rec
                 .map(|r| r.reason.clone())
