@@ -3,7 +3,7 @@
 //! puts it in time-based fallback from which it recovers.
 
 use exo_edge::core::{CoreConfig, LoopCore, TemplateSet};
-use exo_edge::model::PhaseModel;
+use exo_edge::engine::model::PhaseModel;
 use exo_gait::metrics::match_events;
 use exo_schemas::messages::JsonMessage;
 use exo_schemas::{ImuBatch, ModelManifest, PhaseFlags};
