@@ -76,12 +76,12 @@ fn status(device: &str, model_version: u64, misses: u64) -> DeviceStatus {
     }
 }
 
-#[test]
-fn the_console_shows_the_devices_heartbeats_and_the_ingest_counters() {
-    let dir = tempfile::tempdir().unwrap();
+/// A service with its console on a free loopback port, and a device's Zenoh session connected
+/// to it: (service, console address, device session).
+fn console_service(dir: &std::path::Path) -> (Service, std::net::SocketAddr, zenoh::Session) {
     let port = free_port();
     let mut cfg = CloudConfig {
-        store: dir.path().join("store"),
+        store: dir.join("store"),
         ..Default::default()
     };
     cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
@@ -91,6 +91,13 @@ fn the_console_shows_the_devices_heartbeats_and_the_ingest_counters() {
     let addr = svc.console_addr().expect("the console serves");
     let dev = peer(port);
     std::thread::sleep(Duration::from_millis(500));
+    (svc, addr, dev)
+}
+
+#[test]
+fn the_console_shows_the_devices_heartbeats_and_the_ingest_counters() {
+    let dir = tempfile::tempdir().unwrap();
+    let (svc, addr, dev) = console_service(dir.path());
 
     // The page itself, and no device yet.
     let (code, page) = get(addr, "/");
@@ -232,18 +239,7 @@ fn the_live_view_streams_a_wearers_phase_events_and_planned_against_measured_ang
         GaitEvent, GaitEventKind, ImuBatch, JointTarget, Leg, PhaseEstimate, PhaseFlags, Terrain,
     };
     let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let mut cfg = CloudConfig {
-        store: dir.path().join("store"),
-        ..Default::default()
-    };
-    cfg.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
-    cfg.console.enabled = true;
-    cfg.console.listen = "127.0.0.1:0".parse().unwrap();
-    let svc = Service::start(cfg).unwrap();
-    let addr = svc.console_addr().expect("the console serves");
-    let dev = peer(port);
-    std::thread::sleep(Duration::from_millis(500));
+    let (svc, addr, dev) = console_service(dir.path());
     let (code, page) = get(addr, "/live?fleet=clinic&device=exo-1");
     assert_eq!(code, 200);
     assert!(page.contains("/api/live") && page.contains("EventSource"));
