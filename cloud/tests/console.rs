@@ -165,6 +165,38 @@ fn the_console_shows_the_devices_heartbeats_and_the_ingest_counters() {
             "{name}"
         );
     }
+    // Every metric the shipped Grafana dashboard plots is one the console serves.
+    let dash: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../deploy/grafana/exo-fleet.json"
+        ))
+        .unwrap(),
+    )
+    .unwrap();
+    let served: std::collections::BTreeSet<&str> = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("# TYPE "))
+        .filter_map(|l| l.split_whitespace().next())
+        .collect();
+    let mut plotted = 0;
+    for panel in dash["panels"].as_array().unwrap() {
+        for target in panel["targets"].as_array().unwrap() {
+            let expr = target["expr"].as_str().unwrap();
+            for name in expr
+                .split(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+                .filter(|w| w.starts_with("exo_"))
+            {
+                assert!(
+                    served.contains(name),
+                    "the dashboard's {name} (panel {}) is not served",
+                    panel["title"]
+                );
+                plotted += 1;
+            }
+        }
+    }
+    assert!(plotted >= 20, "{plotted}");
     let (_, ingest) = get(addr, "/api/ingest");
     let ingest: BTreeMap<String, u64> = serde_json::from_str(&ingest).unwrap();
     assert_eq!(ingest["received"], snap["received"]);
