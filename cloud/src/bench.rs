@@ -274,3 +274,217 @@ pub fn run(
         batch_bytes,
     })
 }
+
+/// The live-view benchmark (`exo-cloud bench live`): one device walking at 100 Hz (phase
+/// estimates and planned targets) into the real service over loopback, `views` pages reading
+/// its live view (`/api/live`) at once, and `heartbeats` more devices sending a heartbeat a
+/// second. Each phase point's latency is from its publication (its `t_s` is the time since the
+/// start of the run) to the arrival of the frame that carries it.
+#[derive(Debug, Clone, Serialize)]
+pub struct LiveBench {
+    /// Live views open at once.
+    pub views: usize,
+    /// Devices sending heartbeats beside the walking one.
+    pub heartbeat_devices: usize,
+    /// Seconds measured.
+    pub seconds: f64,
+    /// Frames per second per view: the median over views.
+    pub frames_per_s_median: f64,
+    /// ... and the slowest view's.
+    pub frames_per_s_min: f64,
+    /// Phase points per second per view (median).
+    pub points_per_s_median: f64,
+    /// Publication → page latency over every point of every view, p50, ms.
+    pub latency_p50_ms: f64,
+    /// Its p95, ms.
+    pub latency_p95_ms: f64,
+    /// Its maximum, ms.
+    pub latency_max_ms: f64,
+    /// Phase estimates published.
+    pub published: u64,
+    /// Estimates the walking device could publish on time, % of 100 Hz.
+    pub rate_achieved_pct: f64,
+}
+
+/// Runs the live-view benchmark.
+pub fn live(views: usize, heartbeats: usize, seconds: f64) -> Result<LiveBench, CloudError> {
+    use exo_schemas::{DeviceStatus, PhaseEstimate, PhaseFlags};
+    use std::io::{Read, Write};
+    let dir = std::env::temp_dir().join(format!("exo-bench-live-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let port = free_port();
+    let mut cfg = CloudConfig {
+        store: dir.join("store"),
+        ..Default::default()
+    };
+    cfg.zenoh.listen = vec![exo_net::loopback(port)];
+    cfg.console.enabled = true;
+    cfg.console.listen = std::net::SocketAddr::from(([127, 0, 0, 1], 0));
+    let svc = Service::start(cfg)?;
+    let addr = svc
+        .console_addr()
+        .ok_or_else(|| CloudError::Thread("the console did not start".into()))?;
+    let dev = peer(None, Some(port), None)?;
+    std::thread::sleep(Duration::from_millis(500));
+    let t0 = Instant::now();
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    // The pages: each reads frames and times every phase point in them.
+    let readers: Vec<_> = (0..views)
+        .map(|_| {
+            let stop = stop.clone();
+            std::thread::spawn(move || -> (u64, u64, Vec<f64>) {
+                let Ok(mut s) = std::net::TcpStream::connect(addr) else {
+                    return (0, 0, vec![]);
+                };
+                let _ = s.set_read_timeout(Some(Duration::from_millis(200)));
+                let _ = write!(
+                    s,
+                    "GET /api/live?fleet=bench&device=walker HTTP/1.1\r\nHost: {addr}\r\n\r\n"
+                );
+                let (mut frames, mut points, mut lat) = (0u64, 0u64, Vec::new());
+                let mut buf = vec![0u8; 1 << 16];
+                let mut pending = String::new();
+                while !stop.load(Ordering::Relaxed) {
+                    let n = match s.read(&mut buf) {
+                        Ok(0) => break,
+                        Ok(n) => n,
+                        Err(_) => continue,
+                    };
+                    let now = t0.elapsed().as_secs_f64();
+                    pending.push_str(&String::from_utf8_lossy(&buf[..n]));
+                    while let Some(i) = pending.find('\n') {
+                        let line: String = pending.drain(..=i).collect();
+                        let Some(data) = line.trim_end().strip_prefix("data: ") else {
+                            continue;
+                        };
+                        let Ok(f) = serde_json::from_str::<crate::live::LiveFrame>(data) else {
+                            continue;
+                        };
+                        frames += 1;
+                        for p in &f.phase {
+                            points += 1;
+                            lat.push(1000.0 * (now - p.t_s));
+                        }
+                    }
+                }
+                (frames, points, lat)
+            })
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(300));
+    // Heartbeats of the other devices, once a second, on their own thread.
+    let beat_dev = dev.clone();
+    let beat_stop = stop.clone();
+    let beater = std::thread::spawn(move || {
+        let mut k = 0u64;
+        while !beat_stop.load(Ordering::Relaxed) {
+            for d in 0..heartbeats {
+                let device = format!("dev{d:05}");
+                let st = DeviceStatus {
+                    fleet: "bench".into(),
+                    device: device.clone(),
+                    session: "s1".into(),
+                    t_s: k as f64,
+                    model_version: 1,
+                    template_versions: Default::default(),
+                    tick_p50_us: 300.0,
+                    tick_p99_us: 600.0,
+                    tick_max_us: 900.0,
+                    deadline_misses: 0,
+                    ticks: k * 100,
+                    spool_depth: 0,
+                    spool_bytes: 0,
+                    fallback: false,
+                    fallback_s: 0.0,
+                    counters: Default::default(),
+                    last_update: None,
+                    planned_vs_measured: Default::default(),
+                };
+                if let (Ok(key), Ok(b)) =
+                    (device_key("bench", &device, Stream::Status), st.encode())
+                {
+                    let _ = beat_dev.put(key, b).wait();
+                }
+            }
+            k += 1;
+            std::thread::sleep(Duration::from_secs(1));
+        }
+    });
+    // The walking device, paced at 100 Hz on the same clock the pages time against.
+    let key = device_key("bench", "walker", Stream::Phase)?;
+    let start = t0.elapsed().as_secs_f64();
+    let mut published = 0u64;
+    let mut n = 0u64;
+    while t0.elapsed().as_secs_f64() - start < seconds {
+        let due = start + n as f64 * 0.01;
+        let now = t0.elapsed().as_secs_f64();
+        if now < due {
+            std::thread::sleep(Duration::from_secs_f64(due - now));
+        }
+        let t_s = t0.elapsed().as_secs_f64();
+        let phase = (t_s % 1.0) as f32;
+        let e = PhaseEstimate {
+            fleet: "bench".into(),
+            device: "walker".into(),
+            session: "s1".into(),
+            t_s,
+            phase,
+            phase_rate_hz: 1.0,
+            phase_rate_pct_per_sample: 1.0,
+            g: [
+                (std::f32::consts::TAU * phase).cos(),
+                (std::f32::consts::TAU * phase).sin(),
+                1.0,
+            ],
+            phase_other: (phase + 0.5) % 1.0,
+            terrain: None,
+            terrain_confidence: 0.0,
+            model_version: 1,
+            flags: PhaseFlags::default(),
+        };
+        dev.put(&key, e.encode()?)
+            .wait()
+            .map_err(|e| CloudError::Zenoh(e.to_string()))?;
+        published += 1;
+        n += 1;
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    stop.store(true, Ordering::Relaxed);
+    let _ = beater.join();
+    let mut fps = Vec::new();
+    let mut pps = Vec::new();
+    let mut lat = Vec::new();
+    for r in readers {
+        let (f, p, l) = r
+            .join()
+            .map_err(|_| CloudError::Thread("a reader panicked".into()))?;
+        fps.push(f as f64 / seconds);
+        pps.push(p as f64 / seconds);
+        lat.extend(l);
+    }
+    let _ = svc.stop();
+    let _ = std::fs::remove_dir_all(&dir);
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(|a, b| a.total_cmp(b));
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    let pct = |v: &[f64], q: f64| {
+        v.get(((v.len() as f64 - 1.0) * q).round() as usize)
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    lat.sort_by(|a, b| a.total_cmp(b));
+    Ok(LiveBench {
+        views,
+        heartbeat_devices: heartbeats,
+        seconds,
+        frames_per_s_median: median(&mut fps.clone()),
+        frames_per_s_min: fps.iter().copied().fold(f64::INFINITY, f64::min),
+        points_per_s_median: median(&mut pps),
+        latency_p50_ms: pct(&lat, 0.5),
+        latency_p95_ms: pct(&lat, 0.95),
+        latency_max_ms: lat.last().copied().unwrap_or(f64::NAN),
+        published,
+        rate_achieved_pct: 100.0 * published as f64 / (seconds * 100.0),
+    })
+}

@@ -255,7 +255,7 @@ struct AppState {
 }
 
 /// Most live frames a second per page (each carries every point since the last).
-pub const LIVE_FPS: f64 = 10.0;
+pub const LIVE_FPS: f64 = 25.0;
 
 /// A per-device gauge: (name, help, value of a row).
 type Gauge = (&'static str, &'static str, fn(&DeviceRow) -> f64);

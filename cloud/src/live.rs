@@ -10,7 +10,7 @@
 //! Writers hold the lock for one push; nothing here waits on the network.
 
 use exo_schemas::{GaitEvent, ImuBatch, JointTarget, PhaseEstimate};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::RwLock;
@@ -23,7 +23,7 @@ pub const RATE_HZ: f64 = 25.0;
 pub const MAX_DEVICES: usize = 4096;
 
 /// A phase estimate, as the page draws it.
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct PhasePoint {
     /// Per-device sequence number.
     pub seq: u64,
@@ -42,7 +42,7 @@ pub struct PhasePoint {
 }
 
 /// A gait event.
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct EventPoint {
     /// Per-device sequence number.
     pub seq: u64,
@@ -57,7 +57,7 @@ pub struct EventPoint {
 }
 
 /// Joint angles at one time (both joints of the layout, degrees).
-#[derive(Debug, Clone, Serialize, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct AnglePoint {
     /// Per-device sequence number.
     pub seq: u64,
@@ -68,7 +68,7 @@ pub struct AnglePoint {
 }
 
 /// What a reader gets: the points after its last one.
-#[derive(Debug, Clone, Serialize, Default, PartialEq)]
+#[derive(Debug, Clone, Serialize, Deserialize, Default, PartialEq)]
 pub struct LiveFrame {
     /// The newest sequence number in the frame (ask for the points after it next).
     pub seq: u64,

@@ -197,6 +197,20 @@ enum BenchCmd {
         #[arg(long)]
         router: Option<String>,
     },
+    /// The console's live view: one device walking at 100 Hz, VIEWS pages reading its live
+    /// view at once, HEARTBEATS more devices heartbeating: frames per second per page and the
+    /// latency from a sample's publication to the page.
+    Live {
+        /// Live views open at once.
+        #[arg(long, default_value_t = 50)]
+        views: usize,
+        /// Devices sending a heartbeat a second beside the walking one.
+        #[arg(long, default_value_t = 1000)]
+        heartbeats: usize,
+        /// Seconds measured.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+    },
     /// Template refit: Clarabel solve time per template over simulated wearers.
     Refit {
         /// Templates to fit.
@@ -402,6 +416,21 @@ fn main() -> Result<()> {
         Cmd::Bench {
             cmd: BenchCmd::Refit { n },
         } => bench_refit(n),
+        Cmd::Bench {
+            cmd:
+                BenchCmd::Live {
+                    views,
+                    heartbeats,
+                    seconds,
+                },
+        } => {
+            if views == 0 || !(seconds.is_finite() && seconds > 0.0) {
+                anyhow::bail!("--views and --seconds must be positive");
+            }
+            let r = exo_cloud::bench::live(views, heartbeats, seconds)?;
+            println!("{}", serde_json::to_string_pretty(&r)?);
+            Ok(())
+        }
         Cmd::Bench {
             cmd: BenchCmd::Trajectory { data },
         } => bench_trajectory(&data),

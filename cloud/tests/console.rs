@@ -490,3 +490,33 @@ fn the_live_view_streams_a_wearers_phase_events_and_planned_against_measured_ang
     drop(sse);
     svc.stop().unwrap();
 }
+
+/// `exo-cloud bench live` runs end to end (a short run: frames arrive at every view and carry
+/// the walking device's points; its timings are for docs/benchmarks.md, not asserted here).
+#[test]
+fn the_live_view_benchmark_runs_and_reports_every_view() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_exo-cloud"))
+        .args([
+            "bench",
+            "live",
+            "--views",
+            "3",
+            "--heartbeats",
+            "20",
+            "--seconds",
+            "2",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["views"], 3);
+    assert!(r["frames_per_s_min"].as_f64().unwrap() > 0.0, "{r}");
+    assert!(r["points_per_s_median"].as_f64().unwrap() > 0.0, "{r}");
+    assert!(r["published"].as_u64().unwrap() >= 150, "{r}");
+    assert!(r["latency_p50_ms"].as_f64().unwrap().is_finite(), "{r}");
+}
