@@ -322,6 +322,14 @@ pub fn run(o: &DemoOpts, say: &dyn Fn(&str)) -> Result<DemoSummary> {
     ));
 
     let wearers = wearers_of(o);
+    say(&format!(
+        "live views: {}",
+        wearers
+            .iter()
+            .map(|w| format!("http://{console}/live?fleet={FLEET}&device={}", w.device))
+            .collect::<Vec<_>>()
+            .join(" ")
+    ));
     let start_walk = |w: &Wearer, walk: usize| -> Result<Proc> {
         let cfg = agent_config(o, &p, w, walk, &base, &public, &router);
         let file = p.config.join(format!("{}-walk{walk}.json5", w.device));
