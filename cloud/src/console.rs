@@ -8,6 +8,9 @@
 //! - `/api/ingest`: the ingest counters;
 //! - `/api/query/{name}`: a built-in analytics query (`fleet`, `device`, `session` parameters),
 //!   the same code and JSON as `exo-cloud query` and the Zenoh queryable;
+//! - `/api/templates?fleet=F&device=D`: the wearer's refit templates, the newest version of
+//!   each, with the fleet template each was fitted against (from the signed template files the
+//!   registry keeps: the bytes the device received), for the wearer page's plots;
 //! - `/live?fleet=F&device=D`: one wearer live — phase, phase rate, gait events, terrain
 //!   estimate, planned against measured joint angles — drawn from `/api/live`, server-sent
 //!   events of [`crate::live::LiveFrame`]s (at most [`LIVE_FPS`] a second, each with the points
@@ -468,6 +471,32 @@ impl Console {
                 ),
             )
             .route(
+                "/api/templates",
+                get(
+                    |State(s): State<AppState>, Query(q): Query<BTreeMap<String, String>>| async move {
+                        count(&s);
+                        let (Some(fleet), Some(device)) = (q.get("fleet").cloned(), q.get("device").cloned())
+                        else {
+                            return (StatusCode::BAD_REQUEST, "fleet and device are required")
+                                .into_response();
+                        };
+                        let root = s.store.clone();
+                        let r = tokio::task::spawn_blocking(move || {
+                            wearer_templates(&root, &fleet, &device)
+                        })
+                        .await;
+                        match r {
+                            Ok(Ok(rows)) => json(&rows),
+                            Ok(Err(e)) => {
+                                s.own.query_errors.fetch_add(1, Ordering::Relaxed);
+                                (StatusCode::BAD_REQUEST, e.to_string()).into_response()
+                            }
+                            Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
+                        }
+                    },
+                ),
+            )
+            .route(
                 "/api/devices",
                 get(|State(s): State<AppState>| async move {
                     count(&s);
@@ -639,6 +668,81 @@ fn live_events(
         },
     );
     Sse::new(stream).keep_alive(KeepAlive::new().interval(std::time::Duration::from_secs(15)))
+}
+
+/// A wearer's refit template as the wearer page plots it.
+#[derive(Debug, Clone, Serialize)]
+pub struct TemplateRow {
+    /// Template id.
+    pub id: String,
+    /// Its newest version.
+    pub version: u64,
+    /// Terrain code.
+    pub terrain: String,
+    /// Joint.
+    pub joint: String,
+    /// The refit θ(φ), ° on the uniform phase grid.
+    pub angles_deg: Vec<f64>,
+    /// The fleet template it was fitted against (none for templates refitted before it was
+    /// recorded).
+    pub fleet_angles_deg: Option<Vec<f64>>,
+    /// Strides it was fitted on.
+    pub strides: Option<u64>,
+    /// RMS against the wearer's newest strides: the fleet template's and the refit's, °.
+    pub holdout_fleet_rms_deg: Option<f64>,
+    /// ...
+    pub holdout_refit_rms_deg: Option<f64>,
+    /// When it was pushed, Unix ms.
+    pub t_ms: u64,
+}
+
+/// The newest version of each of a wearer's refit templates, read from the registry's signed
+/// template files (a file that no longer reads is left out, with a warning).
+pub fn wearer_templates(
+    store: &std::path::Path,
+    fleet: &str,
+    device: &str,
+) -> Result<Vec<TemplateRow>, CloudError> {
+    use exo_schemas::messages::JsonMessage;
+    let store = crate::store::Store::open_existing(store)?;
+    let reg = crate::rollout::Registry::of(&store);
+    let mut newest: BTreeMap<String, crate::rollout::TemplateRecord> = BTreeMap::new();
+    for r in reg.templates()? {
+        if r.fleet == fleet && r.device == device {
+            newest.insert(r.id.clone(), r);
+        }
+    }
+    let mut rows = Vec::new();
+    for r in newest.into_values() {
+        let path = reg.template_path(fleet, device, &r.id, r.version);
+        let t = match std::fs::read(&path)
+            .map_err(|e| e.to_string())
+            .and_then(|b| exo_schemas::TrajectoryTemplate::decode(&b).map_err(|e| e.to_string()))
+        {
+            Ok(t) => t,
+            Err(e) => {
+                tracing::warn!(path = %path.display(), error = %e, "template not shown");
+                continue;
+            }
+        };
+        let num = |k: &str| t.provenance.get(k).and_then(|v| v.as_f64());
+        rows.push(TemplateRow {
+            id: t.id.clone(),
+            version: t.version,
+            terrain: t.terrain.code().to_string(),
+            joint: t.joint.clone(),
+            angles_deg: t.angles_deg.clone(),
+            fleet_angles_deg: t
+                .provenance
+                .get("prior_angles_deg")
+                .and_then(|v| serde_json::from_value(v.clone()).ok()),
+            strides: t.provenance.get("strides").and_then(|v| v.as_u64()),
+            holdout_fleet_rms_deg: num("holdout_fleet_rms_deg"),
+            holdout_refit_rms_deg: num("holdout_refit_rms_deg"),
+            t_ms: r.t_ms,
+        });
+    }
+    Ok(rows)
 }
 
 /// Counts a request.

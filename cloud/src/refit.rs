@@ -369,6 +369,11 @@ pub fn template(
     provenance.insert("strides".into(), serde_json::json!(p.strides));
     provenance.insert("samples".into(), serde_json::json!(p.phase.len()));
     provenance.insert("prior".into(), serde_json::json!(p.prior.id));
+    // The fleet template it was fitted against, for the console's plot of the two.
+    provenance.insert(
+        "prior_angles_deg".into(),
+        serde_json::json!(p.prior.angles_deg),
+    );
     provenance.insert("prior_weight".into(), serde_json::json!(sol.prior_weight));
     provenance.insert("fit_rms_deg".into(), serde_json::json!(sol.fit_rms_deg));
     provenance.insert(

@@ -520,3 +520,68 @@ fn the_live_view_benchmark_runs_and_reports_every_view() {
     assert!(r["published"].as_u64().unwrap() >= 150, "{r}");
     assert!(r["latency_p50_ms"].as_f64().unwrap().is_finite(), "{r}");
 }
+
+/// The wearer page's templates: the newest version of each refit template kept for the wearer,
+/// with the fleet template it was fitted against, read from the registry's signed files.
+#[test]
+fn the_wearer_page_plots_each_refit_template_against_the_fleet_template() {
+    use exo_cloud::rollout::Registry;
+    use exo_schemas::TrajectoryTemplate;
+    let dir = tempfile::tempdir().unwrap();
+    let store = exo_cloud::store::Store::open(&dir.path().join("store")).unwrap();
+    let golden: TrajectoryTemplate = {
+        use exo_schemas::messages::JsonMessage;
+        TrajectoryTemplate::decode(
+            &std::fs::read(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/../schemas/tests/golden/trajectory_template.json"
+            ))
+            .unwrap(),
+        )
+        .unwrap()
+    };
+    let reg = Registry::of(&store);
+    let n = golden.angles_deg.len();
+    for version in [1, 2] {
+        let mut t = golden.clone();
+        t.id = "exo-1-lw-hip_l".into();
+        t.version = version;
+        t.angles_deg = golden
+            .angles_deg
+            .iter()
+            .map(|a| a + version as f64)
+            .collect();
+        t.provenance
+            .insert("prior_angles_deg".into(), serde_json::json!(vec![5.0; n]));
+        t.provenance
+            .insert("holdout_refit_rms_deg".into(), serde_json::json!(2.5));
+        t.provenance
+            .insert("holdout_fleet_rms_deg".into(), serde_json::json!(4.0));
+        reg.keep_template("clinic", "exo-1", &t).unwrap();
+    }
+    // Another wearer's template is not this wearer's.
+    let mut other = golden.clone();
+    other.id = "exo-2-lw-hip_l".into();
+    reg.keep_template("clinic", "exo-2", &other).unwrap();
+    drop(store);
+    let (svc, addr, _dev) = console_service(dir.path());
+    let (code, body) = get(addr, "/api/templates?fleet=clinic&device=exo-1");
+    assert_eq!(code, 200, "{body}");
+    let rows: Vec<serde_json::Value> = serde_json::from_str(&body).unwrap();
+    assert_eq!(rows.len(), 1, "{rows:?}");
+    let r = &rows[0];
+    assert_eq!(r["id"], "exo-1-lw-hip_l");
+    assert_eq!(r["version"], 2, "the newest version");
+    assert!((r["angles_deg"][0].as_f64().unwrap() - (golden.angles_deg[0] + 2.0)).abs() < 1e-9);
+    assert_eq!(r["fleet_angles_deg"].as_array().unwrap().len(), n);
+    assert_eq!(r["fleet_angles_deg"][3], 5.0);
+    assert_eq!(r["holdout_refit_rms_deg"], 2.5);
+    let (code, _) = get(addr, "/api/templates?fleet=clinic");
+    assert_eq!(code, 400);
+    let (_, page) = get(addr, "/wearer?fleet=clinic&device=exo-1");
+    assert!(
+        page.contains("/api/templates"),
+        "the wearer page does not plot them"
+    );
+    svc.stop().unwrap();
+}
