@@ -153,6 +153,7 @@ pub fn interval_passed(
 }
 
 /// The model a wearer's fine-tune starts from.
+#[derive(Clone)]
 pub struct BaseModel {
     /// Torch checkpoint.
     pub checkpoint: Vec<u8>,

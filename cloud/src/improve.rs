@@ -161,35 +161,31 @@ pub fn starting_point(
     }
 }
 
-/// The models a wearer's round may start from: their deployed personal model (its checkpoint
-/// kept under the registry's model folder) and the fleet base of the worker's config.
-pub fn bases(
-    reg: &Registry,
-    worker: &WorkerConfig,
-    fleet: &str,
-    device: &str,
-) -> (Option<BaseModel>, Option<BaseModel>) {
-    let fleet_base = worker
+/// The fleet base of the worker's config (its checkpoint read from disk): what a wearer
+/// without a model of their own starts from. Read once per round, for every wearer.
+pub fn fleet_base(worker: &WorkerConfig) -> Option<BaseModel> {
+    worker
         .base_checkpoint
         .as_ref()
         .and_then(|p| std::fs::read(p).ok())
         .map(|c| BaseModel {
             checkpoint: c,
             version: worker.base_version,
-        });
-    let personal = match reg.deployed(fleet, device) {
-        Ok(Some(r)) => std::fs::read(
-            reg.model_dir(fleet, device, r.version)
-                .join("checkpoint.pt"),
-        )
-        .ok()
-        .map(|c| BaseModel {
-            checkpoint: c,
-            version: r.version,
-        }),
-        _ => None,
-    };
-    (personal, fleet_base)
+        })
+}
+
+/// A wearer's deployed personal model (its checkpoint kept under the registry's model folder).
+pub fn personal_model(reg: &Registry, fleet: &str, device: &str) -> Option<BaseModel> {
+    let r = reg.deployed(fleet, device).ok()??;
+    std::fs::read(
+        reg.model_dir(fleet, device, r.version)
+            .join("checkpoint.pt"),
+    )
+    .ok()
+    .map(|c| BaseModel {
+        checkpoint: c,
+        version: r.version,
+    })
 }
 
 /// The registry record of a planned round before training: `failed` until [`settle`] says

@@ -9,7 +9,8 @@
 //! has, so a slow page misses nothing of the last few seconds and never gets a point twice.
 //! Writers hold the lock for one push; nothing here waits on the network.
 
-use exo_schemas::{GaitEvent, ImuBatch, JointTarget, PhaseEstimate};
+use exo_schemas::messages::Leg;
+use exo_schemas::{GaitEvent, GaitEventKind, ImuBatch, JointTarget, PhaseEstimate};
 use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -192,14 +193,16 @@ impl LiveHub {
             d.events.push(EventPoint {
                 seq,
                 t_s: e.t_s,
-                leg: serde_json::to_value(e.leg)
-                    .ok()
-                    .and_then(|v| v.as_str().map(String::from))
-                    .unwrap_or_default(),
-                event: serde_json::to_value(e.event)
-                    .ok()
-                    .and_then(|v| v.as_str().map(String::from))
-                    .unwrap_or_default(),
+                leg: match e.leg {
+                    Leg::Left => "left",
+                    Leg::Right => "right",
+                }
+                .into(),
+                event: match e.event {
+                    GaitEventKind::HeelStrike => "heel_strike",
+                    GaitEventKind::ToeOff => "toe_off",
+                }
+                .into(),
                 stride_s: e.stride_s,
             });
         });
@@ -241,7 +244,10 @@ impl LiveHub {
                 if !d.measured.due(t) {
                     continue;
                 }
-                let row = &b.samples[i * n_ch..(i + 1) * n_ch];
+                // The decoder checked the shape; a short batch still never panics here.
+                let Some(row) = b.samples.get(i * n_ch..(i + 1) * n_ch) else {
+                    break;
+                };
                 let deg = |x: f32| x.is_finite().then_some(x.to_degrees());
                 let seq = d.next(&b.session);
                 d.measured.push(AnglePoint {

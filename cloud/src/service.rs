@@ -555,6 +555,7 @@ fn finetune_worker(
             .collect();
         let all: Vec<&crate::wearer::WearerData> = datas.iter().map(|x| &x.1).collect();
         let priors = improve::fleet_priors(&all);
+        let fleet_base = improve::fleet_base(w);
         for ((fleet, device), data) in &datas {
             let (fleet, device) = (fleet.as_str(), device.as_str());
             if let Err(e) = catch_panic("template refit", &counters, || {
@@ -565,8 +566,9 @@ fn finetune_worker(
             if stop.load(Ordering::SeqCst) {
                 break;
             }
-            let (personal, fleet_base) = improve::bases(&reg, w, fleet, device);
-            let Some((base, reference)) = improve::starting_point(personal, fleet_base) else {
+            let personal = improve::personal_model(&reg, fleet, device);
+            let Some((base, reference)) = improve::starting_point(personal, fleet_base.clone())
+            else {
                 tracing::warn!(
                     device,
                     "no base model to fine-tune from (set finetune.base_checkpoint)"
